@@ -1,0 +1,5 @@
+import sys
+
+from fimp.cli import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""One module per ``fimp`` command; see :mod:`fimp.cli`."""

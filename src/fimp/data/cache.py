@@ -1,0 +1,355 @@
+"""On-disk form of scenes, shared by every adapter: sharded ``.npz`` files, no pickle.
+
+Layout of a cache folder::
+
+    CACHE/
+      manifest.json        format stamp, source, horizons, shard list (written last)
+      shard-<key>.npz      concatenated per-agent / per-lane arrays plus per-scene offsets
+      summary.json         optional, written by the adapter (counts, skipped files, ...)
+
+* Strings are stored as numpy unicode arrays and every array is read back with
+  ``allow_pickle=False``, so opening a cache never executes code.
+* Every shard carries ``__format_version__``; a shard or manifest of another version raises
+  :class:`StaleCacheError` (the ``prepare`` / ``sim`` commands then rebuild it instead of
+  misreading it).
+* Shards are written to a temporary name in the same folder and renamed into place, so a
+  killed writer never leaves a half-written shard that looks finished. A rerun skips every
+  shard that is already there (resumable preparation).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import numpy as np
+
+from fimp.data.scene import AGENT_FIELDS, LANE_FIELDS, AgentTracks, LaneSegments, Scene
+
+__all__ = [
+    "FORMAT_VERSION",
+    "StaleCacheError",
+    "CacheError",
+    "write_shard",
+    "read_shard",
+    "CacheWriter",
+    "SceneCache",
+    "atomic_write_text",
+]
+
+#: bump whenever the meaning or layout of any stored array changes
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+_FORMAT_NAME = "fimp-scene-cache"
+
+
+class CacheError(RuntimeError):
+    """A cache folder or shard cannot be used; the message says which and why."""
+
+
+class StaleCacheError(CacheError):
+    """The cache was written by another format version and must be rebuilt."""
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _offsets(counts: list[int]) -> np.ndarray:
+    return np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+
+
+def _str_array(values: Iterable[str]) -> np.ndarray:
+    arr = np.asarray([str(v) for v in values])
+    return arr if arr.size else np.zeros((0,), dtype="<U1")
+
+
+def write_shard(path: str | Path, scenes: list[Scene]) -> Path:
+    """Write ``scenes`` to one shard file atomically. All scenes must share their horizons."""
+    path = Path(path)
+    if not scenes:
+        raise CacheError(f"refusing to write an empty shard {path}")
+    steps = {(s.num_history, s.num_future) for s in scenes}
+    if len(steps) != 1:
+        raise CacheError(f"shard {path}: scenes with different horizons {sorted(steps)} cannot share a shard")
+    arrays: dict[str, np.ndarray] = {
+        "__format_version__": np.asarray([FORMAT_VERSION], np.int64),
+        "scene_id": _str_array(s.scene_id for s in scenes),
+        "source": _str_array(s.source for s in scenes),
+        "city": _str_array(s.city for s in scenes),
+        "dt": np.asarray([s.dt for s in scenes], np.float64),
+        "num_history": np.asarray([s.num_history for s in scenes], np.int64),
+        "num_future": np.asarray([s.num_future for s in scenes], np.int64),
+        "agent_offset": _offsets([len(s.agents) for s in scenes]),
+        "lane_offset": _offsets([len(s.lanes) for s in scenes]),
+        "polyline_offset": _offsets([len(s.lanes.polyline_id) for s in scenes]),
+    }
+    for k in AGENT_FIELDS:
+        vals = [getattr(s.agents, k) for s in scenes]
+        arrays[f"agents.{k}"] = _str_array(np.concatenate(vals)) if k == "track_id" else np.concatenate(vals)
+    for k in LANE_FIELDS:
+        arrays[f"lanes.{k}"] = np.concatenate([getattr(s.lanes, k) for s in scenes])
+    arrays["lanes.polyline_id"] = _str_array(np.concatenate([s.lanes.polyline_id for s in scenes]))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez_compressed(f, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def read_shard(path: str | Path) -> list[Scene]:
+    """Read every scene of a shard (exactly as written)."""
+    path = Path(path)
+    try:
+        z = np.load(path, allow_pickle=False)
+    except FileNotFoundError:
+        raise CacheError(f"shard {path} does not exist") from None
+    except Exception as e:  # zipfile / value errors from a truncated file
+        raise CacheError(f"shard {path} is unreadable ({e}); delete it and rerun the preparation") from None
+    with z:
+        if "__format_version__" not in z.files:
+            raise StaleCacheError(f"shard {path} has no format stamp; rebuild the cache")
+        version = int(z["__format_version__"][0])
+        if version != FORMAT_VERSION:
+            raise StaleCacheError(
+                f"shard {path} has cache format {version}, this fimp reads {FORMAT_VERSION}; rebuild the cache"
+            )
+        d = {k: z[k] for k in z.files}
+    ao, lo, po = d["agent_offset"], d["lane_offset"], d["polyline_offset"]
+    scenes = []
+    for i in range(len(d["scene_id"])):
+        a0, a1, l0, l1, p0, p1 = ao[i], ao[i + 1], lo[i], lo[i + 1], po[i], po[i + 1]
+        agents = AgentTracks(**{k: d[f"agents.{k}"][a0:a1] for k in AGENT_FIELDS})
+        lanes = LaneSegments(
+            **{k: d[f"lanes.{k}"][l0:l1] for k in LANE_FIELDS},
+            polyline_id=d["lanes.polyline_id"][p0:p1],
+        )
+        scenes.append(
+            Scene(
+                scene_id=str(d["scene_id"][i]),
+                source=str(d["source"][i]),
+                city=str(d["city"][i]),
+                dt=float(d["dt"][i]),
+                num_history=int(d["num_history"][i]),
+                num_future=int(d["num_future"][i]),
+                agents=agents,
+                lanes=lanes,
+            )
+        )
+    return scenes
+
+
+def _shard_num_scenes(path: Path) -> int:
+    with np.load(path, allow_pickle=False) as z:
+        if "__format_version__" not in z.files or int(z["__format_version__"][0]) != FORMAT_VERSION:
+            raise StaleCacheError(f"shard {path} has another cache format; rebuild the cache")
+        return int(len(z["scene_id"]))
+
+
+class CacheWriter:
+    """Writes a cache folder shard by shard, resumable.
+
+    Usage::
+
+        w = CacheWriter(out, source="av2", num_history=50, num_future=60)
+        for key, scenes in work:
+            if not w.has_shard(key):
+                w.write(key, scenes)
+        w.finalize(extra={"split": "train"})
+
+    A manifest of another format version makes the writer delete the old shards first
+    (``rebuild_stale=True``) instead of mixing formats.
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        source: str,
+        num_history: int,
+        num_future: int,
+        rebuild_stale: bool = True,
+    ) -> None:
+        self.root = Path(root)
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+            probe = self.root / ".fimp-write-test"
+            probe.write_text("")
+            probe.unlink()
+        except OSError as e:
+            raise CacheError(f"cannot write to output folder {self.root}: {e.strerror or e}") from None
+        self.source, self.num_history, self.num_future = source, num_history, num_future
+        # leftovers of a killed writer
+        for tmp in self.root.glob(".shard-*.tmp"):
+            tmp.unlink(missing_ok=True)
+        man = self.root / MANIFEST
+        if man.exists():
+            try:
+                m = json.loads(man.read_text())
+                stale = m.get("format_version") != FORMAT_VERSION
+                mismatch = (m.get("num_history"), m.get("num_future")) != (num_history, num_future)
+            except (json.JSONDecodeError, OSError):
+                stale, mismatch = True, False
+            if mismatch:
+                raise CacheError(
+                    f"{self.root} holds a cache with horizons {m.get('num_history')}/{m.get('num_future')}, "
+                    f"not {num_history}/{num_future}; use another output folder"
+                )
+            if stale:
+                if not rebuild_stale:
+                    raise StaleCacheError(f"{self.root} holds a cache of another format version")
+                self.clear()
+
+    def clear(self) -> None:
+        for p in self.root.glob("shard-*.npz"):
+            p.unlink()
+        (self.root / MANIFEST).unlink(missing_ok=True)
+
+    def shard_path(self, key: str) -> Path:
+        return self.root / f"shard-{key}.npz"
+
+    def has_shard(self, key: str) -> bool:
+        """True when shard ``key`` is complete and of this format (a stale one is deleted)."""
+        p = self.shard_path(key)
+        if not p.exists():
+            return False
+        try:
+            _shard_num_scenes(p)
+            return True
+        except CacheError:
+            p.unlink(missing_ok=True)
+            return False
+        except Exception:
+            p.unlink(missing_ok=True)
+            return False
+
+    def write(self, key: str, scenes: list[Scene]) -> Path:
+        for s in scenes:
+            if (s.num_history, s.num_future) != (self.num_history, self.num_future):
+                raise CacheError(
+                    f"scene {s.scene_id}: horizons {s.num_history}/{s.num_future} do not match the cache "
+                    f"({self.num_history}/{self.num_future})"
+                )
+        return write_shard(self.shard_path(key), scenes)
+
+    def finalize(self, extra: dict | None = None) -> dict:
+        """Write the manifest listing every shard present; returns it."""
+        shards = []
+        for p in sorted(self.root.glob("shard-*.npz")):
+            shards.append({"file": p.name, "num_scenes": _shard_num_scenes(p)})
+        manifest = {
+            "format": _FORMAT_NAME,
+            "format_version": FORMAT_VERSION,
+            "source": self.source,
+            "num_history": self.num_history,
+            "num_future": self.num_future,
+            "num_scenes": sum(s["num_scenes"] for s in shards),
+            "shards": shards,
+            "extra": extra or {},
+        }
+        atomic_write_text(self.root / MANIFEST, json.dumps(manifest, indent=2))
+        return manifest
+
+
+@dataclass(frozen=True)
+class _Loc:
+    shard: int
+    local: int
+
+
+class SceneCache:
+    """Read access to a prepared cache folder: ``len(cache)``, ``cache[i] -> Scene``.
+
+    Decoded shards are kept in a small LRU (``max_shards_in_memory``), so memory stays bounded
+    for any split size. Random access across many shards decodes a shard per access; use
+    :meth:`shard_ranges` to group indices by shard (the data module's sampler does).
+    """
+
+    def __init__(self, root: str | Path, max_shards_in_memory: int = 4) -> None:
+        self.root = Path(root)
+        man = self.root / MANIFEST
+        if not self.root.is_dir():
+            raise CacheError(f"{self.root} is not a folder")
+        if not man.exists():
+            raise CacheError(
+                f"{self.root} has no {MANIFEST}: it is not a prepared fimp cache "
+                "(run `fimp data prepare` or `fimp data sim`, or the preparation was interrupted: rerun it)"
+            )
+        try:
+            m = json.loads(man.read_text())
+        except json.JSONDecodeError as e:
+            raise CacheError(f"{man} is corrupt ({e}); rerun the preparation") from None
+        if m.get("format") != _FORMAT_NAME:
+            raise CacheError(f"{man} is not a fimp cache manifest")
+        if m.get("format_version") != FORMAT_VERSION:
+            raise StaleCacheError(
+                f"{self.root} was written with cache format {m.get('format_version')}, this fimp reads "
+                f"{FORMAT_VERSION}; rerun the preparation to rebuild it"
+            )
+        self.manifest = m
+        self.source: str = m["source"]
+        self.num_history: int = int(m["num_history"])
+        self.num_future: int = int(m["num_future"])
+        self.shard_files = [self.root / s["file"] for s in m["shards"]]
+        counts = [int(s["num_scenes"]) for s in m["shards"]]
+        self._offsets = _offsets(counts)
+        self._lru: OrderedDict[int, list[Scene]] = OrderedDict()
+        self._max = max(1, max_shards_in_memory)
+
+    def __len__(self) -> int:
+        return int(self._offsets[-1])
+
+    def shard_ranges(self) -> list[range]:
+        """Global index range of each shard."""
+        return [range(int(a), int(b)) for a, b in zip(self._offsets[:-1], self._offsets[1:])]
+
+    def _locate(self, i: int) -> _Loc:
+        if i < 0:
+            i += len(self)
+        if not 0 <= i < len(self):
+            raise IndexError(f"scene index {i} out of range for a cache of {len(self)} scenes")
+        s = int(np.searchsorted(self._offsets, i, side="right") - 1)
+        return _Loc(s, i - int(self._offsets[s]))
+
+    def load_shard(self, shard: int) -> list[Scene]:
+        if shard in self._lru:
+            self._lru.move_to_end(shard)
+            return self._lru[shard]
+        scenes = read_shard(self.shard_files[shard])
+        self._lru[shard] = scenes
+        while len(self._lru) > self._max:
+            self._lru.popitem(last=False)
+        return scenes
+
+    def __getitem__(self, i: int) -> Scene:
+        loc = self._locate(i)
+        return self.load_shard(loc.shard)[loc.local]
+
+    def __iter__(self) -> Iterator[Scene]:
+        for s in range(len(self.shard_files)):
+            yield from self.load_shard(s)
+
+    def find(self, scene_id: str) -> Scene:
+        """The scene with this id (linear scan over shards)."""
+        for scene in self:
+            if scene.scene_id == scene_id:
+                return scene
+        raise KeyError(f"scene {scene_id!r} is not in the cache {self.root}")

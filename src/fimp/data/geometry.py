@@ -1,0 +1,78 @@
+"""Batched relative geometry between agents and lanes (torch), used by the model.
+
+All functions take the padded :class:`~fimp.data.features.Batch` tensors and are invariant
+to any rotation/translation of the scene frame: they only use relative quantities.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["relative_poses", "agent_neighbours", "lanes_in_agent_frames", "lane_neighbours"]
+
+
+def relative_poses(pos: torch.Tensor, heading: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pose of every agent j in the frame of every agent i.
+
+    Args:
+        pos: [B, N, 2] positions, heading: [B, N] yaws (any common frame).
+    Returns:
+        p_ij [B, N, N, 2] (position of j in frame i) and theta_ij [B, N, N]
+        (heading of j minus heading of i, wrapped to [-pi, pi)).
+    """
+    d = pos[:, None, :, :] - pos[:, :, None, :]  # [B, i, j, 2] = p_j - p_i
+    c = torch.cos(heading)[:, :, None]
+    s = torch.sin(heading)[:, :, None]
+    p = torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+    th = heading[:, None, :] - heading[:, :, None]
+    th = torch.remainder(th + torch.pi, 2 * torch.pi) - torch.pi
+    return p, th
+
+
+def agent_neighbours(pos: torch.Tensor, agent_mask: torch.Tensor, radius: float) -> torch.Tensor:
+    """bool [B, N, N]: j is a neighbour of i (both real, j != i, distance <= radius)."""
+    dist = torch.cdist(pos.float(), pos.float())
+    n = pos.shape[1]
+    eye = torch.eye(n, dtype=torch.bool, device=pos.device)
+    m = agent_mask[:, :, None] & agent_mask[:, None, :] & ~eye & (dist <= radius)
+    return m
+
+
+def lanes_in_agent_frames(
+    pos: torch.Tensor, heading: torch.Tensor, lane_start: torch.Tensor, lane_end: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Lane segment start points and direction vectors in every agent frame.
+
+    Returns:
+        start [B, N, L, 2] (start of lane l in frame i) and vec [B, N, L, 2] (end - start,
+        rotated into frame i).
+    """
+    c = torch.cos(heading)[:, :, None]
+    s = torch.sin(heading)[:, :, None]
+    d = lane_start[:, None, :, :] - pos[:, :, None, :]
+    v = (lane_end - lane_start)[:, None, :, :]
+    start = torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+    vec = torch.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], -1)
+    return start, vec
+
+
+def lane_neighbours(
+    start_i: torch.Tensor,
+    vec_i: torch.Tensor,
+    agent_mask: torch.Tensor,
+    lane_mask: torch.Tensor,
+    radius: float,
+    forward_shift: float = 0.0,
+) -> torch.Tensor:
+    """bool [B, N, L]: lane l is within ``radius`` of agent i.
+
+    The distance is from the point ``(forward_shift, 0)`` of frame i (a disc shifted along
+    the agent's heading, for the future region) to the nearest point of the segment.
+    """
+    q = start_i.new_tensor([forward_shift, 0.0])
+    rel = q - start_i
+    ln2 = (vec_i * vec_i).sum(-1).clamp_min(1e-9)
+    u = ((rel * vec_i).sum(-1) / ln2).clamp(0.0, 1.0)
+    closest = start_i + u[..., None] * vec_i
+    dist = torch.linalg.vector_norm(closest - q, dim=-1)
+    return agent_mask[:, :, None] & lane_mask[:, None, :] & (dist <= radius)
