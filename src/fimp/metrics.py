@@ -1,0 +1,467 @@
+"""Motion forecasting metrics: Argoverse single-agent, multi-agent "world" and overlap rate.
+
+Everything is vectorised numpy (torch tensors are accepted and converted, so the training and
+evaluation loops can pass model outputs directly). Shapes use B scenes, N agents, K predicted
+modes, T future steps.
+
+**Single-agent protocol** (Argoverse 1 leaderboard, AV2 single-agent; data-formats.md 3.2/5.2).
+For each agent and each K in ``ks``: take the top-K forecasts *by probability* (stable, so
+equal probabilities keep the given order; with ``prob=None`` the first K with uniform
+probability, as the AV1 server does), renormalise their probabilities over those K, pick the
+forecast with the lowest FDE; ``minFDE`` is its FDE, ``minADE`` its ADE (not the lowest ADE),
+``MR`` counts ``minFDE > miss_threshold`` (2.0 m), ``brierFDE = minFDE + (1 - p_best)^2``.
+K = 1 is the most likely forecast, whose renormalised probability is 1, so brierFDE_1 = minFDE_1.
+When fewer than K forecasts exist (e.g. a constant-velocity baseline with one mode), all of
+them are used: the K = 6 metrics then equal the K = 1 ones.
+
+**Missing ground truth** (av2's functions assume complete tracks): errors are taken over the
+valid steps only. ADE is the mean over valid steps, FDE is the error at the *last valid* step
+(as QCNet's metrics do), and an agent without any valid future step is not scored at all.
+With complete ground truth this is exactly av2's ``compute_ade`` / ``compute_fde``.
+
+**World metrics** (AV2 multi-agent; av2 ``compute_world_*``). In scene b the world m is mode
+m of every scored agent jointly. The scored set is ``scored_mask`` agents with at least one
+valid future step. The world probability is the mean over the scored agents of their
+(non-renormalised) mode probabilities: our models predict per-agent mode probabilities, and the
+mean of distributions that each sum to one is again a distribution over worlds (documented
+choice; a submission must ship one probability per world). The top-K worlds by that
+probability are renormalised, the best world is the one with the lowest mean FDE over the
+scored agents, and in that one world: ``world_minFDE`` = mean FDE, ``world_minADE`` = mean
+ADE, ``world_MR`` = fraction of scored agents missed, ``world_brierFDE`` = mean FDE +
+(1 - p_world)^2. Each is averaged over scenes.
+
+**Overlap rate** (av2 ``compute_world_collisions``). A predicted world overlaps when two
+*predicted* agents (``predict_mask``) have predicted centres closer than ``overlap_threshold``
+(strictly less, 1.0 m default) at the same future step. Every future step of every predicted
+agent is used (predictions exist at every step even where the ground truth ends).
+``overlap_rate`` is the share of scenes whose most probable world (highest world probability,
+as above) overlaps; ``overlap_rate_all_worlds`` the share over all (scene, world) pairs of the
+top-max(ks) worlds; ``gt_overlap_rate`` the same test on the ground truth (pairs of predicted
+agents at steps where both are valid), a reference for what the data itself contains.
+**Predictions and ground truth must be in one common frame (world or scene frame) for the
+overlap rate**; agent-frame predictions give meaningless overlaps. :meth:`MetricAccumulator.
+update_batch` maps agent-frame model outputs to the world frame for you.
+
+**Averaging.** Focal metrics average over scenes whose focal agent has a valid future step;
+``all_*`` metrics average over every scored agent with a valid future step of every scene
+(pooled); ``all_predicted_*`` over every ``predict_mask`` agent with a valid future step
+(on simulated data every agent is predictable); world metrics and overlap rates average over
+scenes. Scenes where no predicted or scored agent has any valid future step (test split) are
+skipped and counted in ``num_skipped_scenes``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:  # pragma: no cover
+    import torch
+
+    from fimp.data.features import Batch
+
+__all__ = [
+    "AgentMetrics",
+    "WorldMetrics",
+    "MetricAccumulator",
+    "to_numpy",
+    "topk_by_probability",
+    "displacement_errors",
+    "agent_metrics",
+    "world_probability",
+    "world_metrics",
+    "world_overlaps",
+    "gt_overlaps",
+]
+
+ArrayLike = Any  # numpy array or torch tensor
+
+
+def to_numpy(x: ArrayLike, dtype: Any = None) -> np.ndarray:
+    """A numpy copy/view of a numpy array or (any-device, grad-carrying) torch tensor."""
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    x = np.asarray(x)
+    return x.astype(dtype, copy=False) if dtype is not None else x
+
+
+def topk_by_probability(
+    pred: ArrayLike, prob: ArrayLike | None, k: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The top-``k`` forecasts by probability, with probabilities renormalised over them.
+
+    Args:
+        pred: [..., K, T, 2] forecasts.
+        prob: [..., K] probabilities (or scores >= 0), or None for "first k, uniform".
+        k: number of forecasts kept; ``min(k, K)`` are kept when fewer exist.
+    Returns:
+        (pred_k [..., k', T, 2], prob_k [..., k'] summing to 1, index [..., k'] into K), ordered
+        by descending probability (stable: ties keep the given order).
+    """
+    pred = to_numpy(pred, np.float64)
+    kk = min(int(k), pred.shape[-3])
+    if kk < 1:
+        raise ValueError(f"need at least one forecast and k >= 1, got K={pred.shape[-3]}, k={k}")
+    lead = pred.shape[:-3]
+    if prob is None:
+        idx = np.broadcast_to(np.arange(kk), (*lead, kk))
+        p = np.full((*lead, kk), 1.0 / kk)
+        return pred[..., :kk, :, :], p, idx
+    prob = to_numpy(prob, np.float64)
+    if prob.shape != pred.shape[:-2]:
+        raise ValueError(f"probabilities have shape {prob.shape}, expected {pred.shape[:-2]} (one per forecast)")
+    idx = np.argsort(-prob, axis=-1, kind="stable")[..., :kk]
+    p = np.clip(np.take_along_axis(prob, idx, -1), 0.0, None)
+    tot = p.sum(-1, keepdims=True)
+    # all-zero scores: fall back to uniform instead of dividing by zero
+    p = np.where(tot > 0, p / np.where(tot > 0, tot, 1.0), 1.0 / kk)
+    pk = np.take_along_axis(pred, idx[..., None, None], -3)
+    return pk, p, idx
+
+
+def displacement_errors(
+    pred: ArrayLike, gt: ArrayLike, gt_mask: ArrayLike | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ADE and FDE of every forecast over the valid ground-truth steps.
+
+    Args:
+        pred: [..., K, T, 2]; gt: [..., T, 2]; gt_mask: [..., T] bool (None = all valid).
+    Returns:
+        (ade [..., K], fde [..., K], has_gt [...]): ADE = mean error over valid steps, FDE = error
+        at the last valid step; NaN where the agent has no valid step (``has_gt`` False).
+    """
+    pred = to_numpy(pred, np.float64)
+    gt = to_numpy(gt, np.float64)
+    mask = np.ones(gt.shape[:-1], bool) if gt_mask is None else to_numpy(gt_mask, bool)
+    if gt.shape != pred.shape[:-3] + pred.shape[-2:] or mask.shape != gt.shape[:-1]:
+        raise ValueError(f"shapes do not match: pred {pred.shape}, gt {gt.shape}, gt_mask {mask.shape}")
+    t = mask.shape[-1]
+    err = np.linalg.norm(pred - gt[..., None, :, :], axis=-1)  # [..., K, T]
+    m = mask[..., None, :]
+    cnt = mask.sum(-1)
+    has = cnt > 0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ade = np.where(m, err, 0.0).sum(-1) / cnt[..., None]
+    last = t - 1 - np.argmax(mask[..., ::-1], axis=-1)  # last valid step (0 if none; masked below)
+    fde = np.take_along_axis(err, np.broadcast_to(last[..., None, None], err.shape[:-1] + (1,)), -1)[..., 0]
+    ade = np.where(has[..., None], ade, np.nan)
+    fde = np.where(has[..., None], fde, np.nan)
+    return ade, fde, has
+
+
+@dataclass
+class AgentMetrics:
+    """Per-agent best-of-K results (arrays over the leading dims; NaN where no ground truth)."""
+
+    min_ade: np.ndarray
+    min_fde: np.ndarray
+    miss: np.ndarray  # bool; False where no ground truth (use has_gt)
+    brier_fde: np.ndarray
+    p_best: np.ndarray  # renormalised probability of the min-FDE forecast
+    best_mode: np.ndarray  # index into the original K of the min-FDE forecast
+    has_gt: np.ndarray
+
+
+def agent_metrics(
+    pred: ArrayLike,
+    prob: ArrayLike | None,
+    gt: ArrayLike,
+    gt_mask: ArrayLike | None = None,
+    k: int = 6,
+    miss_threshold: float = 2.0,
+) -> AgentMetrics:
+    """minADE / minFDE / miss / brier-minFDE at ``k`` per agent (single-agent protocol).
+
+    Args:
+        pred: [..., K, T, 2]; prob: [..., K] or None; gt: [..., T, 2]; gt_mask: [..., T].
+    """
+    pk, p, idx = topk_by_probability(pred, prob, k)
+    ade, fde, has = displacement_errors(pk, gt, gt_mask)
+    best = np.argmin(np.where(np.isnan(fde), np.inf, fde), axis=-1)[..., None]  # first minimum
+    min_fde = np.take_along_axis(fde, best, -1)[..., 0]
+    min_ade = np.take_along_axis(ade, best, -1)[..., 0]
+    p_best = np.take_along_axis(p, best, -1)[..., 0]
+    return AgentMetrics(
+        min_ade=min_ade,
+        min_fde=min_fde,
+        miss=has & (np.nan_to_num(min_fde) > miss_threshold),
+        brier_fde=min_fde + (1.0 - p_best) ** 2,
+        p_best=p_best,
+        best_mode=np.take_along_axis(idx, best, -1)[..., 0],
+        has_gt=has,
+    )
+
+
+def world_probability(prob: ArrayLike, agent_mask: ArrayLike) -> np.ndarray:
+    """Probability of each world: mean over ``agent_mask`` agents of their mode probabilities.
+
+    Args:
+        prob: [B, N, K]; agent_mask: [B, N] bool.
+    Returns:
+        [B, K], summing to 1 per scene when each agent's probabilities do (uniform where the
+        mask is empty).
+    """
+    prob = to_numpy(prob, np.float64)
+    m = to_numpy(agent_mask, bool)
+    cnt = m.sum(-1, keepdims=True)
+    wp = np.where(m[..., None], prob, 0.0).sum(1) / np.maximum(cnt, 1)
+    return np.where(cnt > 0, wp, 1.0 / prob.shape[-1])
+
+
+@dataclass
+class WorldMetrics:
+    """Per-scene world metrics at one K (NaN where the scene has no scored agent)."""
+
+    min_ade: np.ndarray  # [B]
+    min_fde: np.ndarray  # [B]
+    miss_rate: np.ndarray  # [B], fraction of scored agents missed in the best world
+    brier_fde: np.ndarray  # [B]
+    best_world: np.ndarray  # [B], index into K
+    p_world: np.ndarray  # [B], renormalised probability of the best world
+    valid: np.ndarray  # [B] bool, the scene has at least one scored agent with ground truth
+
+
+def world_metrics(
+    pred: ArrayLike,
+    prob: ArrayLike,
+    gt: ArrayLike,
+    gt_mask: ArrayLike | None,
+    scored_mask: ArrayLike,
+    k: int = 6,
+    miss_threshold: float = 2.0,
+) -> WorldMetrics:
+    """Joint ("world") minADE / minFDE / miss rate / brier-minFDE per scene (see module doc).
+
+    Args:
+        pred: [B, N, K, T, 2]; prob: [B, N, K]; gt: [B, N, T, 2]; gt_mask: [B, N, T] or None;
+        scored_mask: [B, N] agents scored jointly (agents without valid ground truth are ignored).
+    """
+    pred = to_numpy(pred, np.float64)
+    b, n, kk_all = pred.shape[:3]
+    ade, fde, has = displacement_errors(pred, gt, gt_mask)  # [B, N, K]
+    w = to_numpy(scored_mask, bool) & has  # [B, N]
+    cnt = w.sum(1)
+    wp = world_probability(prob, w)  # [B, K]
+    kk = min(int(k), kk_all)
+    idx = np.argsort(-wp, axis=-1, kind="stable")[:, :kk]
+    p = np.take_along_axis(wp, idx, -1)
+    tot = p.sum(-1, keepdims=True)
+    p = np.where(tot > 0, p / np.where(tot > 0, tot, 1.0), 1.0 / kk)
+    denom = np.maximum(cnt, 1)[:, None]
+    wade = np.where(w[..., None], np.nan_to_num(ade), 0.0).sum(1) / denom  # [B, K]
+    wfde = np.where(w[..., None], np.nan_to_num(fde), 0.0).sum(1) / denom
+    wmiss = (w[..., None] & (np.nan_to_num(fde) > miss_threshold)).sum(1) / denom
+    wfde_k = np.take_along_axis(wfde, idx, -1)
+    best_k = np.argmin(wfde_k, axis=-1)[:, None]
+    best = np.take_along_axis(idx, best_k, -1)
+    valid = cnt > 0
+    nan = np.where(valid, 1.0, np.nan)
+    min_fde = np.take_along_axis(wfde, best, -1)[:, 0] * nan
+    p_world = np.take_along_axis(p, best_k, -1)[:, 0]
+    return WorldMetrics(
+        min_ade=np.take_along_axis(wade, best, -1)[:, 0] * nan,
+        min_fde=min_fde,
+        miss_rate=np.take_along_axis(wmiss, best, -1)[:, 0] * nan,
+        brier_fde=min_fde + (1.0 - p_world) ** 2,
+        best_world=best[:, 0],
+        p_world=p_world,
+        valid=valid,
+    )
+
+
+def _pair_min_distance(xy: np.ndarray, step_mask: np.ndarray, agent_mask: np.ndarray) -> np.ndarray:
+    """Closest distance between two different masked agents at the same step.
+
+    Args:
+        xy: [B, N, W, T, 2]; step_mask: [B, N, T] (steps usable per agent); agent_mask [B, N].
+    Returns:
+        [B, W] minimum over agent pairs i != j and steps of |xy_i - xy_j| (inf if no pair).
+    """
+    b, n, w, t, _ = xy.shape
+    out = np.full((b, w), np.inf)
+    if n < 2:
+        return out
+    pair = agent_mask[:, :, None] & agent_mask[:, None, :] & ~np.eye(n, dtype=bool)  # [B, N, N]
+    # loop over time keeps memory at B*W*N*N per step (vectorised over scenes and worlds)
+    for s in range(t):
+        p = xy[:, :, :, s]  # [B, N, W, 2]
+        d = np.linalg.norm(p[:, :, None] - p[:, None, :], axis=-1)  # [B, N, N, W]
+        ok = pair & step_mask[:, :, None, s] & step_mask[:, None, :, s]
+        d = np.where(ok[..., None], d, np.inf)
+        out = np.minimum(out, d.min(axis=(1, 2)))
+    return out
+
+
+def world_overlaps(pred: ArrayLike, agent_mask: ArrayLike, threshold: float = 1.0) -> np.ndarray:
+    """bool [B, K]: in world k, two different ``agent_mask`` agents come closer than ``threshold``.
+
+    Equals ``compute_world_collisions(pred[b, mask]).any(axis=0)`` of av2 per scene. ``pred``
+    ([B, N, K, T, 2]) must be in one common frame for all agents of a scene.
+    """
+    pred = to_numpy(pred, np.float64)
+    m = to_numpy(agent_mask, bool)
+    steps = np.ones((*m.shape, pred.shape[3]), bool)
+    return _pair_min_distance(pred, steps, m) < threshold
+
+
+def gt_overlaps(gt: ArrayLike, gt_mask: ArrayLike, agent_mask: ArrayLike, threshold: float = 1.0) -> np.ndarray:
+    """bool [B]: two different ``agent_mask`` agents' ground-truth centres come closer than
+    ``threshold`` at a step where both are valid. gt: [B, N, T, 2], gt_mask: [B, N, T]."""
+    gt = to_numpy(gt, np.float64)
+    return _pair_min_distance(gt[:, :, None], to_numpy(gt_mask, bool), to_numpy(agent_mask, bool))[:, 0] < threshold
+
+
+class MetricAccumulator:
+    """Accumulates every metric over batches; ``compute()`` returns plain floats.
+
+    Usage::
+
+        acc = MetricAccumulator(ks=(1, 6))
+        for batch in loader:
+            out = model(batch)
+            acc.update_batch(batch, out.loc, out.prob)      # agent frame -> world, then update
+            # or: acc.update(pred, prob, gt, gt_mask, focal_index, scored_mask, predict_mask)
+        metrics = acc.compute()    # {"minADE_6": ..., "world_minFDE_6": ..., "overlap_rate": ...}
+
+    Keys of ``compute()`` (for every k in ``ks``; NaN where nothing was scored):
+    ``minADE_k, minFDE_k, MR_k, brierFDE_k`` (focal agent, mean over scenes),
+    ``all_minADE_k, all_minFDE_k, all_MR_k, all_brierFDE_k`` (all scored agents, pooled),
+    ``all_predicted_minADE_k, all_predicted_minFDE_k, all_predicted_MR_k, all_predicted_brierFDE_k``
+    (every predictable agent with ground truth, pooled),
+    ``world_minADE_k, world_minFDE_k, world_MR_k, world_brierFDE_k`` (joint worlds, mean over
+    scenes), ``overlap_rate, overlap_rate_all_worlds, gt_overlap_rate``, and the counts
+    ``num_scenes`` (evaluated), ``num_skipped_scenes`` (no future ground truth),
+    ``num_focal``, ``num_all_agents``, ``num_all_predicted_agents``, ``num_world_scenes``.
+    """
+
+    def __init__(self, ks: tuple[int, ...] = (1, 6), miss_threshold: float = 2.0, overlap_threshold: float = 1.0):
+        if not ks or any(int(k) < 1 for k in ks):
+            raise ValueError(f"ks must be positive integers, got {ks}")
+        self.ks = tuple(int(k) for k in ks)
+        self.miss_threshold = float(miss_threshold)
+        self.overlap_threshold = float(overlap_threshold)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything accumulated so far."""
+        self._sum: dict[str, float] = {}
+        self._cnt: dict[str, int] = {}
+        self._num_scenes = 0
+        self._num_skipped = 0
+
+    def _add(self, key: str, values: np.ndarray, where: np.ndarray) -> None:
+        v = np.asarray(values, np.float64)[where]
+        self._sum[key] = self._sum.get(key, 0.0) + float(v.sum())
+        self._cnt[key] = self._cnt.get(key, 0) + int(v.size)
+
+    def update(
+        self,
+        pred: ArrayLike,
+        prob: ArrayLike | None,
+        gt: ArrayLike,
+        gt_mask: ArrayLike,
+        focal_index: ArrayLike,
+        scored_mask: ArrayLike,
+        predict_mask: ArrayLike,
+    ) -> None:
+        """Add one batch.
+
+        Args:
+            pred: [B, N, K, T, 2] forecasts (K >= 1) in the same frame as ``gt``; use the world or
+                scene frame for a meaningful overlap rate.
+            prob: [B, N, K] mode probabilities (each agent's sum to 1), or None (uniform, first K).
+            gt: [B, N, T, 2]; gt_mask: [B, N, T] bool (padded agents / missing steps False).
+            focal_index: [B] long; scored_mask, predict_mask: [B, N] bool (padded agents False).
+        """
+        pred = to_numpy(pred, np.float64)
+        if pred.ndim != 5 or pred.shape[-1] != 2:
+            raise ValueError(f"pred must be [B, N, K, T, 2], got shape {pred.shape}")
+        b, n, kk, t, _ = pred.shape
+        if prob is None:
+            prob = np.full((b, n, kk), 1.0 / kk)
+        prob = to_numpy(prob, np.float64)
+        gt = to_numpy(gt, np.float64)
+        gm = to_numpy(gt_mask, bool)
+        fi = to_numpy(focal_index, np.int64).reshape(-1)
+        sm = to_numpy(scored_mask, bool)
+        pm = to_numpy(predict_mask, bool)
+        if prob.shape != (b, n, kk) or gt.shape != (b, n, t, 2) or gm.shape != (b, n, t):
+            raise ValueError(
+                f"inconsistent shapes: pred {pred.shape}, prob {prob.shape}, gt {gt.shape}, gt_mask {gm.shape}"
+            )
+        if sm.shape != (b, n) or pm.shape != (b, n) or fi.shape != (b,):
+            raise ValueError(f"masks must be [B, N] = {(b, n)} and focal_index [B]")
+        used = pm | sm
+        if not np.isfinite(pred[used]).all() or not np.isfinite(prob[used]).all():
+            raise ValueError("non-finite predictions or probabilities for a predicted agent")
+        has = gm.any(-1)  # [B, N]
+        rows = np.arange(b)
+        focal_has = has[rows, fi]
+        scene_ok = (has & (pm | sm)).any(1) | focal_has
+        self._num_skipped += int((~scene_ok).sum())
+        self._num_scenes += int(scene_ok.sum())
+        if not scene_ok.any():
+            return
+        sel = np.flatnonzero(scene_ok)
+        pred, prob, gt, gm, fi, sm, pm, has = pred[sel], prob[sel], gt[sel], gm[sel], fi[sel], sm[sel], pm[sel], has[sel]
+        focal = np.zeros_like(sm)
+        focal[np.arange(len(sel)), fi] = True
+        groups = {"": focal & has, "all_": sm & has, "all_predicted_": pm & has}
+        for k in self.ks:
+            am = agent_metrics(pred, prob, gt, gm, k, self.miss_threshold)
+            for prefix, where in groups.items():
+                self._add(f"{prefix}minADE_{k}", am.min_ade, where)
+                self._add(f"{prefix}minFDE_{k}", am.min_fde, where)
+                self._add(f"{prefix}MR_{k}", am.miss, where)
+                self._add(f"{prefix}brierFDE_{k}", am.brier_fde, where)
+            wm = world_metrics(pred, prob, gt, gm, sm, k, self.miss_threshold)
+            self._add(f"world_minADE_{k}", wm.min_ade, wm.valid)
+            self._add(f"world_minFDE_{k}", wm.min_fde, wm.valid)
+            self._add(f"world_MR_{k}", wm.miss_rate, wm.valid)
+            self._add(f"world_brierFDE_{k}", wm.brier_fde, wm.valid)
+        # overlaps among the top-max(ks) worlds, ranked by the scored agents' world probability
+        w = sm & has
+        wp = world_probability(prob, np.where(w.any(1, keepdims=True), w, pm))
+        top = np.argsort(-wp, axis=-1, kind="stable")[:, : min(max(self.ks), kk)]
+        ptop = np.take_along_axis(pred, top[:, None, :, None, None], 2)
+        ov = world_overlaps(ptop, pm, self.overlap_threshold)  # [B', W], world 0 most probable
+        ones = np.ones(len(sel), bool)
+        self._add("overlap_rate", ov[:, 0], ones)
+        self._add("overlap_rate_all_worlds", ov, np.ones_like(ov))
+        self._add("gt_overlap_rate", gt_overlaps(gt, gm, pm, self.overlap_threshold), ones)
+
+    def update_batch(self, batch: Batch, loc: torch.Tensor, prob: torch.Tensor | None) -> None:
+        """Add a model output for a :class:`~fimp.data.features.Batch`.
+
+        ``loc`` [B, N, K, T, 2] is in each agent's frame relative to its current position (the
+        model's output); it and ``batch.fut`` are mapped to world coordinates first, so the
+        overlap rate is measured in one common frame.
+        """
+        pred_w = batch.agent_to_world(loc.detach())
+        gt_w = batch.agent_to_world(batch.fut)
+        pm = batch.predict_mask & batch.agent_mask
+        self.update(pred_w, prob, gt_w, batch.fut_mask, batch.focal_index, batch.scored_mask & pm, pm)
+
+    def compute(self) -> dict[str, float]:
+        """Every metric as a float (NaN where nothing was scored) plus the counts."""
+        out: dict[str, float] = {}
+        prefixes = ("", "all_", "all_predicted_", "world_")
+        for k in self.ks:
+            for prefix in prefixes:
+                for name in ("minADE", "minFDE", "MR", "brierFDE"):
+                    key = f"{prefix}{name}_{k}"
+                    c = self._cnt.get(key, 0)
+                    out[key] = self._sum[key] / c if c else float("nan")
+        for key in ("overlap_rate", "overlap_rate_all_worlds", "gt_overlap_rate"):
+            c = self._cnt.get(key, 0)
+            out[key] = self._sum[key] / c if c else float("nan")
+        out["num_scenes"] = self._num_scenes
+        out["num_skipped_scenes"] = self._num_skipped
+        k0 = self.ks[0]
+        out["num_focal"] = self._cnt.get(f"minFDE_{k0}", 0)
+        out["num_all_agents"] = self._cnt.get(f"all_minFDE_{k0}", 0)
+        out["num_all_predicted_agents"] = self._cnt.get(f"all_predicted_minFDE_{k0}", 0)
+        out["num_world_scenes"] = self._cnt.get(f"world_minFDE_{k0}", 0)
+        return out
