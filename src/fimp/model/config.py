@@ -1,0 +1,138 @@
+"""FIMPConfig: every hyperparameter of the network and the loss in one dataclass.
+
+Presets (``FIMPConfig.preset(name)``):
+
+* ``paper``: the paper's Table "Model and training hyperparameters" (C = 128, 8 heads,
+  1 agent-lane layer, 3 agent-agent layers, 4 temporal layers, radii 50/50/100 m, k = 10,
+  Z = 5, dropout 0.1) for Argoverse 1 (20 history, 30 future steps).
+* ``small``: the same network at C = 64 (CPU preset, the size of HiVT-64).
+* ``paper-av2`` / ``small-av2``: the same with Argoverse 2 horizons (50 history, 60 future).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, fields
+from typing import Any
+
+__all__ = ["FIMPConfig", "MATCHING_STRATEGIES", "PRESETS"]
+
+#: future agent-agent matching strategies (paper Table II)
+MATCHING_STRATEGIES = ("affinity", "nearest", "radius", "none")
+
+
+def _divisors(n: int) -> list[int]:
+    return [d for d in range(1, n + 1) if n % d == 0]
+
+
+@dataclass(frozen=True)
+class FIMPConfig:
+    """Hyperparameters of :class:`fimp.model.FIMP`. Defaults are the ``paper`` preset."""
+
+    # horizons
+    num_history: int = 20
+    num_future: int = 30
+    # widths
+    hidden: int = 128
+    heads: int = 8
+    ffn_ratio: int = 4
+    dropout: float = 0.1
+    num_modes: int = 6
+    num_zones: int = 5
+    # depths
+    encoder_layers: int = 4
+    history_lane_layers: int = 1
+    history_agent_layers: int = 3
+    future_lane_layers: int = 1
+    future_agent_layers: int = 3
+    temporal_layers: int = 4
+    # neighbourhoods (metres)
+    agent_radius: float = 50.0
+    lane_radius: float = 50.0
+    future_lane_radius: float = 100.0
+    #: centre of the future lane region, metres ahead of the agent along its heading
+    #: (0 = a plain disc; > 0 = the forward-shifted disc the paper hints at)
+    future_lane_shift: float = 0.0
+    # ablation switches: False removes the module (no parameters are created)
+    history_agent_lane: bool = True
+    history_agent_agent: bool = True
+    future_agent_lane: bool = True
+    future_agent_agent: bool = True
+    # future agent-agent matching
+    matching: str = "affinity"
+    top_k: int = 10
+    match_radius: float = 50.0
+    #: add the (scaled) affinity as a bias to the attention logits of the selected pairs so
+    #: the AV-frame projection MLPs are trained by the forecasting loss
+    affinity_bias: bool = True
+    # inputs
+    #: add a learned embedding of the agent's object type to its motion token (paper: no)
+    agent_type_embedding: bool = False
+    num_agent_types: int = 7
+    # head
+    min_scale: float = 1e-3
+    # loss weights (paper: equal)
+    reg_weight: float = 1.0
+    cls_weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.num_history < 2 or self.num_future < 1:
+            raise ValueError(f"need num_history >= 2 and num_future >= 1, got {self.num_history}, {self.num_future}")
+        if self.num_zones < 1 or self.num_future % self.num_zones != 0:
+            raise ValueError(
+                f"num_zones={self.num_zones} must divide num_future={self.num_future}; "
+                f"choose one of {_divisors(self.num_future)}"
+            )
+        if self.hidden % self.heads != 0:
+            raise ValueError(f"hidden={self.hidden} must be divisible by heads={self.heads}")
+        if self.matching not in MATCHING_STRATEGIES:
+            raise ValueError(f"matching={self.matching!r} is not one of {MATCHING_STRATEGIES}")
+        if self.top_k < 1:
+            raise ValueError(f"top_k must be >= 1, got {self.top_k}")
+        if self.num_modes < 1:
+            raise ValueError(f"num_modes must be >= 1, got {self.num_modes}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+        for name in ("agent_radius", "lane_radius", "future_lane_radius", "match_radius"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+
+    @property
+    def steps_per_zone(self) -> int:
+        return self.num_future // self.num_zones
+
+    @property
+    def uses_future_agent_agent(self) -> bool:
+        """Future agent-agent interaction exists (switch on and a matching strategy chosen)."""
+        return self.future_agent_agent and self.matching != "none"
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able dict (for checkpoints and yaml files)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> FIMPConfig:
+        """Inverse of :meth:`to_dict`; unknown keys are refused (a typo must not pass silently)."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown FIMPConfig keys: {', '.join(unknown)} (known: {', '.join(sorted(known))})")
+        return cls(**d)
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> FIMPConfig:
+        """A named preset (see the module docstring), optionally with fields overridden."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown FIMP preset {name!r}; choose one of {', '.join(PRESETS)}")
+        return cls.from_dict({**PRESETS[name], **overrides})
+
+
+_AV2 = {"num_history": 50, "num_future": 60}
+
+#: preset name -> field overrides of the defaults
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "small": {"hidden": 64},
+    "paper-av2": dict(_AV2),
+    "small-av2": {"hidden": 64, **_AV2},
+}

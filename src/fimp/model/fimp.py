@@ -1,0 +1,341 @@
+"""The FIMP network, top to bottom (see docs/model.md for the mapping onto the paper).
+
+    motion encoder (token at the end, positional embeddings, 4 pre-norm layers)  -> H
+    history agent-lane (1 layer, lanes within 50 m)                              -> H^L
+    history agent-agent (3 layers, agents within 50 m)                           -> H~
+    multi-head projection (one MLP per mode)                                     -> F^m
+    future agent-lane (1 layer, lanes in the 100 m future region)                -> F^m
+    GRU_1 (h0 = H, input F^m repeated Z times)                                   -> F^{m,z}
+    future agent-agent: AV-frame projection, affinity, top-k, 3 layers           -> F~^{m,z}
+    temporal attention over the Z zones (4 layers)                               -> F~^{m,z}
+    GRU_2 (h0 = F^m, input F~^{m,z} repeated T/Z times)                          -> F~^{m,t}
+    Laplace head (loc, ELU+1+eps scale) and endpoint-error confidence d^m        -> outputs
+
+Per-agent work (encoder, lanes, decoder, head) runs on the *real* agents only, flattened to
+[A, ...] rows, so padding costs nothing there; agent-agent interaction runs on dense padded
+[B, N] scenes with masks (padded agents are never keys and never change).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from fimp.data.features import LANE_ATTR_CARDINALITY, Batch
+from fimp.data.geometry import agent_neighbours, lane_neighbours, lanes_in_agent_frames, relative_poses
+from fimp.model.config import FIMPConfig
+from fimp.model.layers import MLP, CrossAttentionBlock, MultiMLP, PairAttentionBlock, SelfAttentionBlock
+
+__all__ = ["FIMP", "FIMPOutput"]
+
+_LANE_IN = 4 + sum(LANE_ATTR_CARDINALITY)  # start (2), end - start (2), one-hot attributes
+
+
+@dataclass(eq=False)
+class FIMPOutput:
+    """Predictions for every agent slot of a batch (padded slots hold loc 0, scale 1, prob 1/M).
+
+    Attributes:
+        loc: [B, N, M, T, 2] Laplace location, agent frame, relative to the current position.
+        scale: [B, N, M, T, 2] Laplace scale (ELU + 1 + min_scale).
+        pred_error: [B, N, M] predicted endpoint displacement error d^m >= 0.
+        prob: [B, N, M] softmin(d) over the modes.
+        topk_index: [B, M, Z, N, k] long, selected future partners j of agent i (-1 = none);
+            for ``affinity`` and ``nearest`` matching, else None.
+        match_mask: [B, M, Z, N, N] bool (a broadcast view), i attends to j in future
+            agent-agent interaction; None when that module is off.
+    """
+
+    loc: torch.Tensor
+    scale: torch.Tensor
+    pred_error: torch.Tensor
+    prob: torch.Tensor
+    topk_index: torch.Tensor | None = None
+    match_mask: torch.Tensor | None = None
+
+    def world(self, batch: Batch) -> torch.Tensor:
+        """Predicted locations in world coordinates, float64 [B, N, M, T, 2]."""
+        return batch.agent_to_world(self.loc)
+
+
+def _to_dense(flat: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Scatter rows of real agents [A, ...] into padded slots [B, N, ...] (zeros elsewhere)."""
+    out = flat.new_zeros(*mask.shape, *flat.shape[1:])
+    out[mask] = flat
+    return out
+
+
+def _pair_geometry(pos: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
+    """[B, N, N, 4]: [p_ij, cos th_ij, sin th_ij], pose of j in the frame of i."""
+    p, th = relative_poses(pos, heading)
+    return torch.cat([p, torch.cos(th)[..., None], torch.sin(th)[..., None]], -1)
+
+
+class MotionEncoder(nn.Module):
+    """Eqs. 4-6: per-step MLP, learnable token at the END, positional embeddings, 4 layers."""
+
+    def __init__(self, cfg: FIMPConfig) -> None:
+        super().__init__()
+        c = cfg.hidden
+        self.embed = MLP(2, c)
+        self.token = nn.Parameter(torch.randn(c) * 0.02)
+        self.pos = nn.Parameter(torch.randn(cfg.num_history + 1, c) * 0.02)
+        self.type_embed = nn.Embedding(cfg.num_agent_types, c) if cfg.agent_type_embedding else None
+        self.layers = nn.ModuleList(
+            SelfAttentionBlock(c, cfg.heads, cfg.ffn_ratio, cfg.dropout) for _ in range(cfg.encoder_layers)
+        )
+        self.norm = nn.LayerNorm(c)
+
+    def forward(self, disp: torch.Tensor, mask: torch.Tensor, agent_type: torch.Tensor) -> torch.Tensor:
+        a = disp.shape[0]
+        x = self.embed(disp)  # [A, T_h, C]
+        tok = self.token.expand(a, 1, -1)
+        if self.type_embed is not None:
+            tok = tok + self.type_embed(agent_type)[:, None]
+        x = torch.cat([x, tok], 1)
+        key_mask = torch.cat([mask, mask.new_ones(a, 1)], 1)  # the token is always attendable
+        for layer in self.layers:
+            x = layer(x, key_mask, self.pos)
+        return self.norm(x[:, -1])
+
+
+class TemporalAttention(nn.Module):
+    """Temporal attention over the Z zone features (motion-encoder shape, no token)."""
+
+    def __init__(self, cfg: FIMPConfig) -> None:
+        super().__init__()
+        c = cfg.hidden
+        self.pos = nn.Parameter(torch.randn(cfg.num_zones, c) * 0.02)
+        self.layers = nn.ModuleList(
+            SelfAttentionBlock(c, cfg.heads, cfg.ffn_ratio, cfg.dropout) for _ in range(cfg.temporal_layers)
+        )
+        self.norm = nn.LayerNorm(c)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for layer in self.layers:
+            x = layer(x, None, self.pos)
+        return self.norm(x)
+
+
+class LaneEncoder(nn.Module):
+    """Eq. 7: L_iw = MLP([l_start, l_end - l_start, attr]) in agent frame i, gathered per agent.
+
+    Each agent gets only the lanes of its region, padded to the largest count in the batch, so
+    the cost is sum over agents of (lanes in region), not N x L.
+    """
+
+    def __init__(self, cfg: FIMPConfig) -> None:
+        super().__init__()
+        self.mlp = MLP(_LANE_IN, cfg.hidden)
+        self.register_buffer("attr_offset", torch.tensor([0, *torch.tensor(LANE_ATTR_CARDINALITY).cumsum(0)[:-1].tolist()]), persistent=False)
+
+    def onehot(self, lane_attr: torch.Tensor) -> torch.Tensor:
+        """[..., 4] categories -> [..., sum(card)] one-hot (float)."""
+        idx = lane_attr + self.attr_offset
+        out = lane_attr.new_zeros(*lane_attr.shape[:-1], sum(LANE_ATTR_CARDINALITY), dtype=torch.float32)
+        return out.scatter_(-1, idx, 1.0)
+
+    def forward(
+        self,
+        start: torch.Tensor,
+        vec: torch.Tensor,
+        attr: torch.Tensor,
+        lane_ok: torch.Tensor,
+        radius: float,
+        shift: float,
+    ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Embeddings [A, K, C] and mask [A, K] of the lanes within the region, or None if none.
+
+        Args:
+            start, vec: [A, L, 2] lane start and direction in each agent's frame.
+            attr: [A, L, S] one-hot lane attributes (a view of the scene's lanes).
+            lane_ok: [A, L] real lanes of the agent's scene.
+        """
+        a = start.shape[0]
+        near = lane_neighbours(start[:, None], vec[:, None], lane_ok.new_ones(a, 1), lane_ok, radius, shift)[:, 0]
+        k = int(near.sum(-1).max()) if a else 0
+        if k == 0:
+            return None
+        idx = torch.sort(near.to(torch.uint8), dim=-1, descending=True, stable=True).indices[:, :k]
+        rows = torch.arange(a, device=start.device)[:, None]
+        feats = torch.cat([start[rows, idx], vec[rows, idx], attr[rows, idx]], -1)
+        return self.mlp(feats), near[rows, idx]
+
+
+class FIMP(nn.Module):
+    """Future Interaction Modeling for multi-agent motion Prediction. See the module docstring."""
+
+    def __init__(self, cfg: FIMPConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        c, blk = cfg.hidden, (cfg.heads, cfg.ffn_ratio, cfg.dropout)
+        self.encoder = MotionEncoder(cfg)
+        if cfg.history_agent_lane or cfg.future_agent_lane:
+            self.lane_encoder = LaneEncoder(cfg)
+        if cfg.history_agent_lane:
+            self.history_lane = nn.ModuleList(CrossAttentionBlock(c, *blk) for _ in range(cfg.history_lane_layers))
+        if cfg.history_agent_agent:
+            self.history_agent = nn.ModuleList(PairAttentionBlock(c, *blk) for _ in range(cfg.history_agent_layers))
+        self.projection = MultiMLP(cfg.num_modes, c)
+        if cfg.future_agent_lane:
+            self.future_lane = nn.ModuleList(CrossAttentionBlock(c, *blk) for _ in range(cfg.future_lane_layers))
+        self.gru1 = nn.GRU(c, c, batch_first=True)
+        if cfg.uses_future_agent_agent:
+            if cfg.matching == "affinity":
+                # Eq. 12: F_alpha_i = MLP(F_i) + MLP([p_alpha_i, cos, sin])
+                self.affinity_feat = MLP(c, c)
+                self.affinity_pose = MLP(4, c)
+                if cfg.affinity_bias:
+                    # learned temperature of the affinity logit bias, starts at 1/sqrt(C)
+                    self.affinity_log_scale = nn.Parameter(torch.tensor(-0.5 * math.log(c)))
+            self.future_agent = nn.ModuleList(PairAttentionBlock(c, *blk) for _ in range(cfg.future_agent_layers))
+        self.temporal = TemporalAttention(cfg)
+        self.gru2 = nn.GRU(c, c, batch_first=True)
+        self.head = MLP(c, 4)  # loc (2), scale (2)
+        self.confidence = MLP(c, 1)
+
+    # ------------------------------------------------------------------ helpers
+    def _check(self, batch: Batch) -> None:
+        cfg = self.cfg
+        if batch.num_history != cfg.num_history or batch.num_future != cfg.num_future:
+            raise ValueError(
+                f"batch has {batch.num_history} history / {batch.num_future} future steps but the model "
+                f"was configured for {cfg.num_history} / {cfg.num_future} (scenes {batch.scene_id[:3]}...)"
+            )
+
+    def _match(
+        self, fz: torch.Tensor, batch: Batch
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """Future partners of every agent: mask [B, G|1, N, N], logit bias, top-k index.
+
+        fz: dense zone features [B, G, N, C] (G = M * Z).
+        """
+        cfg = self.cfg
+        am = batch.agent_mask
+        n = am.shape[1]
+        eye = torch.eye(n, dtype=torch.bool, device=am.device)
+        allowed = am[:, :, None] & am[:, None, :] & ~eye  # same scene, real, not self
+        if cfg.matching == "radius":
+            return agent_neighbours(batch.pos, am, cfg.match_radius)[:, None], None, None
+        k = min(cfg.top_k, max(n - 1, 1))
+        bias = None
+        if cfg.matching == "nearest":
+            score = -torch.cdist(batch.pos.float(), batch.pos.float())[:, None]  # [B, 1, N, N]
+        else:
+            # Eq. 12 with the AV pose of agent i taken relative to the reference agent alpha
+            # (exactly batch.pos/heading in the scene frame, but invariant to any Batch-level SE(2))
+            ref = batch.ref_index.clamp_min(0)
+            p, th = relative_poses(batch.pos, batch.heading)
+            rows = torch.arange(am.shape[0], device=am.device)
+            pa = torch.cat([p[rows, ref], torch.cos(th[rows, ref])[..., None], torch.sin(th[rows, ref])[..., None]], -1)
+            fa = self.affinity_feat(fz) + self.affinity_pose(pa)[:, None]  # [B, G, N, C]
+            sq = (fa * fa).sum(-1)
+            score = 2.0 * fa @ fa.transpose(-1, -2) - sq[..., :, None] - sq[..., None, :]  # -|fa_i - fa_j|^2
+            if cfg.affinity_bias:
+                bias = score * self.affinity_log_scale.exp()
+        score_m = score.masked_fill(~allowed[:, None], float("-inf"))
+        val, idx = score_m.topk(k, dim=-1)  # [B, G|1, N, k]
+        sel = torch.isfinite(val)
+        mask = torch.zeros_like(allowed[:, None].expand_as(score_m)).scatter(-1, idx, sel)
+        return mask, bias, idx.masked_fill(~sel, -1)
+
+    # ------------------------------------------------------------------ forward
+    def forward(self, batch: Batch) -> FIMPOutput:
+        cfg = self.cfg
+        self._check(batch)
+        am = batch.agent_mask
+        b, n = am.shape
+        m, z, t, c = cfg.num_modes, cfg.num_zones, cfg.num_future, cfg.hidden
+        bi = am.nonzero(as_tuple=True)[0]  # scene of every real agent
+        a = int(bi.shape[0])
+
+        # 1. motion encoder -> history feature H [A, C]
+        h = self.encoder(batch.hist_disp[am], batch.hist_mask[am], batch.agent_type[am])
+
+        # lane geometry in every real agent's frame [A, L, 2]
+        if cfg.history_agent_lane or cfg.future_agent_lane:
+            start, vec = lanes_in_agent_frames(
+                batch.pos[am][:, None], batch.heading[am][:, None], batch.lane_start[bi], batch.lane_end[bi]
+            )
+            start, vec = start[:, 0], vec[:, 0]
+            attr = self.lane_encoder.onehot(batch.lane_attr)[bi]
+            lane_ok = batch.lane_mask[bi]
+
+        # 2. history agent-lane -> H^L
+        x = h
+        if cfg.history_agent_lane:
+            lanes = self.lane_encoder(start, vec, attr, lane_ok, cfg.lane_radius, 0.0)
+            if lanes is not None:
+                xq = x[:, None]
+                for layer in self.history_lane:
+                    xq = layer(xq, *lanes)
+                x = xq[:, 0]
+
+        # 3. history agent-agent -> H~ (dense scenes)
+        geom = _pair_geometry(batch.pos, batch.heading)  # [B, N, N, 4]
+        if cfg.history_agent_agent:
+            nbr = agent_neighbours(batch.pos, am, cfg.agent_radius)[:, None]  # [B, 1, N, N]
+            xd = _to_dense(x, am)[:, None]
+            for layer in self.history_agent:
+                xd = layer(xd, geom, nbr)
+            x = xd[:, 0][am]
+
+        # 4. multi-head projection -> F^m [A, M, C]
+        fm = self.projection(x)
+
+        # 5. future agent-lane over the future region
+        if cfg.future_agent_lane:
+            lanes = self.lane_encoder(start, vec, attr, lane_ok, cfg.future_lane_radius, cfg.future_lane_shift)
+            if lanes is not None:
+                for layer in self.future_lane:
+                    fm = layer(fm, *lanes)
+
+        # 6. GRU_1: h0 = H, input F^m repeated Z times -> F^{m,z} [A, M, Z, C]
+        fm_rows = fm.reshape(a * m, c)
+        h0 = h[:, None].expand(a, m, c).reshape(1, a * m, c).contiguous()
+        fz, _ = self.gru1(fm_rows[:, None].expand(a * m, z, c), h0)
+
+        # 7. future agent-agent interaction per (m, z), dense scenes [B, M*Z, N, C]
+        topk_index = match_mask = None
+        if cfg.uses_future_agent_agent:
+            fd = _to_dense(fz.reshape(a, m * z, c), am).transpose(1, 2)
+            mask, bias, idx = self._match(fd, batch)
+            for layer in self.future_agent:
+                fd = layer(fd, geom, mask, bias)
+            fz = fd.transpose(1, 2)[am].reshape(a * m, z, c)
+            match_mask = mask.reshape(b, -1, 1, n, n).expand(b, m, z, n, n) if mask.shape[1] == 1 else mask.reshape(b, m, z, n, n)
+            if idx is not None:
+                kk = idx.shape[-1]
+                topk_index = idx.reshape(b, -1, 1, n, kk).expand(b, m, z, n, kk) if idx.shape[1] == 1 else idx.reshape(b, m, z, n, kk)
+
+        # 8. temporal attention over zones, 9. GRU_2 (h0 = F^m, input F~^{m,z} repeated T/Z times)
+        fz = self.temporal(fz)
+        ft, _ = self.gru2(fz.repeat_interleave(cfg.steps_per_zone, dim=1), fm_rows[None].contiguous())  # [A*M, T, C]
+
+        # 10. Laplace head and confidence
+        out = self.head(ft)
+        loc = out[..., :2].reshape(a, m, t, 2)
+        scale = (F.elu(out[..., 2:]) + 1.0 + cfg.min_scale).reshape(a, m, t, 2)
+        d = F.softplus(self.confidence(ft[:, -1])).reshape(a, m)
+
+        loc_d = _to_dense(loc, am)
+        scale_d = _to_dense(scale - 1.0, am) + 1.0
+        d_d = _to_dense(d, am)
+        return FIMPOutput(
+            loc=loc_d,
+            scale=scale_d,
+            pred_error=d_d,
+            prob=torch.softmax(-d_d, dim=-1),
+            topk_index=topk_index,
+            match_mask=match_mask,
+        )
+
+    def loss(self, out: FIMPOutput, batch: Batch) -> dict[str, torch.Tensor]:
+        """WTA Laplace NLL + smooth-L1 endpoint-error loss; see :func:`fimp.model.loss.fimp_loss`."""
+        from fimp.model.loss import fimp_loss
+
+        return fimp_loss(out, batch, reg_weight=self.cfg.reg_weight, cls_weight=self.cfg.cls_weight)

@@ -1,0 +1,201 @@
+"""Building blocks of FIMP: MLPs and pre-norm attention blocks over dense padded key sets.
+
+Every attention block is a residual pre-norm block (LN -> attention -> residual; LN -> MLP ->
+residual), the shape of the paper's Eqs. 5-6. Key sets are dense padded tensors with a boolean
+mask; a query whose key set is empty keeps its input unchanged (the whole block update is
+zeroed), so no softmax over an empty set can produce NaN.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = [
+    "MLP",
+    "MultiMLP",
+    "FeedForward",
+    "SelfAttentionBlock",
+    "CrossAttentionBlock",
+    "PairAttentionBlock",
+]
+
+
+class MLP(nn.Module):
+    """Linear -> LayerNorm -> ReLU -> Linear (the embedding MLP used everywhere)."""
+
+    def __init__(self, d_in: int, d_out: int, d_hidden: int | None = None) -> None:
+        super().__init__()
+        d_hidden = d_hidden or d_out
+        self.net = nn.Sequential(
+            nn.Linear(d_in, d_hidden), nn.LayerNorm(d_hidden), nn.ReLU(inplace=True), nn.Linear(d_hidden, d_out)
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+class MultiMLP(nn.Module):
+    """M independent MLPs (one per mode, Eq. 11) evaluated in one batched einsum.
+
+    Input [R, C] -> output [R, M, C]; same shape as ``MLP`` but with separate weights per mode.
+    """
+
+    def __init__(self, num: int, dim: int) -> None:
+        super().__init__()
+        self.w1 = nn.Parameter(torch.empty(num, dim, dim))
+        self.b1 = nn.Parameter(torch.zeros(num, dim))
+        self.ln_w = nn.Parameter(torch.ones(num, dim))
+        self.ln_b = nn.Parameter(torch.zeros(num, dim))
+        self.w2 = nn.Parameter(torch.empty(num, dim, dim))
+        self.b2 = nn.Parameter(torch.zeros(num, dim))
+        bound = 1.0 / math.sqrt(dim)
+        nn.init.uniform_(self.w1, -bound, bound)
+        nn.init.uniform_(self.w2, -bound, bound)
+        nn.init.uniform_(self.b1, -bound, bound)
+        nn.init.uniform_(self.b2, -bound, bound)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = torch.einsum("rc,mcd->rmd", x, self.w1) + self.b1
+        h = F.layer_norm(h, h.shape[-1:]) * self.ln_w + self.ln_b
+        h = F.relu(h)
+        return torch.einsum("rmc,mcd->rmd", h, self.w2) + self.b2
+
+
+class FeedForward(nn.Module):
+    def __init__(self, dim: int, ratio: int, dropout: float) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(dim, dim * ratio), nn.ReLU(inplace=True), nn.Dropout(dropout), nn.Linear(dim * ratio, dim)
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+def _split_heads(x: torch.Tensor, heads: int) -> torch.Tensor:
+    """[..., S, C] -> [..., heads, S, C / heads]."""
+    *lead, s, c = x.shape
+    return x.reshape(*lead, s, heads, c // heads).transpose(-3, -2)
+
+
+def _merge_heads(x: torch.Tensor) -> torch.Tensor:
+    """[..., heads, S, d] -> [..., S, heads * d]."""
+    *lead, h, s, d = x.shape
+    return x.transpose(-3, -2).reshape(*lead, s, h * d)
+
+
+class SelfAttentionBlock(nn.Module):
+    """Pre-norm transformer layer over sequences [R, S, C] with an optional key mask [R, S].
+
+    ``pos`` (broadcastable to [R, S, C]) is added to the layer input, as in the paper's Eq. 5
+    (``A^l + p`` inside every layer). Every sequence must keep at least one attendable key
+    (the motion encoder's token always is).
+    """
+
+    def __init__(self, dim: int, heads: int, ffn_ratio: int, dropout: float) -> None:
+        super().__init__()
+        self.heads = heads
+        self.norm1 = nn.LayerNorm(dim)
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.out = nn.Linear(dim, dim)
+        self.norm2 = nn.LayerNorm(dim)
+        self.ffn = FeedForward(dim, ffn_ratio, dropout)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor, key_mask: torch.Tensor | None = None, pos: torch.Tensor | None = None) -> torch.Tensor:
+        if pos is not None:
+            x = x + pos
+        q, k, v = self.qkv(self.norm1(x)).chunk(3, dim=-1)
+        q, k, v = (_split_heads(t, self.heads) for t in (q, k, v))
+        mask = None if key_mask is None else key_mask[:, None, None, :]
+        a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        x = x + self.drop(self.out(_merge_heads(a)))
+        return x + self.drop(self.ffn(self.norm2(x)))
+
+
+class CrossAttentionBlock(nn.Module):
+    """Queries [R, Q, C] attend to their own key set [R, K, C] (mask [R, K], True = key).
+
+    Used for agent-lane interaction (Eq. 8): R agents, Q = 1 (history) or M modes (future, all
+    modes of an agent share its lane set), K the agent's gathered lane embeddings. The keys
+    are embeddings produced by an MLP and enter the K/V projections directly (no extra norm).
+    """
+
+    def __init__(self, dim: int, heads: int, ffn_ratio: int, dropout: float) -> None:
+        super().__init__()
+        self.heads = heads
+        self.norm_q = nn.LayerNorm(dim)
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(dim, 2 * dim)
+        self.out = nn.Linear(dim, dim)
+        self.norm2 = nn.LayerNorm(dim)
+        self.ffn = FeedForward(dim, ffn_ratio, dropout)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor, keys: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
+        has = key_mask.any(-1)  # [R]
+        # rows without keys attend to everything (finite result) and are then discarded
+        mask = key_mask | ~has[:, None]
+        q = _split_heads(self.q(self.norm_q(x)), self.heads)
+        k, v = (_split_heads(t, self.heads) for t in self.kv(keys).chunk(2, dim=-1))
+        a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])
+        keep = has.to(x.dtype)[:, None, None]
+        y = x + self.drop(self.out(_merge_heads(a)))
+        y = y + self.drop(self.ffn(self.norm2(y)))
+        return x + keep * (y - x)
+
+
+class PairAttentionBlock(nn.Module):
+    """Agent-agent message passing with pair-dependent keys (Eqs. 9-10 and 13).
+
+    Agent i attends to neighbours j with key/value features
+    ``X_ij = MLP_src(X_j) + MLP_rel([p_ij, cos th_ij, sin th_ij])``.
+    Because the K/V projection is linear, ``W X_ij = W MLP_src(X_j) + W MLP_rel(...)``: the first
+    term is computed once per agent j, the second once per pair (and shared by every mode and
+    zone), so no [pairs x groups x C] tensor is ever built. Attention runs densely over the N
+    agents of a scene with a boolean mask (N is tens, so [N, N] logits are cheap).
+
+    Shapes: x [B, G, N, C] (G groups: 1 for history, M*Z for the future), rel [B, N, N, 4],
+    mask [B, G or 1, N, N] (i attends to j), bias [B, G, N, N] additive logit bias or None.
+    """
+
+    def __init__(self, dim: int, heads: int, ffn_ratio: int, dropout: float) -> None:
+        super().__init__()
+        self.heads = heads
+        self.norm_q = nn.LayerNorm(dim)
+        self.q = nn.Linear(dim, dim)
+        self.src = MLP(dim, dim)
+        self.rel = MLP(4, dim)
+        self.kv = nn.Linear(dim, 2 * dim)
+        self.out = nn.Linear(dim, dim)
+        self.norm2 = nn.LayerNorm(dim)
+        self.ffn = FeedForward(dim, ffn_ratio, dropout)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(
+        self, x: torch.Tensor, rel: torch.Tensor, mask: torch.Tensor, bias: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        b, g, n, c = x.shape
+        h, d = self.heads, c // self.heads
+        q = _split_heads(self.q(self.norm_q(x)), h)  # [B, G, h, N, d]
+        ks, vs = (_split_heads(t, h) for t in self.kv(self.src(x)).chunk(2, dim=-1))  # [B, G, h, N, d]
+        kr, vr = F.linear(self.rel(rel), self.kv.weight).chunk(2, dim=-1)  # [B, N, N, C] each
+        kr = kr.reshape(b, n, n, h, d)
+        vr = vr.reshape(b, n, n, h, d)
+        logits = q @ ks.transpose(-1, -2) + torch.einsum("bghid,bijhd->bghij", q, kr)
+        logits = logits * (1.0 / math.sqrt(d))
+        if bias is not None:
+            logits = logits + bias[:, :, None]
+        m = mask[:, :, None]  # [B, G|1, 1, N, N]
+        has = mask.any(-1)  # [B, G|1, N]
+        logits = logits.masked_fill(~(m | ~has[:, :, None, :, None]), float("-inf"))
+        att = torch.softmax(logits, dim=-1)
+        msg = att @ vs + torch.einsum("bghij,bijhd->bghid", att, vr)  # [B, G, h, N, d]
+        y = x + self.drop(self.out(_merge_heads(msg)))
+        y = y + self.drop(self.ffn(self.norm2(y)))
+        keep = has.to(x.dtype)[..., None]
+        return x + keep * (y - x)
