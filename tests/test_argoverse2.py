@@ -1,0 +1,187 @@
+"""Argoverse 2 adapter on the real sample scenario (../shared/data/argoverse2/)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+import pytest
+
+from fimp.data import argoverse2 as av2a
+from fimp.data.prepare import DataFileError
+from fimp.data.scene import LaneType, ObjectType
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+SID = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
+SAMPLE = SHARED / "argoverse2" / SID
+PARQUET = SAMPLE / f"scenario_{SID}.parquet"
+MAP = SAMPLE / f"log_map_archive_{SID}.json"
+
+pytestmark = pytest.mark.skipif(
+    not PARQUET.exists(), reason=f"shared AV2 sample not found at {SAMPLE} (expected ../shared/data next to the repo)"
+)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return av2a.load_scenario(SAMPLE)
+
+
+@pytest.fixture(scope="module")
+def table() -> pa.Table:
+    return pq.read_table(PARQUET)
+
+
+def test_counts_and_roles(scene, table) -> None:
+    a = scene.agents
+    assert (scene.scene_id, scene.source, scene.city) == (SID, "av2", "austin")
+    assert (scene.num_history, scene.num_future, scene.dt) == (50, 60, 0.1)
+    tracks = set(table.column("track_id").to_pylist())
+    assert len(tracks) == 58
+    # 20 of the 58 tracks appear only in the future and are dropped
+    hist = set(pc.filter(table, pc.less(table["timestep"], 50))["track_id"].to_pylist())
+    assert len(hist) == 38 and set(a.track_id.tolist()) == hist and len(a) == 38
+    assert a.track_id[a.is_focal].tolist() == ["138951"]
+    assert sorted(a.track_id[a.is_scored].tolist()) == ["138951", "139344"]  # FOCAL + SCORED
+    assert a.track_id[a.is_av].tolist() == ["AV"]
+    assert a.position.shape == (38, 110, 2) and a.position.dtype == np.float64
+    # object types: the movers map one to one; static-like types collapse onto STATIC
+    kinds = dict(zip(table["track_id"].to_pylist(), table["object_type"].to_pylist()))
+    expect = {"vehicle": ObjectType.VEHICLE, "pedestrian": ObjectType.PEDESTRIAN, "static": ObjectType.STATIC,
+              "riderless_bicycle": ObjectType.STATIC, "background": ObjectType.STATIC}
+    assert [int(t) for t in a.object_type] == [int(expect[kinds[t]]) for t in a.track_id]
+    assert (a.object_type[a.is_scored | a.is_av] == ObjectType.VEHICLE).all()
+
+
+def test_masks_and_known_position(scene, table) -> None:
+    a = scene.agents
+    f = scene.focal_index
+    assert a.valid[f].all() and a.heading_valid[f].all()  # the focal track has all 110 steps
+    np.testing.assert_array_equal(a.heading_valid, a.valid)
+    assert a.valid.sum() == pc.sum(pc.is_in(table["track_id"], pa.array(a.track_id.tolist()))).as_py()
+    assert (a.position[~a.valid] == 0).all()
+    assert scene.predictable().sum() == 25  # tracks present at t = 49 (all with >= 2 history steps)
+    rows = pc.filter(table, pc.equal(table["track_id"], "138951"))
+    t = rows["timestep"].to_numpy()
+    for step in (0, 49, 109):
+        k = int(np.flatnonzero(t == step)[0])
+        np.testing.assert_array_equal(a.position[f, step], [rows["position_x"][k].as_py(), rows["position_y"][k].as_py()])
+        assert a.heading[f, step] == pytest.approx(rows["heading"][k].as_py(), abs=1e-6)
+
+
+def test_lanes(scene) -> None:
+    raw = json.loads(MAP.read_text())["lane_segments"]
+    lanes = scene.lanes
+    # "71 lane segments" in av2 terms = 71 lanes (polylines); each centerline of P points gives P-1 pieces
+    assert len(lanes.polyline_id) == 71 == len(raw)
+    assert len(lanes) == sum(len(r["centerline"]) - 1 for r in raw.values())
+    assert lanes.polyline_id.tolist() == sorted(raw, key=int)
+    per_lane_type = np.zeros(71, np.int8)
+    per_lane_type[lanes.polyline_index] = lanes.lane_type
+    assert (per_lane_type == LaneType.VEHICLE).sum() == 34 and (per_lane_type == LaneType.BIKE).sum() == 37
+    per_lane_inter = np.zeros(71, bool)
+    per_lane_inter[lanes.polyline_index] = lanes.is_intersection
+    assert per_lane_inter.sum() == 32
+    k = lanes.polyline_id.tolist().index("205119120")
+    first = np.flatnonzero(lanes.polyline_index == k)[0]
+    np.testing.assert_allclose(lanes.start[first], [-438.53, 1317.34])
+    assert not lanes.has_traffic_control.any() and not lanes.turn_direction.any()
+
+
+def test_matches_official_av2_api(scene) -> None:
+    pytest.importorskip("av2", reason="the av2 extra is not installed (pip install 'fimp[av2]')")
+    from av2.datasets.motion_forecasting.scenario_serialization import load_argoverse_scenario_parquet
+    from av2.map.map_api import ArgoverseStaticMap
+
+    sc = load_argoverse_scenario_parquet(PARQUET)
+    assert sc.focal_track_id == "138951" and sc.city_name == scene.city
+    a = scene.agents
+    row = {t: i for i, t in enumerate(a.track_id)}
+    for tr in sc.tracks:
+        if tr.track_id not in row:
+            assert min(s.timestep for s in tr.object_states) >= 50  # only future-only tracks are dropped
+            continue
+        i = row[tr.track_id]
+        steps = [s.timestep for s in tr.object_states]
+        assert np.flatnonzero(a.valid[i]).tolist() == steps
+        np.testing.assert_array_equal(a.position[i, steps], [s.position for s in tr.object_states])
+        assert a.is_scored[i] == (tr.category.value >= 2)
+    m = ArgoverseStaticMap.from_json(MAP)
+    ls = m.vector_lane_segments
+    assert sorted(ls) == [int(x) for x in scene.lanes.polyline_id]
+    lane_of = scene.lanes.polyline_id[scene.lanes.polyline_index]
+    for seg_lane, inter in zip(lane_of, scene.lanes.is_intersection):
+        assert ls[int(seg_lane)].is_intersection == inter
+
+
+def test_midpoint_centerline_option() -> None:
+    pytest.importorskip("av2", reason="the av2 extra is not installed (pip install 'fimp[av2]')")
+    lanes = av2a.read_map_lanes(MAP, centerline="midpoint")
+    assert len(lanes.polyline_id) == 71 and len(lanes) == 71 * 9  # 10 interpolated points per lane
+
+
+def test_round_trip_to_world(scene) -> None:
+    torch = pytest.importorskip("torch")
+    from fimp.data.features import collate, scene_to_features
+
+    feats = scene_to_features(scene)
+    batch = collate([feats])
+    world = batch.agent_to_world(batch.fut)[0].numpy()  # [N, 60, 2]
+    mask = batch.fut_mask[0].numpy()
+    assert mask.sum() > 0 and batch.track_id[0] == scene.agents.track_id.tolist()
+    np.testing.assert_allclose(world[mask], scene.agents.position[:, 50:][mask], atol=2e-3)
+    cur = batch.agent_to_world(torch.zeros(1, len(feats.track_id), 2, dtype=torch.float64))[0].numpy()
+    f = scene.focal_index
+    np.testing.assert_allclose(cur[f], scene.agents.position[f, 49], atol=1e-3)
+    assert batch.av_index[0].item() == scene.av_index
+
+
+def _copy_with(tmp_path: Path, table: pa.Table, name: str = SID) -> Path:
+    d = tmp_path / name
+    d.mkdir(parents=True, exist_ok=True)
+    pq.write_table(table, d / f"scenario_{name}.parquet")
+    shutil.copy(MAP, d / f"log_map_archive_{name}.json")
+    return d
+
+
+def test_test_split_scenario(tmp_path: Path, table: pa.Table) -> None:
+    obs = pc.filter(table, pc.less(table["timestep"], 50))
+    s = av2a.load_scenario(_copy_with(tmp_path, obs))
+    assert (s.num_history, s.num_future) == (50, 60) and not s.has_future
+    assert len(s.agents) == 38 and s.agents.valid[:, :50].sum() == obs.num_rows
+
+
+def test_unreadable_files(tmp_path: Path, table: pa.Table) -> None:
+    # truncated parquet
+    d = _copy_with(tmp_path / "a", table)
+    p = d / f"scenario_{SID}.parquet"
+    p.write_bytes(PARQUET.read_bytes()[:4000])
+    with pytest.raises(DataFileError, match=rf"{p.name}: cannot read parquet"):
+        av2a.load_scenario(d)
+    # wrong columns
+    d = _copy_with(tmp_path / "b", table.drop_columns(["heading"]))
+    with pytest.raises(DataFileError, match=r"missing column\(s\) heading"):
+        av2a.load_scenario(d)
+    # non-finite values
+    x = table["position_x"].to_numpy().copy()
+    x[5] = np.nan
+    d = _copy_with(tmp_path / "c", table.set_column(table.schema.get_field_index("position_x"), "position_x", pa.array(x)))
+    with pytest.raises(DataFileError, match="position_x has non-finite"):
+        av2a.load_scenario(d)
+    # no focal agent
+    cat = np.minimum(table["object_category"].to_numpy(), 2)
+    t2 = table.set_column(table.schema.get_field_index("object_category"), "object_category", pa.array(cat))
+    t2 = t2.set_column(t2.schema.get_field_index("focal_track_id"), "focal_track_id", pa.array(["nope"] * t2.num_rows))
+    d = _copy_with(tmp_path / "d", t2)
+    with pytest.raises(DataFileError, match="no focal track"):
+        av2a.load_scenario(d)
+    # broken map
+    d = _copy_with(tmp_path / "e", table)
+    (d / f"log_map_archive_{SID}.json").write_text('{"lane_segments": {"1": {"id": 1}}}')
+    with pytest.raises(DataFileError, match=r"log_map_archive_.*malformed lane segment record"):
+        av2a.load_scenario(d)
