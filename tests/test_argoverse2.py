@@ -51,7 +51,7 @@ def test_counts_and_roles(scene, table) -> None:
     assert a.track_id[a.is_av].tolist() == ["AV"]
     assert a.position.shape == (38, 110, 2) and a.position.dtype == np.float64
     # object types: the movers map one to one; static-like types collapse onto STATIC
-    kinds = dict(zip(table["track_id"].to_pylist(), table["object_type"].to_pylist()))
+    kinds = dict(zip(table["track_id"].to_pylist(), table["object_type"].to_pylist(), strict=True))
     expect = {"vehicle": ObjectType.VEHICLE, "pedestrian": ObjectType.PEDESTRIAN, "static": ObjectType.STATIC,
               "riderless_bicycle": ObjectType.STATIC, "background": ObjectType.STATIC}
     assert [int(t) for t in a.object_type] == [int(expect[kinds[t]]) for t in a.track_id]
@@ -115,7 +115,7 @@ def test_matches_official_av2_api(scene) -> None:
     ls = m.vector_lane_segments
     assert sorted(ls) == [int(x) for x in scene.lanes.polyline_id]
     lane_of = scene.lanes.polyline_id[scene.lanes.polyline_index]
-    for seg_lane, inter in zip(lane_of, scene.lanes.is_intersection):
+    for seg_lane, inter in zip(lane_of, scene.lanes.is_intersection, strict=True):
         assert ls[int(seg_lane)].is_intersection == inter
 
 

@@ -330,7 +330,7 @@ def load_city_map(map_dir: str | Path, city: str) -> CityMap:
             if not files:
                 raise MapError(f"{map_dir}: no map for city {city!r} ({MAP_GLOB.format(city=city)})")
             m = parse_vector_map(files[0], city=city)
-            m.tree  # build the index now, once
+            _ = m.tree  # build the index now, once
             _MAPS[key] = m
         return m
 

@@ -185,8 +185,9 @@ def list_files(dataset: str, root: str | Path, split: str | None) -> list[Path]:
 
         cands = []
         if split:
-            cands += [root / split_dir(split) / "data", root / split_dir(split), root / split / "data", root / split]
-        cands += [root / "data", root]
+            cands += [root / split_dir(split) / "data", root / split / "data"]
+        if not split or root.name in (split, split_dir(split)):  # --root is the split folder itself
+            cands += [root / "data", root]
         for d in cands:
             if d.is_dir():
                 files = [p for p in d.glob("*.csv") if p.is_file()]
@@ -197,7 +198,7 @@ def list_files(dataset: str, root: str | Path, split: str | None) -> list[Path]:
             f"(expected {root}/{split_dir(split or 'train')}/data/*.csv)"
         )
     if dataset == "av2":
-        cands = ([root / split] if split else []) + [root]
+        cands = ([root / split] if split else []) + ([root] if not split or root.name == split else [])
         for d in cands:
             if d.is_dir():
                 dirs = [p for p in d.iterdir() if p.is_dir() and any(p.glob("scenario_*.parquet"))]
