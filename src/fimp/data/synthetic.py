@@ -61,10 +61,11 @@ def make_synthetic_scene(
     """
     rng = np.random.default_rng(seed)
     steps = num_history + num_future
-    polylines, inter, turn = _grid_polylines(rng, num_lanes, radius, seg_len=radius / 10)
+    # agents are placed on grid lanes, so build at least one even for a lane-less scene
+    polylines, inter, turn = _grid_polylines(rng, max(num_lanes, 1), radius, seg_len=radius / 10)
     lanes = LaneSegments.from_polylines(
         polylines, [f"lane{k}" for k in range(len(polylines))], inter, None, turn, None
-    )
+    ) if num_lanes > 0 else LaneSegments.empty()
     pos = np.zeros((num_agents, steps, 2))
     heading = np.zeros((num_agents, steps), np.float32)
     valid = np.ones((num_agents, steps), bool)
