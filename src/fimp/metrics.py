@@ -271,26 +271,36 @@ def world_metrics(
     )
 
 
-def _pair_min_distance(xy: np.ndarray, step_mask: np.ndarray, agent_mask: np.ndarray) -> np.ndarray:
-    """Closest distance between two different masked agents at the same step.
+def _any_pair_closer(xy: np.ndarray, step_mask: np.ndarray, agent_mask: np.ndarray, threshold: float) -> np.ndarray:
+    """Whether two different masked agents come closer than ``threshold`` at the same step.
 
     Args:
         xy: [B, N, W, T, 2]; step_mask: [B, N, T] (steps usable per agent); agent_mask [B, N].
     Returns:
-        [B, W] minimum over agent pairs i != j and steps of |xy_i - xy_j| (inf if no pair).
+        bool [B, W]: some pair i != j and step t with both usable and |xy_i - xy_j| < threshold.
     """
     b, n, w, t, _ = xy.shape
-    out = np.full((b, w), np.inf)
-    if n < 2:
+    out = np.zeros((b, w), bool)
+    if n < 2 or t == 0:
         return out
-    pair = agent_mask[:, :, None] & agent_mask[:, None, :] & ~np.eye(n, dtype=bool)  # [B, N, N]
-    # loop over time keeps memory at B*W*N*N per step (vectorised over scenes and worlds)
-    for s in range(t):
-        p = xy[:, :, :, s]  # [B, N, W, 2]
-        d = np.linalg.norm(p[:, :, None] - p[:, None, :], axis=-1)  # [B, N, N, W]
-        ok = pair & step_mask[:, :, None, s] & step_mask[:, None, :, s]
-        d = np.where(ok[..., None], d, np.inf)
-        out = np.minimum(out, d.min(axis=(1, 2)))
+    # prune with the pairs' bounding boxes over time (a lower bound of their distance at any
+    # common step): in a real scene few pairs are near, so the exact test runs on those only
+    m = step_mask[:, :, None, :, None]
+    lo = np.where(m, xy, np.inf).min(3)  # [B, N, W, 2]
+    hi = np.where(m, xy, -np.inf).max(3)
+    gap = np.maximum(np.maximum(lo[:, None] - hi[:, :, None], lo[:, :, None] - hi[:, None]), 0.0)  # [B, N, N, W, 2]
+    near = (gap**2).sum(-1) < threshold**2
+    upper = np.triu(np.ones((n, n), bool), 1)
+    near &= (agent_mask[:, :, None] & agent_mask[:, None, :] & upper)[..., None]
+    bi, ii, jj, wi = np.nonzero(near)
+    thr2 = threshold**2
+    chunk = max(1, 2_000_000 // max(t, 1))  # bounded memory in crowded scenes
+    for s in range(0, len(bi), chunk):
+        sl = slice(s, s + chunk)
+        bb, i, j, ww = bi[sl], ii[sl], jj[sl], wi[sl]
+        d2 = ((xy[bb, i, ww] - xy[bb, j, ww]) ** 2).sum(-1)  # [P, T]
+        hit = ((d2 < thr2) & step_mask[bb, i] & step_mask[bb, j]).any(-1)
+        out[bb[hit], ww[hit]] = True
     return out
 
 
@@ -303,14 +313,14 @@ def world_overlaps(pred: ArrayLike, agent_mask: ArrayLike, threshold: float = 1.
     pred = to_numpy(pred, np.float64)
     m = to_numpy(agent_mask, bool)
     steps = np.ones((*m.shape, pred.shape[3]), bool)
-    return _pair_min_distance(pred, steps, m) < threshold
+    return _any_pair_closer(pred, steps, m, threshold)
 
 
 def gt_overlaps(gt: ArrayLike, gt_mask: ArrayLike, agent_mask: ArrayLike, threshold: float = 1.0) -> np.ndarray:
     """bool [B]: two different ``agent_mask`` agents' ground-truth centres come closer than
     ``threshold`` at a step where both are valid. gt: [B, N, T, 2], gt_mask: [B, N, T]."""
     gt = to_numpy(gt, np.float64)
-    return _pair_min_distance(gt[:, :, None], to_numpy(gt_mask, bool), to_numpy(agent_mask, bool))[:, 0] < threshold
+    return _any_pair_closer(gt[:, :, None], to_numpy(gt_mask, bool), to_numpy(agent_mask, bool), threshold)[:, 0]
 
 
 class MetricAccumulator:
