@@ -1,7 +1,57 @@
-"""Placeholder until its issue lands; replaced by the module's owner."""
+"""``fimp eval``: metrics of a checkpoint and of the constant-velocity baseline on a cache."""
 
 from __future__ import annotations
 
+import argparse
+from pathlib import Path
 
-def register(sub) -> None:  # pragma: no cover - replaced
-    pass
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "eval",
+        help="evaluate a checkpoint against constant velocity",
+        description=(
+            "Evaluate a checkpoint and the constant-velocity baseline on the same scenes: focal-agent "
+            "minADE/minFDE/MR/brier-minFDE at K=6 and K=1, all scored agents, world (joint) metrics and "
+            "overlap rate. Prints a table; --json / --markdown write it."
+        ),
+    )
+    p.add_argument("--ckpt", required=True, type=Path, help="checkpoint (OUT/checkpoints/best.ckpt)")
+    p.add_argument("--data", required=True, type=Path, help="cache folder with ground truth (a val or test split)")
+    p.add_argument("--json", type=Path, metavar="PATH", help='write {"models": {...}, "num_scenes": n} here')
+    p.add_argument("--markdown", type=Path, metavar="PATH", help="write the markdown table here")
+    p.add_argument("--limit", type=int, help="evaluate only the first N scenes")
+    p.add_argument("--batch-size", type=int, default=32, help="scenes per forward pass (default 32)")
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
+    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+    p.set_defaults(func=run)
+
+
+def load_predictor(ckpt: Path, device: str = "cpu"):
+    """Predictor.from_checkpoint with errors turned into one-line UserErrors."""
+    from fimp.cli import UserError
+    from fimp.predict import CheckpointError, Predictor
+
+    try:
+        return Predictor.from_checkpoint(ckpt, device=device)
+    except CheckpointError as e:
+        raise UserError(str(e)) from None
+
+
+def run(args: argparse.Namespace) -> int:
+    from fimp.cli import UserError
+    from fimp.data.cache import CacheError
+    from fimp.evaluate import evaluate, markdown_table, write_results
+
+    predictor = load_predictor(args.ckpt, args.device)
+    try:
+        result = evaluate(predictor, args.data, limit=args.limit, batch_size=args.batch_size,
+                          num_workers=args.workers, checkpoint=str(args.ckpt))
+    except (CacheError, ValueError) as e:
+        raise UserError(str(e)) from None
+    print(markdown_table(result))
+    write_results(result, args.json, args.markdown)
+    if args.json:
+        print(f"metrics written to {args.json}")
+    return 0
+

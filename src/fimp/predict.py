@@ -1,0 +1,224 @@
+"""Inference API: load a checkpoint, predict scenes, get world-frame trajectories back.
+
+Example::
+
+    from fimp import Predictor
+    from fimp.data.cache import SceneCache
+
+    predictor = Predictor.from_checkpoint("outputs/demo/run/checkpoints/best.ckpt")
+    scene = SceneCache("data/sim-demo/test")[0]
+    pred = predictor.predict(scene)
+    pred.trajectories   # [N, 6, T, 2] world frame, float64
+    pred.probabilities  # [N, 6], each row sums to 1
+    pred.track_id[pred.predicted]   # the agents that were predicted
+
+Checkpoints are read with ``torch.load(weights_only=True)`` (no pickled code runs). The model
+config is stored in the checkpoint as a plain dict; a checkpoint of another format version, or
+whose weights do not fit its config, fails with a message saying so.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from fimp import __version__
+from fimp.data.features import Batch, collate, scene_to_features
+from fimp.data.scene import Scene
+
+__all__ = ["CheckpointError", "Prediction", "Predictor"]
+
+
+class CheckpointError(ValueError):
+    """A checkpoint cannot be used; the message names the file and the reason."""
+
+
+@dataclass(eq=False)
+class Prediction:
+    """Predictions for one scene, world frame.
+
+    Agents are the scene's agents with at least one valid history step, in scene order
+    (future-only tracks are not predicted and not listed).
+
+    Attributes:
+        scene_id: the scene's id.
+        track_id: str [N].
+        trajectories: float64 [N, M, T, 2], future steps 1..T after the current step.
+        probabilities: float32 [N, M] mode probabilities (rows sum to 1).
+        predicted: bool [N], agents the model predicts (observed now with >= 2 history steps);
+            rows of the others are meaningless.
+        scored: bool [N], agents the benchmark scores.
+        focal_index: row of the focal agent.
+    """
+
+    scene_id: str
+    track_id: np.ndarray
+    trajectories: np.ndarray
+    probabilities: np.ndarray
+    predicted: np.ndarray
+    scored: np.ndarray
+    focal_index: int
+
+    @property
+    def focal_trajectories(self) -> np.ndarray:
+        return self.trajectories[self.focal_index]
+
+    @property
+    def focal_probabilities(self) -> np.ndarray:
+        return self.probabilities[self.focal_index]
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """``torch.load(weights_only=True)`` of a fimp checkpoint, with checks and clear errors."""
+    from fimp.train.module import CHECKPOINT_FORMAT, CHECKPOINT_FORMAT_VERSION
+
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # unpickling errors, truncated files
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CheckpointError(
+            f"checkpoint {path} cannot be loaded safely (weights_only=True): {first}"
+        ) from None
+    meta = ckpt.get("fimp") if isinstance(ckpt, dict) else None
+    if not isinstance(meta, dict) or meta.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path} is not a fimp checkpoint (no 'fimp' header; was it written by `fimp train`?)")
+    if meta.get("format_version") != CHECKPOINT_FORMAT_VERSION:
+        raise CheckpointError(
+            f"{path} has checkpoint format {meta.get('format_version')} (written by fimp {meta.get('fimp_version')}); "
+            f"this fimp {__version__} reads format {CHECKPOINT_FORMAT_VERSION}: retrain or use the matching fimp version"
+        )
+    if "state_dict" not in ckpt:
+        raise CheckpointError(f"{path} holds no weights (state_dict missing)")
+    return ckpt
+
+
+class Predictor:
+    """A trained model in eval mode plus the scene -> prediction plumbing the CLI uses."""
+
+    def __init__(self, model: torch.nn.Module, meta: dict, device: str | torch.device = "cpu") -> None:
+        self.model = model.eval().to(device)
+        self.meta = meta
+        self.device = torch.device(device)
+        cfg = meta.get("model_config", {})
+        self.num_history = cfg.get("num_history")
+        self.num_future = cfg.get("num_future")
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        path: str | Path,
+        device: str | torch.device = "cpu",
+        model_factory: Callable[[dict], torch.nn.Module] | None = None,
+    ) -> Predictor:
+        """Load a ``fimp train`` checkpoint (``best.ckpt`` / ``last.ckpt``)."""
+        from fimp.train.module import build_model
+
+        ckpt = load_checkpoint(path)
+        meta = ckpt["fimp"]
+        try:
+            model = (model_factory or build_model)(meta["model_config"])
+        except (TypeError, ValueError, KeyError) as e:
+            raise CheckpointError(f"{path}: its model config does not fit this fimp version ({e})") from None
+        state = {k[len("model."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
+        result = model.load_state_dict(state, strict=False)
+        if result.missing_keys or result.unexpected_keys:
+            raise CheckpointError(
+                f"{path}: the weights do not match the model config stored with them "
+                f"(missing {list(result.missing_keys)[:5]}, unexpected {list(result.unexpected_keys)[:5]}); "
+                "the checkpoint comes from another model version"
+            )
+        return cls(model, meta, device)
+
+    # ---- batches ---------------------------------------------------------------------------
+    def check_scene(self, scene: Scene) -> None:
+        if self.num_history is not None and (scene.num_history, scene.num_future) != (self.num_history, self.num_future):
+            raise ValueError(
+                f"scene {scene.scene_id} has {scene.num_history} history / {scene.num_future} future steps, "
+                f"the model was trained for {self.num_history} / {self.num_future}"
+            )
+
+    @torch.no_grad()
+    def run(self, batch: Batch) -> Any:
+        """Model output (FIMPOutput) for a collated batch, on this predictor's device."""
+        return self.model(batch.to(self.device))
+
+    @torch.no_grad()
+    def predict_batch(self, batch: Batch) -> tuple[Any, list[Prediction]]:
+        """(raw output, one Prediction per scene) for a collated batch."""
+        batch = batch.to(self.device)
+        out = self.model(batch)
+        world = batch.agent_to_world(out.loc.float()).cpu().numpy()
+        prob = out.prob.float().cpu().numpy()
+        preds = []
+        for b in range(batch.num_scenes):
+            n = len(batch.track_id[b])
+            preds.append(
+                Prediction(
+                    scene_id=batch.scene_id[b],
+                    track_id=np.asarray(batch.track_id[b]),
+                    trajectories=world[b, :n],
+                    probabilities=prob[b, :n],
+                    predicted=batch.predict_mask[b, :n].cpu().numpy(),
+                    scored=batch.scored_mask[b, :n].cpu().numpy(),
+                    focal_index=int(batch.focal_index[b]),
+                )
+            )
+        return out, preds
+
+    def predict(self, scene: Scene) -> Prediction:
+        """Predict one scene."""
+        self.check_scene(scene)
+        return self.predict_batch(collate([scene_to_features(scene)]))[1][0]
+
+    def iter_cache(self, root: str | Path, batch_size: int = 32, limit: int | None = None, num_workers: int = 0,
+                   progress: bool = True, desc: str = "predict") -> Iterator[tuple[Batch, Any, list[Prediction]]]:
+        """(batch, raw output, predictions) over a cache folder, in cache order."""
+        from tqdm import tqdm
+
+        from fimp.train.datamodule import SceneDataset, make_loader
+
+        ds = SceneDataset(root, limit=limit)
+        if self.num_history is not None and (ds.num_history, ds.num_future) != (self.num_history, self.num_future):
+            raise ValueError(
+                f"cache {root} has {ds.num_history} history / {ds.num_future} future steps, "
+                f"the model was trained for {self.num_history} / {self.num_future}"
+            )
+        loader = make_loader(ds, batch_size, shuffle=False, num_workers=num_workers)
+        for batch in tqdm(loader, desc=desc, unit="batch", disable=not progress, leave=False):
+            out, preds = self.predict_batch(batch)
+            yield batch.to(self.device), out, preds
+
+
+def predictions_to_table(preds: list[Prediction], only_predicted: bool = True):
+    """Long-format pyarrow table: scene_id, track_id, mode, step, x, y, probability."""
+    import pyarrow as pa
+
+    cols: dict[str, list] = {k: [] for k in ("scene_id", "track_id", "mode", "step", "x", "y", "probability")}
+    for p in preds:
+        rows = np.flatnonzero(p.predicted) if only_predicted else np.arange(len(p.track_id))
+        if not len(rows):
+            continue
+        traj = p.trajectories[rows]  # [n, M, T, 2]
+        n, m, t, _ = traj.shape
+        cols["scene_id"].append(np.full(n * m * t, p.scene_id, dtype=object))
+        cols["track_id"].append(np.repeat(p.track_id[rows].astype(object), m * t))
+        cols["mode"].append(np.tile(np.repeat(np.arange(m, dtype=np.int16), t), n))
+        cols["step"].append(np.tile(np.arange(1, t + 1, dtype=np.int16), n * m))
+        cols["x"].append(traj[..., 0].reshape(-1))
+        cols["y"].append(traj[..., 1].reshape(-1))
+        cols["probability"].append(np.repeat(p.probabilities[rows].reshape(-1), t).astype(np.float32))
+    types = {"scene_id": pa.string(), "track_id": pa.string(), "mode": pa.int16(), "step": pa.int16(),
+             "x": pa.float64(), "y": pa.float64(), "probability": pa.float32()}
+    arrays = {
+        k: pa.array(np.concatenate(v) if v else np.zeros(0, dtype=object if types[k] == pa.string() else None), type=types[k])
+        for k, v in cols.items()
+    }
+    return pa.table(arrays)

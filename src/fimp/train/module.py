@@ -1,0 +1,294 @@
+"""The LightningModule that trains FIMP.
+
+* AdamW with two parameter groups: weight decay on the weight matrices of linear / conv /
+  recurrent / attention layers, none on biases, normalisation layers, embeddings and other
+  1-D parameters (learned tokens, scales).
+* Linear warm-up (optional) then cosine annealing to ``eta_min``, stepped every optimizer step,
+  over the whole run (``trainer.estimated_stepping_batches``).
+* A non-finite loss or gradient stops training with :class:`NonFiniteLossError` naming the
+  batch's scene ids, before any checkpoint of the broken state can be written.
+* Validation metrics (fimp.metrics.MetricAccumulator) are logged as ``val/<metric>`` and shown
+  in the progress bar (minADE, minFDE, MR at K = 6) next to a running mean of the loss.
+* Reproducible resume: the RNG is reseeded from (seed, global step, rank) before every training
+  step, so dropout does not depend on where a run was interrupted.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import lightning as L
+import torch
+from torch import nn
+
+from fimp import __version__
+from fimp.data.features import Batch
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "CHECKPOINT_FORMAT_VERSION",
+    "NonFiniteLossError",
+    "FimpLightningModule",
+    "build_model",
+    "param_groups",
+    "predictions_world",
+]
+
+CHECKPOINT_FORMAT = "fimp-checkpoint"
+#: bump when the checkpoint layout or the meaning of stored weights changes
+CHECKPOINT_FORMAT_VERSION = 1
+
+
+class NonFiniteLossError(RuntimeError):
+    """Training produced a NaN / inf loss or gradient; the message names the scenes."""
+
+
+def build_model(model_config: dict) -> nn.Module:
+    """Build the FIMP network from a plain config dict (``FIMPConfig.to_dict()`` layout)."""
+    from fimp.model import FIMP, FIMPConfig
+
+    return FIMP(FIMPConfig.from_dict(model_config))
+
+
+def resolve_model_config(section: dict, num_history: int | None = None, num_future: int | None = None) -> dict:
+    """``model:`` section of a training config (``preset`` + field overrides) -> FIMPConfig dict.
+
+    ``num_history`` / ``num_future`` come from the data when the config leaves them out; a
+    config that names other horizons than the data is refused.
+    """
+    import dataclasses
+
+    from fimp.model import FIMPConfig
+
+    section = dict(section)
+    preset = section.pop("preset", "small")
+    cfg = FIMPConfig.preset(preset)
+    names = {f.name for f in dataclasses.fields(cfg)}
+    unknown = sorted(set(section) - names)
+    if unknown:
+        raise ValueError(f"unknown model config field(s) {unknown}; FIMPConfig has {sorted(names)}")
+    if num_history is not None:
+        if "num_history" in section and int(section["num_history"]) != num_history:
+            raise ValueError(f"model.num_history={section['num_history']} but the data has {num_history} history steps")
+        section["num_history"] = num_history
+    if num_future is not None:
+        if "num_future" in section and int(section["num_future"]) != num_future:
+            raise ValueError(f"model.num_future={section['num_future']} but the data has {num_future} future steps")
+        section["num_future"] = num_future
+    cfg = dataclasses.replace(cfg, **section)
+    return cfg.to_dict()
+
+
+_DECAY_MODULES = (nn.Linear, nn.Conv1d, nn.Conv2d, nn.GRU, nn.LSTM, nn.RNN, nn.GRUCell, nn.LSTMCell, nn.MultiheadAttention, nn.Bilinear)
+
+
+def param_groups(model: nn.Module, weight_decay: float) -> list[dict]:
+    """Split parameters into decay / no-decay groups (every trainable parameter exactly once).
+
+    Decay: parameters with >= 2 dimensions that belong directly to a linear, convolution,
+    recurrent or attention module. No decay: everything else (biases, norms, embeddings,
+    learned tokens / positional embeddings).
+    """
+    decay, no_decay, seen = [], [], set()
+    for module in model.modules():
+        for name, p in module.named_parameters(recurse=False):
+            if not p.requires_grad or id(p) in seen:
+                continue
+            seen.add(id(p))
+            if isinstance(module, _DECAY_MODULES) and p.dim() >= 2 and "bias" not in name:
+                decay.append(p)
+            else:
+                no_decay.append(p)
+    groups = [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    return [g for g in groups if g["params"]]
+
+
+def agent_to_world_points(batch: Batch, local: torch.Tensor) -> torch.Tensor:
+    """Agent-frame points [B, N, ..., 2] -> world frame (float64)."""
+    return batch.agent_to_world(local)
+
+
+def predictions_world(batch: Batch, loc: torch.Tensor) -> torch.Tensor:
+    """Model ``loc`` [B, N, M, T, 2] (agent frame) -> world frame float64."""
+    return batch.agent_to_world(loc)
+
+
+def update_metrics(acc: Any, batch: Batch, pred_local: torch.Tensor, prob: torch.Tensor) -> None:
+    """Feed one batch of agent-frame predictions into a MetricAccumulator (world frame)."""
+    pred_w = batch.agent_to_world(pred_local.float())
+    gt_w = batch.agent_to_world(batch.fut)
+    acc.update(
+        pred=pred_w,
+        prob=prob.double(),
+        gt=gt_w,
+        gt_mask=batch.fut_mask,
+        focal_index=batch.focal_index,
+        scored_mask=batch.scored_mask,
+        predict_mask=batch.predict_mask,
+    )
+
+
+class FimpLightningModule(L.LightningModule):
+    """Trains one model; see the module docstring.
+
+    Args:
+        model_config: plain FIMPConfig dict (stored in every checkpoint).
+        optim: the ``optim:`` config section (lr, weight_decay, betas, eta_min, warmup_steps).
+        seed: base seed of the per-step RNG reseeding.
+        run_config: the resolved training config, stored in checkpoints for reference.
+        data_info: source / horizons of the training data, stored in checkpoints.
+        model_factory: builds the network from ``model_config`` (default: FIMP).
+    """
+
+    def __init__(
+        self,
+        model_config: dict,
+        optim: dict | None = None,
+        seed: int = 0,
+        run_config: dict | None = None,
+        data_info: dict | None = None,
+        model_factory: Callable[[dict], nn.Module] | None = None,
+    ) -> None:
+        super().__init__()
+        self.model_config = dict(model_config)
+        self.model = (model_factory or build_model)(self.model_config)
+        self.optim_cfg = {"lr": 5e-4, "weight_decay": 1e-4, "betas": [0.9, 0.999], "eta_min": 0.0, "warmup_steps": 0}
+        self.optim_cfg.update(optim or {})
+        self.optim_cfg.pop("grad_clip", None)
+        self.seed = int(seed)
+        self.run_config = run_config or {}
+        self.data_info = data_info or {}
+        self._running_loss: float | None = None
+        self._val_acc: Any = None
+        self._last_batch_ids: list[str] = []
+
+    # ---- forward -------------------------------------------------------------------------
+    def forward(self, batch: Batch) -> Any:
+        return self.model(batch)
+
+    # ---- training ------------------------------------------------------------------------
+    def on_train_start(self) -> None:
+        # resuming in the middle of an epoch: skip the batches that epoch already consumed
+        dm = getattr(self.trainer, "datamodule", None)
+        sampler = getattr(dm, "train_batch_sampler", None)
+        if sampler is None:
+            return
+        done = int(self.trainer.fit_loop.epoch_loop.batch_progress.current.completed)
+        if 0 < done < len(sampler):
+            sampler.skip_batches = done
+
+    def on_train_batch_start(self, batch: Batch, batch_idx: int) -> None:
+        step_seed = (self.seed * 1_000_003 + int(self.global_step) * max(1, self.trainer.world_size) + self.global_rank) % (2**63)
+        torch.manual_seed(step_seed)
+
+    def _stop(self, what: str, batch: Batch) -> None:
+        ids = ", ".join(batch.scene_id[:16]) + (" ..." if len(batch.scene_id) > 16 else "")
+        raise NonFiniteLossError(
+            f"training stopped: {what} at epoch {self.current_epoch}, step {self.global_step}, "
+            f"in the batch of scenes [{ids}]; no checkpoint was written for this step "
+            "(lower optim.lr, check these scenes with `fimp data inspect`, or try --precision 32)"
+        )
+
+    def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
+        out = self.model(batch)
+        losses = self.model.loss(out, batch)
+        loss = losses["loss"]
+        if not torch.isfinite(loss).all():
+            self._stop(f"non-finite loss ({loss.detach().float().item()})", batch)
+        self._last_batch_ids = list(batch.scene_id)
+        value = float(loss.detach())
+        self._running_loss = value if self._running_loss is None else 0.98 * self._running_loss + 0.02 * value
+        bs = batch.num_scenes
+        self.log("train/loss", loss.detach(), on_step=True, on_epoch=True, batch_size=bs, sync_dist=False)
+        for k, v in losses.items():
+            if k != "loss":
+                self.log(f"train/{k}", v.detach(), on_step=True, on_epoch=False, batch_size=bs)
+        self.log("loss", self._running_loss, prog_bar=True, logger=False, on_step=True, on_epoch=False, batch_size=bs)
+        return loss
+
+    def on_before_optimizer_step(self, optimizer: torch.optim.Optimizer) -> None:
+        for group in optimizer.param_groups:
+            for p in group["params"]:
+                if p.grad is not None and not torch.isfinite(p.grad).all():
+                    raise NonFiniteLossError(
+                        f"training stopped: non-finite gradient at epoch {self.current_epoch}, step {self.global_step}, "
+                        f"in the batch of scenes [{', '.join(self._last_batch_ids[:16])}]; no checkpoint was written "
+                        "for this step (lower optim.lr or use --precision 32)"
+                    )
+
+    # ---- validation ----------------------------------------------------------------------
+    def on_validation_epoch_start(self) -> None:
+        from fimp.metrics import MetricAccumulator
+
+        self._val_acc = MetricAccumulator()
+
+    def validation_step(self, batch: Batch, batch_idx: int) -> None:
+        out = self.model(batch)
+        losses = self.model.loss(out, batch)
+        self.log("val/loss", losses["loss"].detach(), on_epoch=True, batch_size=batch.num_scenes, sync_dist=True)
+        update_metrics(self._val_acc, batch, out.loc, out.prob)
+
+    def on_validation_epoch_end(self) -> None:
+        if self._val_acc is None:
+            return
+        metrics = self._val_acc.compute()
+        self._val_acc = None
+        for k, v in metrics.items():
+            if isinstance(v, (int, float)) and math.isfinite(float(v)) and not k.startswith("num_"):
+                self.log(f"val/{k}", float(v), sync_dist=True)
+        bar = {"minADE": "minADE_6", "minFDE": "minFDE_6", "MR": "MR_6"}
+        for short, key in bar.items():
+            if key in metrics:
+                self.log(short, float(metrics[key]), prog_bar=True, logger=False, sync_dist=True)
+
+    # ---- optimisation --------------------------------------------------------------------
+    def configure_optimizers(self) -> dict:
+        o = self.optim_cfg
+        opt = torch.optim.AdamW(
+            param_groups(self.model, float(o["weight_decay"])), lr=float(o["lr"]), betas=tuple(float(b) for b in o["betas"])
+        )
+        total = max(1, int(self.trainer.estimated_stepping_batches))
+        warm = int(o.get("warmup_steps") or 0)
+        floor = float(o["eta_min"]) / float(o["lr"]) if float(o["lr"]) > 0 else 0.0
+
+        def factor(step: int) -> float:
+            if warm and step < warm:
+                return (step + 1) / warm
+            t = min(1.0, (step - warm) / max(1, total - warm))
+            return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step", "frequency": 1}}
+
+    # ---- checkpoints ---------------------------------------------------------------------
+    def checkpoint_meta(self) -> dict:
+        """The plain-dict header every fimp checkpoint carries (loadable with weights_only=True)."""
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "format_version": CHECKPOINT_FORMAT_VERSION,
+            "fimp_version": __version__,
+            "model_config": self.model_config,
+            "data": dict(self.data_info),
+            "run_config": self.run_config,
+        }
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["fimp"] = self.checkpoint_meta()
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        meta = checkpoint.get("fimp")
+        if not meta or meta.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError("this checkpoint was not written by `fimp train`")
+        if meta.get("format_version") != CHECKPOINT_FORMAT_VERSION:
+            raise ValueError(
+                f"checkpoint format {meta.get('format_version')} (fimp {meta.get('fimp_version')}) cannot be resumed "
+                f"by fimp {__version__} (format {CHECKPOINT_FORMAT_VERSION})"
+            )
+        if meta.get("model_config") != self.model_config:
+            diff = sorted(
+                k for k in set(meta["model_config"]) | set(self.model_config)
+                if meta["model_config"].get(k) != self.model_config.get(k)
+            )
+            raise ValueError(f"the checkpoint's model config differs from this run's in {diff}")

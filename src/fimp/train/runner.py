@@ -1,0 +1,187 @@
+"""``fimp train`` as a function: config -> Lightning Trainer -> checkpoints and logs.
+
+Run folder layout (``out``)::
+
+    OUT/config.yaml             the resolved config of the run
+    OUT/checkpoints/best.ckpt   best by val minFDE_6 (when a val split is given)
+    OUT/checkpoints/last.ckpt   refreshed every ``trainer.checkpoint_every_n_steps`` steps and
+                                at every epoch end; ``--resume`` continues from it
+    OUT/logs/                   TensorBoard and CSV logs
+    OUT/train_summary.json      best/last checkpoint, best val metrics, steps, wall time
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import warnings
+from collections.abc import Callable
+from datetime import timedelta
+from pathlib import Path
+from typing import Any
+
+from fimp.train.config import dump_config
+
+__all__ = ["TrainError", "fit", "make_datamodule"]
+
+
+class TrainError(ValueError):
+    """A training run cannot start (bad config, missing data, existing run folder, ...)."""
+
+
+def make_datamodule(cfg: dict):
+    """The :class:`FimpDataModule` of a resolved config."""
+    from fimp.data.cache import CacheError
+    from fimp.train.datamodule import FimpDataModule
+
+    d = cfg["data"]
+    if not d.get("train"):
+        raise TrainError("no training data: set data.train in the config or pass --data CACHE")
+    try:
+        return FimpDataModule(
+            train=d["train"],
+            val=d.get("val"),
+            test=None,
+            batch_size=d["batch_size"],
+            val_batch_size=d.get("val_batch_size"),
+            num_workers=d.get("num_workers", 0),
+            seed=cfg["seed"],
+            shards_per_group=d.get("shards_per_group", 4),
+            max_shards_in_memory=d.get("max_shards_in_memory", 8),
+            limit_train_scenes=d.get("limit_train_scenes"),
+            limit_val_scenes=d.get("limit_val_scenes"),
+        )
+    except (CacheError, ValueError) as e:
+        raise TrainError(str(e)) from None
+
+
+def _max_time(minutes: Any) -> timedelta | None:
+    if minutes in (None, "", 0):
+        return None
+    return timedelta(minutes=float(minutes))
+
+
+def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) -> dict:
+    """Train according to ``cfg`` (see :mod:`fimp.train.config`); returns the run summary.
+
+    Raises:
+        TrainError: bad configuration or run folder.
+        fimp.train.module.NonFiniteLossError: the loss or a gradient became NaN / inf.
+    """
+    import lightning as L
+    import torch
+    from lightning.pytorch.callbacks import ModelCheckpoint
+    from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+
+    from fimp.train.module import FimpLightningModule, resolve_model_config
+
+    t0 = time.time()
+    tr = cfg["trainer"]
+    out = Path(cfg["out"])
+    ckpt_dir = out / "checkpoints"
+    last = ckpt_dir / "last.ckpt"
+    if resume and not last.is_file():
+        raise TrainError(f"--resume: {last} does not exist (nothing to resume in {out})")
+    if not resume and last.exists():
+        raise TrainError(f"{out} already holds a run ({last}); pass --resume to continue it or choose another --out")
+    if tr.get("threads"):
+        torch.set_num_threads(int(tr["threads"]))
+    L.seed_everything(int(cfg["seed"]), workers=True, verbose=False)
+
+    dm = make_datamodule(cfg)
+    try:
+        model_config = resolve_model_config(cfg["model"], dm.num_history, dm.num_future)
+    except (ValueError, TypeError) as e:
+        raise TrainError(f"model config: {e}") from None
+    source = next(iter(dm.datasets.values())).source
+    module = FimpLightningModule(
+        model_config,
+        optim=cfg["optim"],
+        seed=int(cfg["seed"]),
+        run_config=cfg,
+        data_info={"source": source, "num_history": dm.num_history, "num_future": dm.num_future},
+        model_factory=model_factory,
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    dump_config(cfg, out / "config.yaml")
+
+    has_val = "val" in dm.datasets
+    callbacks = [
+        ModelCheckpoint(
+            dirpath=ckpt_dir,
+            filename="last",
+            monitor=None,
+            save_top_k=1,
+            every_n_train_steps=max(1, int(tr.get("checkpoint_every_n_steps") or 500)),
+            enable_version_counter=False,
+        )
+    ]
+    if has_val:
+        callbacks.append(
+            ModelCheckpoint(
+                dirpath=ckpt_dir,
+                filename="best",
+                monitor="val/minFDE_6",
+                mode="min",
+                save_top_k=1,
+                save_last=True,
+                enable_version_counter=False,
+            )
+        )
+    else:
+        callbacks.append(ModelCheckpoint(dirpath=ckpt_dir, filename="last", monitor=None, save_top_k=1, enable_version_counter=False))
+    loggers = [
+        TensorBoardLogger(save_dir=str(out), name="logs", default_hp_metric=False),
+        CSVLogger(save_dir=str(out), name="logs"),
+    ]
+    devices = tr.get("devices", 1)
+    num_nodes = int(tr.get("num_nodes", 1))
+    multi = (isinstance(devices, int) and devices > 1) or num_nodes > 1
+    clip = tr.get("grad_clip", None)
+    clip = cfg["optim"].get("grad_clip") if clip is None else clip
+    trainer = L.Trainer(
+        accelerator=tr.get("accelerator", "auto"),
+        devices=devices,
+        num_nodes=num_nodes,
+        strategy="ddp" if multi else "auto",
+        precision=str(tr.get("precision", "32")),
+        max_epochs=int(tr["max_epochs"]),
+        max_time=_max_time(tr.get("max_time")),
+        gradient_clip_val=float(clip) if clip else None,
+        callbacks=callbacks,
+        logger=loggers,
+        default_root_dir=str(out),
+        log_every_n_steps=int(tr.get("log_every_n_steps", 10)),
+        check_val_every_n_epoch=int(tr.get("check_val_every_n_epoch", 1)),
+        deterministic=bool(tr.get("deterministic", False)),
+        enable_progress_bar=bool(tr.get("progress_bar", True)),
+        enable_model_summary=False,
+        use_distributed_sampler=False,  # the shard-grouped sampler splits over ranks itself
+        num_sanity_val_steps=0 if resume else 1,
+        limit_val_batches=None if has_val else 0,
+    )
+    with warnings.catch_warnings():
+        # our sampler handles mid-epoch resume itself (skip_batches); Lightning cannot know it
+        warnings.filterwarnings("ignore", message=".*resuming from a checkpoint that ended before the epoch ended.*")
+        warnings.filterwarnings("ignore", message=".*does not have many workers.*")
+        warnings.filterwarnings("ignore", message=".*isinstance.treespec, LeafSpec.*")
+        warnings.filterwarnings("ignore", message=".*smaller than the logging interval.*")
+        trainer.fit(module, datamodule=dm, ckpt_path=str(last) if resume else None, weights_only=True)
+
+    metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
+    best_cb = callbacks[1] if has_val else None
+    summary = {
+        "out": str(out),
+        "last_checkpoint": str(last) if last.exists() else None,
+        "best_checkpoint": str(best_cb.best_model_path) if best_cb and best_cb.best_model_path else None,
+        "best_val_minFDE_6": float(best_cb.best_model_score) if best_cb and best_cb.best_model_score is not None else None,
+        "val": metrics,
+        "global_step": int(trainer.global_step),
+        "epochs_completed": int(trainer.current_epoch),
+        "interrupted": bool(trainer.interrupted),
+        "wall_time_s": round(time.time() - t0, 2),
+        "num_parameters": int(sum(p.numel() for p in module.model.parameters())),
+    }
+    if trainer.is_global_zero:
+        (out / "train_summary.json").write_text(json.dumps(summary, indent=2))
+    return summary

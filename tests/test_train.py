@@ -1,0 +1,260 @@
+"""Training plumbing: configs, the shard-grouped sampler, parameter groups, NaN stop, determinism.
+
+Everything runs the real FIMP model at a tiny width on tiny synthetic caches (CPU, seconds).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from fimp.data.cache import CacheWriter
+from fimp.data.synthetic import make_synthetic_scene
+from fimp.train.config import ConfigError, apply_overrides, load_config
+from fimp.train.datamodule import FimpDataModule, ShardGroupedBatchSampler
+
+#: a FIMP small enough to train a few steps in about a second
+TINY_MODEL = [
+    "model.hidden=16",
+    "model.heads=2",
+    "model.encoder_layers=1",
+    "model.history_agent_layers=1",
+    "model.future_agent_layers=1",
+    "model.temporal_layers=1",
+    "model.top_k=3",
+]
+
+
+def make_cache(root: Path, shards: int = 3, per_shard: int = 4, base_seed: int = 0, prefix: str = "s",
+               num_history: int = 20, num_future: int = 30, numeric_ids: bool = False) -> Path:
+    """A tiny cache of synthetic scenes (6 agents, 40 lane segments each)."""
+    w = CacheWriter(root, "synthetic", num_history, num_future)
+    k = 0
+    for s in range(shards):
+        scenes = []
+        for i in range(per_shard):
+            sid = str(1000 + base_seed + k) if numeric_ids else f"{prefix}-{s}-{i}"
+            scenes.append(make_synthetic_scene(num_agents=6, num_lanes=40, num_history=num_history,
+                                               num_future=num_future, seed=base_seed + k, scene_id=sid))
+            k += 1
+        w.write(f"{s:03d}", scenes)
+    w.finalize()
+    return root
+
+
+@pytest.fixture(scope="module")
+def caches(tmp_path_factory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("caches")
+    return make_cache(root / "train"), make_cache(root / "val", shards=1, base_seed=500, prefix="v")
+
+
+def tiny_config(train: Path, val: Path | None, out: Path, *extra: str) -> dict:
+    over = [f"out={out}", f"data.train={train}", "data.batch_size=4", "trainer.max_epochs=2",
+            "trainer.checkpoint_every_n_steps=2", "trainer.progress_bar=false", "trainer.accelerator=cpu", "trainer.threads=1", *TINY_MODEL]
+    if val is not None:
+        over.append(f"data.val={val}")
+    return load_config(None, over + list(extra))
+
+
+# ---------------------------------------------------------------- config
+def test_config_file_overrides_and_errors(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("seed: 3\nmodel: {preset: small, num_zones: 6}\noptim: {lr: 0.01}\n")
+    cfg = load_config(p, ["optim.lr=2e-3", "data.batch_size=8", "model.top_k=4", "trainer.max_time=1.5"])
+    assert cfg["seed"] == 3 and cfg["optim"]["lr"] == pytest.approx(2e-3)
+    assert cfg["data"]["batch_size"] == 8 and cfg["trainer"]["max_time"] == 1.5
+    assert cfg["model"] == {"preset": "small", "num_zones": 6, "top_k": 4}
+    assert cfg["optim"]["weight_decay"] == pytest.approx(1e-4)  # default kept
+    with pytest.raises(ConfigError, match="optim.lrr"):
+        apply_overrides(cfg, ["optim.lrr=1"])
+    with pytest.raises(ConfigError, match="key=value"):
+        apply_overrides(cfg, ["optim.lr"])
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("trainer: {max_epoch: 3}\n")
+    with pytest.raises(ConfigError, match="trainer.max_epoch"):
+        load_config(bad)
+
+
+def test_shipped_configs_resolve():
+    from fimp.train.module import resolve_model_config
+
+    root = Path(__file__).resolve().parents[1] / "configs"
+    av1 = load_config(root / "fimp-av1.yaml")
+    m = resolve_model_config(av1["model"], 20, 30)
+    assert (m["hidden"], m["top_k"], m["num_zones"], m["dropout"]) == (128, 10, 5, 0.1)
+    assert (av1["data"]["batch_size"], av1["trainer"]["max_epochs"]) == (32, 64)
+    assert (av1["optim"]["lr"], av1["optim"]["weight_decay"]) == (5e-4, 1e-4)
+    av2 = resolve_model_config(load_config(root / "fimp-av2.yaml")["model"], 50, 60)
+    assert (av2["num_history"], av2["num_future"]) == (50, 60)
+    small = load_config(root / "fimp-sim-small.yaml")
+    assert resolve_model_config(small["model"], 20, 30)["hidden"] == 64
+    with pytest.raises(ValueError, match="num_future"):
+        resolve_model_config({"preset": "small", "num_future": 60}, 20, 30)
+    with pytest.raises(ValueError, match="unknown model config"):
+        resolve_model_config({"preset": "small", "hiden": 3}, 20, 30)
+
+
+# ---------------------------------------------------------------- sampler
+def _ranges(sizes):
+    out, a = [], 0
+    for s in sizes:
+        out.append(range(a, a + s))
+        a += s
+    return out
+
+
+def test_sampler_covers_every_scene_once_and_is_seeded():
+    ranges = _ranges([5, 7, 3, 6, 4, 5])
+    s = ShardGroupedBatchSampler(ranges, batch_size=4, seed=1, shards_per_group=2)
+    flat = [i for b in s for i in b]
+    assert sorted(flat) == list(range(30)) and len(list(s)) == len(s) == 8
+    again = [i for b in ShardGroupedBatchSampler(ranges, 4, seed=1, shards_per_group=2) for i in b]
+    assert flat == again
+    s.set_epoch(1)
+    assert [i for b in s for i in b] != flat
+    assert flat != list(range(30))
+    # locality: the order is made of 3 groups, each covering exactly 2 whole shards
+    shard_of = {i: k for k, r in enumerate(ranges) for i in r}
+    order = [shard_of[int(i)] for i in ShardGroupedBatchSampler(ranges, 4, seed=1, shards_per_group=2).order()]
+    pos, groups = 0, []
+    for _ in range(3):
+        shards = set()
+        size = 0
+        while len(shards) < 2 or (pos < len(order) and order[pos] in shards):
+            shards.add(order[pos])
+            pos += 1
+        size = sum(len(ranges[k]) for k in shards)
+        groups.append((shards, size))
+    assert pos == len(order)
+    assert set().union(*(g for g, _ in groups)) == set(range(6)) and sum(n for _, n in groups) == 30
+
+
+def test_sampler_ddp_split_and_skip():
+    ranges = _ranges([5, 6])
+    parts = [ShardGroupedBatchSampler(ranges, 3, seed=0, num_replicas=2, rank=r) for r in range(2)]
+    a = [i for b in parts[0] for i in b]
+    b = [i for b in parts[1] for i in b]
+    assert len(a) == len(b) == 6 and set(a) | set(b) == set(range(11))
+    s = ShardGroupedBatchSampler(ranges, 3, seed=0)
+    full = list(s)
+    s.skip_batches = 2
+    assert list(s) == full[2:]
+    assert list(s) == full  # skipping applies to one iteration only
+    no_shuffle = [i for b in ShardGroupedBatchSampler(ranges, 3, shuffle=False) for i in b]
+    assert no_shuffle == list(range(11))
+
+
+def test_datamodule_loaders(caches):
+    train, val = caches
+    dm = FimpDataModule(train=train, val=val, batch_size=5, num_workers=0, seed=0)
+    batches = list(dm.train_dataloader())
+    assert [b.num_scenes for b in batches] == [5, 5, 2]
+    ids = [s for b in batches for s in b.scene_id]
+    assert len(set(ids)) == 12
+    vb = list(dm.val_dataloader())
+    assert [s for b in vb for s in b.scene_id] == [f"v-0-{i}" for i in range(4)]
+    assert (dm.num_history, dm.num_future) == (20, 30)
+    with pytest.raises(ValueError, match="no test cache"):
+        dm.test_dataloader()
+
+
+def test_datamodule_worker_processes(caches):
+    train, _ = caches
+    single = FimpDataModule(train=train, batch_size=4, num_workers=0, seed=3).train_dataloader()
+    multi = FimpDataModule(train=train, batch_size=4, num_workers=2, seed=3).train_dataloader()
+    for a, b in zip(single, multi, strict=True):
+        assert a.scene_id == b.scene_id
+        assert torch.equal(a.hist_disp, b.hist_disp)
+
+
+def test_datamodule_refuses_mixed_horizons(tmp_path, caches):
+    other = make_cache(tmp_path / "av2", shards=1, per_shard=1, num_history=50, num_future=60)
+    with pytest.raises(ValueError, match="different history/future horizons"):
+        FimpDataModule(train=caches[0], val=other)
+
+
+# ---------------------------------------------------------------- optimiser
+def test_param_groups_decay_and_no_decay():
+    from fimp.model import FIMP, FIMPConfig
+    from fimp.train.module import param_groups
+
+    model = FIMP(FIMPConfig.preset("small", hidden=16, heads=2))
+    groups = param_groups(model, 0.1)
+    decay, no_decay = groups[0]["params"], groups[1]["params"]
+    assert groups[0]["weight_decay"] == 0.1 and groups[1]["weight_decay"] == 0.0
+    ids = [id(p) for p in decay + no_decay]
+    assert len(ids) == len(set(ids)) == len([p for p in model.parameters() if p.requires_grad])
+    no_decay_ids = set(map(id, no_decay))
+    for mod in model.modules():
+        for name, p in mod.named_parameters(recurse=False):
+            if isinstance(mod, (torch.nn.LayerNorm, torch.nn.Embedding)) or name.endswith("bias") or p.dim() < 2:
+                assert id(p) in no_decay_ids, (type(mod).__name__, name)
+            if isinstance(mod, torch.nn.Linear) and name == "weight":
+                assert id(p) not in no_decay_ids
+
+
+# ---------------------------------------------------------------- training runs
+def test_train_writes_checkpoints_and_logs(tmp_path, caches):
+    from fimp.predict import load_checkpoint
+    from fimp.train.runner import TrainError, fit
+
+    cfg = tiny_config(*caches, tmp_path / "run", "optim.eta_min=1e-5")
+    summary = fit(cfg)
+    ck = tmp_path / "run" / "checkpoints"
+    assert (ck / "last.ckpt").is_file() and (ck / "best.ckpt").is_file()
+    assert summary["global_step"] == 6 and summary["epochs_completed"] == 2
+    assert math.isfinite(summary["best_val_minFDE_6"])
+    assert (tmp_path / "run" / "config.yaml").is_file() and (tmp_path / "run" / "train_summary.json").is_file()
+    assert list((tmp_path / "run" / "logs").rglob("metrics.csv")) and list((tmp_path / "run" / "logs").rglob("events.out.tfevents*"))
+    ckpt = load_checkpoint(ck / "last.ckpt")  # weights_only=True
+    assert ckpt["fimp"]["model_config"]["hidden"] == 16 and ckpt["global_step"] == 6
+    # the cosine schedule ends at eta_min
+    lr = ckpt["optimizer_states"][0]["param_groups"][0]["lr"]
+    assert lr == pytest.approx(1e-5, rel=1e-3)
+    with pytest.raises(TrainError, match="--resume"):
+        fit(cfg)  # refuses to overwrite an existing run
+
+
+def test_same_seed_same_metrics(tmp_path, caches):
+    from fimp.train.runner import fit
+
+    a = fit(tiny_config(*caches, tmp_path / "a"))
+    b = fit(tiny_config(*caches, tmp_path / "b"))
+    assert a["val"] == b["val"] and a["val"]["val/minFDE_6"] > 0
+    c = fit(tiny_config(*caches, tmp_path / "c", "seed=7"))
+    assert c["val"]["val/minFDE_6"] != a["val"]["val/minFDE_6"]
+
+
+def test_nan_loss_stops_with_scene_ids(tmp_path, caches):
+    from fimp.model import FIMP, FIMPConfig
+    from fimp.train.module import NonFiniteLossError
+    from fimp.train.runner import fit
+
+    seen: list[list[str]] = []
+
+    class NaNOnThirdStep(FIMP):
+        calls = 0
+
+        def loss(self, out, batch):
+            losses = super().loss(out, batch)
+            if self.training:
+                type(self).calls += 1
+                seen.append(list(batch.scene_id))
+                if type(self).calls == 3:
+                    losses["loss"] = losses["loss"] * float("nan")
+            return losses
+
+    cfg = tiny_config(caches[0], None, tmp_path / "nan", "trainer.checkpoint_every_n_steps=1", "trainer.max_epochs=3")
+    with pytest.raises(NonFiniteLossError) as err:
+        fit(cfg, model_factory=lambda d: NaNOnThirdStep(FIMPConfig.from_dict(d)))
+    msg = str(err.value)
+    assert "non-finite loss" in msg and all(sid in msg for sid in seen[2])
+    assert "step 2" in msg
+    ckpt = torch.load(tmp_path / "nan" / "checkpoints" / "last.ckpt", weights_only=True)
+    assert ckpt["global_step"] == 2  # the state after the NaN step was never saved
+    assert all(torch.isfinite(v).all() for v in ckpt["state_dict"].values() if v.is_floating_point())
+    assert np.isfinite(float(ckpt["state_dict"][next(iter(ckpt["state_dict"]))].sum()))
