@@ -288,6 +288,11 @@ def test_accumulator_k1_predictions_and_hand_values():
     acc2.update(pred, None, gt, mask, np.array([0]), np.array([[True, True]]), np.ones((1, 2), bool))
     r2 = acc2.compute()
     assert r2["overlap_rate"] == 1.0 and r2["overlap_rate_all_worlds"] == 1.0
+    assert r2["overlap_rate_scored"] == 1.0
+    # only the focal is scored: no scored pair can overlap, the predicted pair still does
+    acc4 = MetricAccumulator()
+    acc4.update(pred, None, gt, mask, np.array([0]), np.array([[True, False]]), np.ones((1, 2), bool))
+    assert acc4.compute()["overlap_rate_scored"] == 0.0 and acc4.compute()["overlap_rate"] == 1.0
     assert r2["world_minFDE_6"] == pytest.approx((2.5 + 3.1) / 2)
     assert r2["world_MR_6"] == 1.0
     assert r2["world_minADE_6"] == pytest.approx((0.625 + 3.1 / 4) / 2)
@@ -312,6 +317,7 @@ def test_overlap_rate_uses_the_most_probable_world():
         acc.update(pred, prob, gt, mask, np.array([0]), both, both)
         r = acc.compute()
         assert r["overlap_rate"] == expected
+        assert r["overlap_rate_scored"] == expected
         assert r["overlap_rate_all_worlds"] == 0.5
         assert r["gt_overlap_rate"] == 0.0
 

@@ -37,7 +37,10 @@ agent is used (predictions exist at every step even where the ground truth ends)
 ``overlap_rate`` is the share of scenes whose most probable world (highest world probability,
 as above) overlaps; ``overlap_rate_all_worlds`` the share over all (scene, world) pairs of the
 top-max(ks) worlds; ``gt_overlap_rate`` the same test on the ground truth (pairs of predicted
-agents at steps where both are valid), a reference for what the data itself contains.
+agents at steps where both are valid), a reference for what the data itself contains (on
+real AV2 data pedestrians next to cars already come closer than 1 m); ``overlap_rate_scored``
+is ``overlap_rate`` restricted to the scored agents, the tracks an AV2 multi-agent submission
+holds.
 **Predictions and ground truth must be in one common frame (world or scene frame) for the
 overlap rate**; agent-frame predictions give meaningless overlaps. :meth:`MetricAccumulator.
 update_batch` maps agent-frame model outputs to the world frame for you.
@@ -341,7 +344,8 @@ class MetricAccumulator:
     ``all_predicted_minADE_k, all_predicted_minFDE_k, all_predicted_MR_k, all_predicted_brierFDE_k``
     (every predictable agent with ground truth, pooled),
     ``world_minADE_k, world_minFDE_k, world_MR_k, world_brierFDE_k`` (joint worlds, mean over
-    scenes), ``overlap_rate, overlap_rate_all_worlds, gt_overlap_rate``, and the counts
+    scenes), ``overlap_rate, overlap_rate_all_worlds, gt_overlap_rate``, ``overlap_rate_scored``
+    (most probable world, scored agents only, as AV2's multi-agent submissions hold only those), and the counts
     ``num_scenes`` (evaluated), ``num_skipped_scenes`` (no future ground truth),
     ``num_focal``, ``num_all_agents``, ``num_all_predicted_agents``, ``num_world_scenes``.
     """
@@ -441,6 +445,8 @@ class MetricAccumulator:
         self._add("overlap_rate", ov[:, 0], ones)
         self._add("overlap_rate_all_worlds", ov, np.ones_like(ov))
         self._add("gt_overlap_rate", gt_overlaps(gt, gm, pm, self.overlap_threshold), ones)
+        # the AV2 multi-agent view: only the scored (submitted) agents can collide
+        self._add("overlap_rate_scored", world_overlaps(ptop[:, :, :1], sm, self.overlap_threshold)[:, 0], ones)
 
     def update_batch(self, batch: Batch, loc: torch.Tensor, prob: torch.Tensor | None) -> None:
         """Add a model output for a :class:`~fimp.data.features.Batch`.
@@ -464,7 +470,7 @@ class MetricAccumulator:
                     key = f"{prefix}{name}_{k}"
                     c = self._cnt.get(key, 0)
                     out[key] = self._sum[key] / c if c else float("nan")
-        for key in ("overlap_rate", "overlap_rate_all_worlds", "gt_overlap_rate"):
+        for key in ("overlap_rate", "overlap_rate_all_worlds", "gt_overlap_rate", "overlap_rate_scored"):
             c = self._cnt.get(key, 0)
             out[key] = self._sum[key] / c if c else float("nan")
         out["num_scenes"] = self._num_scenes
