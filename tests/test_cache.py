@@ -165,12 +165,15 @@ def test_killed_writer_temp_file_is_cleaned_and_not_a_shard(tmp_path: Path):
     # what a SIGKILL during write_shard leaves behind: a half-written temp file
     tmp = tmp_path / ".shard-001.npz.abc123.tmp"
     tmp.write_bytes(b"PK\x03\x04 half")
+    man_tmp = tmp_path / ".manifest.json.xyz.tmp"  # ... or during finalize
+    man_tmp.write_text('{"format_versi')
     assert not w.has_shard("001")
     man = w.finalize()
     assert [s["file"] for s in man["shards"]] == ["shard-000.npz"]
     assert len(SceneCache(tmp_path)) == 1
     CacheWriter(tmp_path, "sim", 5, 6)  # a rerun cleans the leftovers
-    assert not tmp.exists()
+    assert not tmp.exists() and not man_tmp.exists()
+    assert len(SceneCache(tmp_path)) == 1
 
 
 def test_resume_skips_existing_shards(tmp_path: Path):

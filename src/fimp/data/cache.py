@@ -198,8 +198,9 @@ class CacheWriter:
             raise CacheError(f"cannot write to output folder {self.root}: {e.strerror or e}") from None
         self.source, self.num_history, self.num_future = source, num_history, num_future
         # leftovers of a killed writer
-        for tmp in self.root.glob(".shard-*.tmp"):
-            tmp.unlink(missing_ok=True)
+        for pattern in (".shard-*.tmp", f".{MANIFEST}.*.tmp"):
+            for tmp in self.root.glob(pattern):
+                tmp.unlink(missing_ok=True)
         man = self.root / MANIFEST
         if man.exists():
             try:
