@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -264,3 +266,24 @@ def test_geometry_helpers_are_relative_and_respect_masks():
     start, vec = lanes_in_agent_frames(b.pos, b.heading, b.lane_start, b.lane_end)
     ln = lane_neighbours(start, vec, b.agent_mask, b.lane_mask, 1e9)
     assert not ln[2].any() and not ln[0, :, 20:].any() and ln[0, :5, :20].all()
+
+
+def test_real_av2_scene_frames_and_inverse():
+    root = Path(__file__).resolve().parents[2] / "shared" / "data" / "argoverse2" / "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
+    if not root.is_dir():
+        pytest.skip(f"real AV2 sample scenario not found at {root}")
+    from fimp.data.argoverse2 import load_scenario
+
+    scene = load_scenario(root)
+    f = scene_to_features(scene)
+    assert f.av_index >= 0 and f.ref_index == f.av_index  # AV2 always has the AV: it is the reference
+    # with the dataset's headings, moving agents move along their own +x axis
+    moving = f.hist_mask & (np.linalg.norm(f.hist_disp, axis=-1) > 0.3)
+    d = f.hist_disp[moving]
+    assert (d[:, 0] > 0).mean() > 0.9 and np.median(np.abs(d[:, 1]) / np.abs(d[:, 0])) < 0.1
+    b = collate([f])
+    keep = np.flatnonzero(scene.agents.valid[:, : scene.num_history].any(1))
+    world = scene.agents.position[keep][:, scene.num_history :]
+    m = b.fut_mask[0].numpy()
+    assert m.sum() > 100
+    assert np.abs(b.agent_to_world(b.fut)[0].numpy()[m] - world[m]).max() < 1e-4
