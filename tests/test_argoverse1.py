@@ -200,8 +200,9 @@ def test_sequence_to_scene(tmp_path: Path) -> None:
 
 def test_lane_radius_is_configurable(tmp_path: Path) -> None:
     m = av1.parse_vector_map(write_map(tmp_path / "map_files"))
-    df = av1.read_sequence_csv(write_sequence(tmp_path / "1.csv", sequence_rows()))
-    scene = av1.sequence_to_scene(df, "1", m, focal_lane_radius=50.0)
+    rows = av1.read_sequence(write_sequence(tmp_path / "1.csv", sequence_rows()))
+    assert len(rows) == len(sequence_rows()) and rows.city == "MIA"
+    scene = av1.sequence_to_scene(rows, "1", m, focal_lane_radius=50.0)
     assert "9604857" not in scene.lanes.polyline_id.tolist()
 
 
@@ -234,7 +235,7 @@ def test_focal_selection_and_errors(tmp_path: Path) -> None:
     full = write_sequence(tmp_path / "full.csv", rows).read_text()
     p = tmp_path / "trunc.csv"
     p.write_text(full[: len(full) // 2].rsplit(",", 2)[0])
-    with pytest.raises(DataFileError, match=r"trunc\.csv: .*(non-finite|timestamps|truncated)"):
+    with pytest.raises(DataFileError, match=r"trunc\.csv: cannot parse CSV \(.*Expected 6 columns"):
         av1.load_sequence(p, None)
     # non-finite value
     p = write_sequence(tmp_path / "nan.csv", [(*r[:3], float("nan"), *r[4:]) if i == 3 else r for i, r in enumerate(rows)])

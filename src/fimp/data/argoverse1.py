@@ -56,6 +56,8 @@ __all__ = [
     "parse_vector_map",
     "find_map_dir",
     "load_city_map",
+    "SequenceRows",
+    "read_sequence",
     "read_sequence_csv",
     "sequence_to_scene",
     "load_sequence",
@@ -338,79 +340,140 @@ def load_city_map(map_dir: str | Path, city: str) -> CityMap:
 # ------------------------------------------------------------------------------------- CSV
 
 
-def read_sequence_csv(path: str | Path) -> pd.DataFrame:
-    """Read one sequence CSV; columns checked, X/Y/TIMESTAMP float64, ids/types/city strings.
+@dataclass(eq=False)
+class SequenceRows:
+    """The rows of one sequence CSV as numpy columns (file order).
+
+    ``track_code`` indexes ``track_names`` (first-appearance order); ``role`` is 0 for
+    AGENT, 1 for AV and 2 for OTHERS.
+    """
+
+    timestamp: np.ndarray  # float64 [R]
+    track_code: np.ndarray  # int64 [R]
+    track_names: list[str]
+    role: np.ndarray  # int8 [R]
+    x: np.ndarray  # float64 [R]
+    y: np.ndarray  # float64 [R]
+    city: str
+
+    def __len__(self) -> int:
+        return int(len(self.timestamp))
+
+    def to_pandas(self) -> pd.DataFrame:
+        """The rows in the released column layout (X/Y/TIMESTAMP float64, the rest strings)."""
+        return pd.DataFrame(
+            {
+                "TIMESTAMP": self.timestamp,
+                "TRACK_ID": np.asarray(self.track_names, dtype=object)[self.track_code],
+                "OBJECT_TYPE": np.asarray(_ROLES, dtype=object)[self.role],
+                "X": self.x,
+                "Y": self.y,
+                "CITY_NAME": self.city,
+            }
+        )
+
+
+def _csv_options():
+    import pyarrow as pa
+    import pyarrow.csv as pcsv
+
+    types = {c: pa.float64() for c in ("TIMESTAMP", "X", "Y")}
+    types.update({c: pa.string() for c in ("TRACK_ID", "OBJECT_TYPE", "CITY_NAME")})
+    # a single small file per call: threads only add overhead
+    return pcsv.ReadOptions(use_threads=False), pcsv.ConvertOptions(column_types=types, strings_can_be_null=True)
+
+
+def read_sequence(path: str | Path) -> SequenceRows:
+    """Read one sequence CSV (one vectorised pyarrow read) into :class:`SequenceRows`.
 
     Raises:
-        DataFileError: naming the file and the problem (unreadable, wrong columns, non-finite
-            values, unknown OBJECT_TYPE, several cities).
+        DataFileError: naming the file and the problem (unreadable or truncated, wrong columns,
+            missing or non-finite values, unknown OBJECT_TYPE, several cities).
     """
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    import pyarrow.csv as pcsv
+
     path = Path(path)
+    ro, co = _csv_options()
     try:
-        df = pd.read_csv(
-            path,
-            dtype={"TRACK_ID": str, "OBJECT_TYPE": str, "CITY_NAME": str},
-            engine="c",
-        )
+        table = pcsv.read_csv(path, read_options=ro, convert_options=co)
     except FileNotFoundError:
         raise DataFileError(path, "file not found") from None
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, ValueError) as e:
-        raise DataFileError(path, f"cannot parse CSV ({str(e).strip().splitlines()[0]})") from None
-    missing = [c for c in CSV_COLUMNS if c not in df.columns]
+    except (pa.ArrowException, OSError, UnicodeDecodeError) as e:
+        raise DataFileError(path, f"cannot parse CSV ({str(e).strip().splitlines()[0] if str(e).strip() else e})") from None
+    names = table.column_names
+    missing = [c for c in CSV_COLUMNS if c not in names]
     if missing:
         raise DataFileError(
-            path, f"missing column(s) {', '.join(missing)}; expected {','.join(CSV_COLUMNS)}, got {','.join(map(str, df.columns))}"
+            path, f"missing column(s) {', '.join(missing)}; expected {','.join(CSV_COLUMNS)}, got {','.join(names)}"
         )
-    if len(df) == 0:
+    if table.num_rows == 0:
         raise DataFileError(path, "no rows")
+    num = {}
     for c in ("TIMESTAMP", "X", "Y"):
-        try:
-            df[c] = pd.to_numeric(df[c], errors="raise").astype(np.float64)
-        except (ValueError, TypeError):
-            raise DataFileError(path, f"column {c} is not numeric") from None
-        if not np.isfinite(df[c].to_numpy()).all():
+        col = table.column(c)
+        arr = col.to_numpy() if col.null_count == 0 else None
+        if arr is None or not np.isfinite(arr).all():
             raise DataFileError(path, f"column {c} has missing or non-finite values (truncated file?)")
-    if df["TRACK_ID"].isna().any() or df["OBJECT_TYPE"].isna().any() or df["CITY_NAME"].isna().any():
-        raise DataFileError(path, "empty TRACK_ID / OBJECT_TYPE / CITY_NAME values (truncated file?)")
-    bad = ~df["OBJECT_TYPE"].isin(_ROLES)
-    if bad.any():
-        raise DataFileError(path, f"unknown OBJECT_TYPE {df['OBJECT_TYPE'][bad].iloc[0]!r} (expected AGENT, AV or OTHERS)")
-    cities = pd.unique(df["CITY_NAME"])
+        num[c] = arr.astype(np.float64, copy=False)
+    for c in ("TRACK_ID", "OBJECT_TYPE", "CITY_NAME"):
+        if table.column(c).null_count:
+            raise DataFileError(path, f"column {c} has empty values (truncated file?)")
+    tid = pc.dictionary_encode(table.column("TRACK_ID")).combine_chunks()
+    typ = pc.dictionary_encode(table.column("OBJECT_TYPE")).combine_chunks()
+    type_names = typ.dictionary.to_pylist()
+    bad = [t for t in type_names if t not in _ROLES]
+    if bad:
+        raise DataFileError(path, f"unknown OBJECT_TYPE {bad[0]!r} (expected AGENT, AV or OTHERS)")
+    role_of = np.asarray([_ROLES.index(t) for t in type_names], np.int8)
+    cities = pc.unique(table.column("CITY_NAME")).to_pylist()
     if len(cities) != 1:
-        raise DataFileError(path, f"several cities in one file: {sorted(map(str, cities))}")
-    return df
+        raise DataFileError(path, f"several cities in one file: {sorted(cities)}")
+    return SequenceRows(
+        timestamp=num["TIMESTAMP"],
+        track_code=tid.indices.to_numpy().astype(np.int64),
+        track_names=tid.dictionary.to_pylist(),
+        role=role_of[typ.indices.to_numpy()],
+        x=num["X"],
+        y=num["Y"],
+        city=str(cities[0]),
+    )
+
+
+def read_sequence_csv(path: str | Path) -> pd.DataFrame:
+    """Read one sequence CSV as a pandas frame in the released layout (checked; X/Y/TIMESTAMP float64)."""
+    return read_sequence(path).to_pandas()
 
 
 def sequence_to_scene(
-    df: pd.DataFrame,
+    rows: SequenceRows,
     scene_id: str,
     city_map: CityMap | None,
     path: str | Path = "<memory>",
     agent_lane_radius: float = AGENT_LANE_RADIUS,
     focal_lane_radius: float = FOCAL_LANE_RADIUS,
 ) -> Scene:
-    """Build a :class:`Scene` from a sequence frame (see :func:`read_sequence_csv`).
+    """Build a :class:`Scene` from the rows of one sequence (see :func:`read_sequence`).
 
     ``city_map=None`` gives a scene without lanes (used by ``fimp data inspect`` without maps).
     """
     steps_total = NUM_HISTORY + NUM_FUTURE
-    uniq, step = np.unique(df["TIMESTAMP"].to_numpy(), return_inverse=True)
+    uniq, step = np.unique(rows.timestamp, return_inverse=True)
     if len(uniq) not in (steps_total, NUM_HISTORY):
         raise DataFileError(
             path,
             f"has {len(uniq)} distinct timestamps; expected {steps_total} (train/val) or {NUM_HISTORY} (test_obs)",
         )
-    codes, tids = pd.factorize(df["TRACK_ID"], sort=False)
+    codes, tids = rows.track_code, rows.track_names
     n_all = len(tids)
-    key = codes.astype(np.int64) * steps_total + step
+    key = codes * steps_total + step
     if len(np.unique(key)) != len(key):
         raise DataFileError(path, "duplicate rows for the same track and timestamp")
-    role = df["OBJECT_TYPE"].to_numpy()
-    role_code = np.where(role == "AGENT", 0, np.where(role == "AV", 1, 2)).astype(np.int8)
     rmin = np.full(n_all, 3, np.int8)
     rmax = np.full(n_all, -1, np.int8)
-    np.minimum.at(rmin, codes, role_code)
-    np.maximum.at(rmax, codes, role_code)
+    np.minimum.at(rmin, codes, rows.role)
+    np.maximum.at(rmax, codes, rows.role)
     if (rmin != rmax).any():
         k = int(np.flatnonzero(rmin != rmax)[0])
         raise DataFileError(path, f"track {tids[k]} changes OBJECT_TYPE within the file")
@@ -422,8 +485,8 @@ def sequence_to_scene(
 
     pos = np.zeros((n_all, steps_total, 2), np.float64)
     valid = np.zeros((n_all, steps_total), bool)
-    pos[codes, step, 0] = df["X"].to_numpy()
-    pos[codes, step, 1] = df["Y"].to_numpy()
+    pos[codes, step, 0] = rows.x
+    pos[codes, step, 1] = rows.y
     valid[codes, step] = True
     # order: focal, AV, then others by first appearance; future-only tracks dropped
     seen = valid[:, :NUM_HISTORY].any(axis=1)
@@ -448,12 +511,12 @@ def sequence_to_scene(
     if city_map is not None:
         cur = NUM_HISTORY - 1
         now = agents.valid[:, cur]
-        rows = [city_map.lanes_within(agents.position[now, cur], agent_lane_radius)]
+        hits = [city_map.lanes_within(agents.position[now, cur], agent_lane_radius)]
         key_agents = now & (agents.is_focal | agents.is_av)
         if key_agents.any() and focal_lane_radius > agent_lane_radius:
-            rows.append(city_map.lanes_within(agents.position[key_agents, cur], focal_lane_radius))
-        lanes = city_map.segments(np.unique(np.concatenate(rows)))
-    city = str(df["CITY_NAME"].iloc[0])
+            hits.append(city_map.lanes_within(agents.position[key_agents, cur], focal_lane_radius))
+        lanes = city_map.segments(np.unique(np.concatenate(hits)))
+    city = rows.city
     scene = Scene(
         scene_id=str(scene_id),
         source="av1",
@@ -482,7 +545,6 @@ def load_sequence(
     Raises :class:`DataFileError` for a bad file and :class:`MapError` for a missing map.
     """
     path = Path(path)
-    df = read_sequence_csv(path)
-    city = str(df["CITY_NAME"].iloc[0])
-    city_map = load_city_map(map_dir, city) if map_dir is not None else None
-    return sequence_to_scene(df, path.stem, city_map, path, agent_lane_radius, focal_lane_radius)
+    rows = read_sequence(path)
+    city_map = load_city_map(map_dir, rows.city) if map_dir is not None else None
+    return sequence_to_scene(rows, path.stem, city_map, path, agent_lane_radius, focal_lane_radius)
