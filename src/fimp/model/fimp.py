@@ -30,7 +30,7 @@ from fimp.data.geometry import agent_neighbours, lane_neighbours, lanes_in_agent
 from fimp.model.config import FIMPConfig
 from fimp.model.layers import MLP, CrossAttentionBlock, MultiMLP, PairAttentionBlock, SelfAttentionBlock
 
-__all__ = ["FIMP", "FIMPOutput"]
+__all__ = ["FIMP", "FIMPOutput", "pairwise_affinity", "select_topk", "candidate_mask"]
 
 _LANE_IN = 4 + sum(LANE_ATTR_CARDINALITY)  # start (2), end - start (2), one-hot attributes
 
@@ -48,6 +48,7 @@ class FIMPOutput:
             for ``affinity`` and ``nearest`` matching, else None.
         match_mask: [B, M, Z, N, N] bool (a broadcast view), i attends to j in future
             agent-agent interaction; None when that module is off.
+        affinity: [B, M, Z, N, N] learned future affinity A_ij (``affinity`` matching only).
     """
 
     loc: torch.Tensor
@@ -56,6 +57,7 @@ class FIMPOutput:
     prob: torch.Tensor
     topk_index: torch.Tensor | None = None
     match_mask: torch.Tensor | None = None
+    affinity: torch.Tensor | None = None
 
     def world(self, batch: Batch) -> torch.Tensor:
         """Predicted locations in world coordinates, float64 [B, N, M, T, 2]."""
@@ -73,6 +75,39 @@ def _pair_geometry(pos: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
     """[B, N, N, 4]: [p_ij, cos th_ij, sin th_ij], pose of j in the frame of i."""
     p, th = relative_poses(pos, heading)
     return torch.cat([p, torch.cos(th)[..., None], torch.sin(th)[..., None]], -1)
+
+
+def pairwise_affinity(fa: torch.Tensor) -> torch.Tensor:
+    """A_ij = -|f_i - f_j|^2 = 2 f_i.f_j - |f_i|^2 - |f_j|^2 for fa [..., N, C] -> [..., N, N].
+
+    One batched matrix product instead of a [..., N, N, C] difference tensor (paper appendix).
+    """
+    sq = (fa * fa).sum(-1)
+    return 2.0 * (fa @ fa.transpose(-1, -2)) - sq[..., :, None] - sq[..., None, :]
+
+
+def candidate_mask(agent_mask: torch.Tensor) -> torch.Tensor:
+    """bool [B, N, N]: j may be a future partner of i (both real agents of the scene, j != i)."""
+    n = agent_mask.shape[1]
+    eye = torch.eye(n, dtype=torch.bool, device=agent_mask.device)
+    return agent_mask[:, :, None] & agent_mask[:, None, :] & ~eye
+
+
+def select_topk(score: torch.Tensor, allowed: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Keep, for every row i, the (at most) k allowed columns j with the highest score.
+
+    Args:
+        score: [..., N, N]; allowed: bool, broadcastable to score.
+    Returns:
+        mask (bool, shape of score) and index [..., N, min(k, N)] long with -1 where fewer
+        than k candidates exist.
+    """
+    n = score.shape[-1]
+    k = min(k, n)
+    val, idx = score.masked_fill(~allowed, float("-inf")).topk(k, dim=-1)
+    sel = torch.isfinite(val)
+    mask = torch.zeros(score.shape, dtype=torch.bool, device=score.device).scatter(-1, idx, sel)
+    return mask, idx.masked_fill(~sel, -1)
 
 
 class MotionEncoder(nn.Module):
@@ -148,7 +183,8 @@ class LaneEncoder(nn.Module):
         radius: float,
         shift: float,
     ) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """Embeddings [A, K, C] and mask [A, K] of the lanes within the region, or None if none.
+        """Hidden lane features [A, K, C] (before the MLP's last Linear, see ``out_proj``) and mask
+        [A, K] of the lanes within the region, or None if there is none.
 
         Args:
             start, vec: [A, L, 2] lane start and direction in each agent's frame.
@@ -163,7 +199,13 @@ class LaneEncoder(nn.Module):
         idx = torch.sort(near.to(torch.uint8), dim=-1, descending=True, stable=True).indices[:, :k]
         rows = torch.arange(a, device=start.device)[:, None]
         feats = torch.cat([start[rows, idx], vec[rows, idx], attr[rows, idx]], -1)
-        return self.mlp(feats), near[rows, idx]
+        # the last Linear of the MLP is folded into each attention's K/V projection
+        return self.mlp.net[:-1](feats), near[rows, idx]
+
+    @property
+    def out_proj(self) -> nn.Linear:
+        """The last Linear of the lane MLP (applied inside the attention blocks)."""
+        return self.mlp.net[-1]
 
 
 class FIMP(nn.Module):
@@ -209,39 +251,36 @@ class FIMP(nn.Module):
 
     def _match(
         self, fz: torch.Tensor, batch: Batch
-    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-        """Future partners of every agent: mask [B, G|1, N, N], logit bias, top-k index.
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]:
+        """Future partners of every agent for the configured matching strategy.
 
-        fz: dense zone features [B, G, N, C] (G = M * Z).
+        Args:
+            fz: dense zone features [B, G, N, C] (G = M * Z).
+        Returns:
+            mask [B, G|1, N, N] (i attends to j), logit bias [B, G, N, N] or None,
+            top-k index [B, G|1, N, k] (-1 = none) or None, affinity [B, G, N, N] or None.
         """
         cfg = self.cfg
         am = batch.agent_mask
-        n = am.shape[1]
-        eye = torch.eye(n, dtype=torch.bool, device=am.device)
-        allowed = am[:, :, None] & am[:, None, :] & ~eye  # same scene, real, not self
+        allowed = candidate_mask(am)
+        k = min(cfg.top_k, max(am.shape[1] - 1, 1))  # i itself is never a candidate
         if cfg.matching == "radius":
-            return agent_neighbours(batch.pos, am, cfg.match_radius)[:, None], None, None
-        k = min(cfg.top_k, max(n - 1, 1))
-        bias = None
+            return agent_neighbours(batch.pos, am, cfg.match_radius)[:, None], None, None, None
         if cfg.matching == "nearest":
             score = -torch.cdist(batch.pos.float(), batch.pos.float())[:, None]  # [B, 1, N, N]
-        else:
-            # Eq. 12 with the AV pose of agent i taken relative to the reference agent alpha
-            # (exactly batch.pos/heading in the scene frame, but invariant to any Batch-level SE(2))
-            ref = batch.ref_index.clamp_min(0)
-            p, th = relative_poses(batch.pos, batch.heading)
-            rows = torch.arange(am.shape[0], device=am.device)
-            pa = torch.cat([p[rows, ref], torch.cos(th[rows, ref])[..., None], torch.sin(th[rows, ref])[..., None]], -1)
-            fa = self.affinity_feat(fz) + self.affinity_pose(pa)[:, None]  # [B, G, N, C]
-            sq = (fa * fa).sum(-1)
-            score = 2.0 * fa @ fa.transpose(-1, -2) - sq[..., :, None] - sq[..., None, :]  # -|fa_i - fa_j|^2
-            if cfg.affinity_bias:
-                bias = score * self.affinity_log_scale.exp()
-        score_m = score.masked_fill(~allowed[:, None], float("-inf"))
-        val, idx = score_m.topk(k, dim=-1)  # [B, G|1, N, k]
-        sel = torch.isfinite(val)
-        mask = torch.zeros_like(allowed[:, None].expand_as(score_m)).scatter(-1, idx, sel)
-        return mask, bias, idx.masked_fill(~sel, -1)
+            mask, idx = select_topk(score, allowed[:, None], k)
+            return mask, None, idx, None
+        # Eq. 12, with the AV-frame pose of agent i taken relative to the reference agent alpha:
+        # exactly batch.pos/heading in the scene frame, and invariant to any Batch-level SE(2)
+        ref = batch.ref_index.clamp_min(0)
+        p, th = relative_poses(batch.pos, batch.heading)
+        rows = torch.arange(am.shape[0], device=am.device)
+        pa = torch.cat([p[rows, ref], torch.cos(th[rows, ref])[..., None], torch.sin(th[rows, ref])[..., None]], -1)
+        fa = self.affinity_feat(fz) + self.affinity_pose(pa)[:, None]  # [B, G, N, C]
+        aff = pairwise_affinity(fa)
+        mask, idx = select_topk(aff, allowed[:, None], k)
+        bias = aff * self.affinity_log_scale.exp() if cfg.affinity_bias else None
+        return mask, bias, idx, aff
 
     # ------------------------------------------------------------------ forward
     def forward(self, batch: Batch) -> FIMPOutput:
@@ -272,7 +311,7 @@ class FIMP(nn.Module):
             if lanes is not None:
                 xq = x[:, None]
                 for layer in self.history_lane:
-                    xq = layer(xq, *lanes)
+                    xq = layer(xq, *lanes, self.lane_encoder.out_proj)
                 x = xq[:, 0]
 
         # 3. history agent-agent -> H~ (dense scenes)
@@ -292,7 +331,7 @@ class FIMP(nn.Module):
             lanes = self.lane_encoder(start, vec, attr, lane_ok, cfg.future_lane_radius, cfg.future_lane_shift)
             if lanes is not None:
                 for layer in self.future_lane:
-                    fm = layer(fm, *lanes)
+                    fm = layer(fm, *lanes, self.lane_encoder.out_proj)
 
         # 6. GRU_1: h0 = H, input F^m repeated Z times -> F^{m,z} [A, M, Z, C]
         fm_rows = fm.reshape(a * m, c)
@@ -300,14 +339,16 @@ class FIMP(nn.Module):
         fz, _ = self.gru1(fm_rows[:, None].expand(a * m, z, c), h0)
 
         # 7. future agent-agent interaction per (m, z), dense scenes [B, M*Z, N, C]
-        topk_index = match_mask = None
+        topk_index = match_mask = affinity = None
         if cfg.uses_future_agent_agent:
             fd = _to_dense(fz.reshape(a, m * z, c), am).transpose(1, 2)
-            mask, bias, idx = self._match(fd, batch)
+            mask, bias, idx, aff = self._match(fd, batch)
             for layer in self.future_agent:
                 fd = layer(fd, geom, mask, bias)
             fz = fd.transpose(1, 2)[am].reshape(a * m, z, c)
             match_mask = mask.reshape(b, -1, 1, n, n).expand(b, m, z, n, n) if mask.shape[1] == 1 else mask.reshape(b, m, z, n, n)
+            if aff is not None:
+                affinity = aff.reshape(b, m, z, n, n)
             if idx is not None:
                 kk = idx.shape[-1]
                 topk_index = idx.reshape(b, -1, 1, n, kk).expand(b, m, z, n, kk) if idx.shape[1] == 1 else idx.reshape(b, m, z, n, kk)
@@ -332,6 +373,7 @@ class FIMP(nn.Module):
             prob=torch.softmax(-d_d, dim=-1),
             topk_index=topk_index,
             match_mask=match_mask,
+            affinity=affinity,
         )
 
     def loss(self, out: FIMPOutput, batch: Batch) -> dict[str, torch.Tensor]:

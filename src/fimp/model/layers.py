@@ -66,11 +66,12 @@ class MultiMLP(nn.Module):
 
 
 class FeedForward(nn.Module):
-    def __init__(self, dim: int, ratio: int, dropout: float) -> None:
+    """Linear -> ReLU -> Linear. Dropout is applied by the caller on the residual branch only
+    (not on the wide hidden layer: on CPU the random masks cost more than the matmuls)."""
+
+    def __init__(self, dim: int, ratio: int, dropout: float = 0.0) -> None:
         super().__init__()
-        self.net = nn.Sequential(
-            nn.Linear(dim, dim * ratio), nn.ReLU(inplace=True), nn.Dropout(dropout), nn.Linear(dim * ratio, dim)
-        )
+        self.net = nn.Sequential(nn.Linear(dim, dim * ratio), nn.ReLU(inplace=True), nn.Linear(dim * ratio, dim))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x)
@@ -136,12 +137,21 @@ class CrossAttentionBlock(nn.Module):
         self.ffn = FeedForward(dim, ffn_ratio, dropout)
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x: torch.Tensor, keys: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, keys: torch.Tensor, key_mask: torch.Tensor, key_proj: nn.Linear | None = None
+    ) -> torch.Tensor:
+        """``key_proj``: when given, ``keys`` are the hidden layer of the key MLP and ``key_proj``
+        its last Linear; it is folded into the K/V projection (``W_kv (W x + b) = (W_kv W) x +
+        W_kv b``), which is exact and saves one C x C matmul per key."""
         has = key_mask.any(-1)  # [R]
         # rows without keys attend to everything (finite result) and are then discarded
         mask = key_mask | ~has[:, None]
         q = _split_heads(self.q(self.norm_q(x)), self.heads)
-        k, v = (_split_heads(t, self.heads) for t in self.kv(keys).chunk(2, dim=-1))
+        if key_proj is None:
+            kv = self.kv(keys)
+        else:
+            kv = F.linear(keys, self.kv.weight @ key_proj.weight, self.kv.weight @ key_proj.bias + self.kv.bias)
+        k, v = (_split_heads(t, self.heads) for t in kv.chunk(2, dim=-1))
         a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])
         keep = has.to(x.dtype)[:, None, None]
         y = x + self.drop(self.out(_merge_heads(a)))

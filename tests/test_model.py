@@ -1,0 +1,435 @@
+"""Behaviour of the FIMP network (fimp.model): masking, leakage, invariance, matching, switches."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from fimp.data.features import Batch, collate, scene_to_features
+from fimp.data.synthetic import make_synthetic_scene
+from fimp.model import FIMP, FIMPConfig
+from fimp.model.fimp import candidate_mask, pairwise_affinity, select_topk
+from fimp.model.layers import CrossAttentionBlock, PairAttentionBlock
+
+torch.set_num_threads(min(2, torch.get_num_threads()))
+
+#: a tiny but complete network (every module present, every layer kind at least once)
+TINY = FIMPConfig(
+    hidden=32,
+    heads=4,
+    ffn_ratio=2,
+    dropout=0.0,
+    num_modes=3,
+    num_zones=5,
+    encoder_layers=1,
+    history_agent_layers=2,
+    future_agent_layers=2,
+    temporal_layers=1,
+    top_k=3,
+    num_history=20,
+    num_future=30,
+)
+
+
+def _scene(seed: int = 0, agents: int = 7, lanes: int = 40, **kw):
+    return make_synthetic_scene(num_agents=agents, num_lanes=lanes, seed=seed, **kw)
+
+
+def _batch(*scenes) -> Batch:
+    return collate([scene_to_features(s) for s in scenes])
+
+
+def _model(cfg: FIMPConfig = TINY, seed: int = 0) -> FIMP:
+    torch.manual_seed(seed)
+    return FIMP(cfg).eval()
+
+
+def _run(model: FIMP, batch: Batch):
+    with torch.no_grad():
+        return model(batch)
+
+
+def _replace(batch: Batch, **kw) -> Batch:
+    return dataclasses.replace(batch, **kw)
+
+
+def _pad(batch: Batch, agents: int = 2, lanes: int = 3, seed: int = 0) -> Batch:
+    """Append padded agent and lane slots filled with garbage (not zeros: padding must be masked)."""
+    g = torch.Generator().manual_seed(seed)
+    b = batch.num_scenes
+    kw = {}
+    for f in dataclasses.fields(batch):
+        v = getattr(batch, f.name)
+        if not isinstance(v, torch.Tensor) or v.dim() < 2:
+            continue
+        if f.name.startswith("lane_"):
+            extra, dim = lanes, 1
+        elif v.shape[1] == batch.agent_mask.shape[1]:
+            extra, dim = agents, 1
+        else:
+            continue
+        shape = list(v.shape)
+        shape[dim] = extra
+        if v.dtype == torch.bool:
+            fill = torch.rand(shape, generator=g) > 0.5
+        elif v.dtype.is_floating_point:
+            fill = (torch.rand(shape, generator=g) * 40 - 20).to(v.dtype)
+        else:
+            fill = torch.randint(0, 2, shape, generator=g).to(v.dtype)
+        kw[f.name] = torch.cat([v, fill], dim)
+    kw["agent_mask"] = torch.cat([batch.agent_mask, torch.zeros(b, agents, dtype=torch.bool)], 1)
+    kw["lane_mask"] = torch.cat([batch.lane_mask, torch.zeros(b, lanes, dtype=torch.bool)], 1)
+    return _replace(batch, **kw)
+
+
+def _close(a: torch.Tensor, b: torch.Tensor, atol: float = 1e-4) -> None:
+    assert torch.allclose(a, b, atol=atol, rtol=1e-4), float((a - b).abs().max())
+
+
+# --------------------------------------------------------------------------- shapes and masks
+
+
+def test_output_shapes_and_values():
+    cfg = TINY
+    batch = _batch(_scene(0), _scene(1, agents=5))
+    out = _run(_model(), batch)
+    b, n = batch.agent_mask.shape
+    assert out.loc.shape == (b, n, cfg.num_modes, cfg.num_future, 2)
+    assert out.scale.shape == out.loc.shape
+    assert out.pred_error.shape == out.prob.shape == (b, n, cfg.num_modes)
+    assert out.topk_index.shape == (b, cfg.num_modes, cfg.num_zones, n, cfg.top_k)
+    assert out.match_mask.shape == out.affinity.shape == (b, cfg.num_modes, cfg.num_zones, n, n)
+    real = batch.agent_mask
+    assert torch.isfinite(out.loc[real]).all() and torch.isfinite(out.scale[real]).all()
+    assert (out.scale[real] >= cfg.min_scale - 1e-7).all() and (out.scale > 0).all()
+    assert (out.pred_error >= 0).all()
+    _close(out.prob.sum(-1), torch.ones(b, n))
+    # softmin: the mode with the smallest predicted error is the most probable
+    assert torch.equal(out.prob[real].argmax(-1), out.pred_error[real].argmin(-1))
+    world = out.world(batch)
+    assert world.dtype == torch.float64 and world.shape == out.loc.shape
+
+
+def test_padded_agents_and_lanes_do_not_change_real_outputs():
+    batch = _batch(_scene(0), _scene(1, agents=5))
+    model = _model()
+    ref = _run(model, batch)
+    padded = _pad(batch, agents=3, lanes=5)
+    out = _run(model, padded)
+    n = batch.agent_mask.shape[1]
+    for name in ("loc", "scale", "pred_error"):
+        _close(getattr(out, name)[:, :n][batch.agent_mask], getattr(ref, name)[batch.agent_mask])
+    # a padded agent is never chosen as a future partner
+    idx = out.topk_index
+    assert ((idx < n) | (idx == -1)).all()
+    assert not out.match_mask[..., n:].any()
+
+
+def test_batch_of_two_scenes_equals_each_alone():
+    s0, s1 = _scene(0, agents=8, lanes=50), _scene(1, agents=5, lanes=30)
+    model = _model()
+    both = _run(model, _batch(s0, s1))
+    for k, s in enumerate((s0, s1)):
+        alone_batch = _batch(s)
+        alone = _run(model, alone_batch)
+        n = alone_batch.agent_mask.shape[1]
+        _close(both.loc[k, :n], alone.loc[0])
+        _close(both.pred_error[k, :n], alone.pred_error[0])
+        # the selected partners are the same agents and always of the same scene
+        got = both.topk_index[k, ..., :n, :]
+        want = alone.topk_index[0]
+        kk = want.shape[-1]
+        assert torch.equal(got[..., :kk].sort(-1).values, want.sort(-1).values)
+        assert (got[..., kk:] == -1).all()
+
+
+def _transform_scene(scene, angle: float, shift: tuple[float, float]):
+    c, s = math.cos(angle), math.sin(angle)
+    rot = np.array([[c, -s], [s, c]])
+    a = scene.agents
+    pos = a.position @ rot.T + np.asarray(shift)
+    pos[~a.valid] = 0.0
+    heading = np.where(a.heading_valid, a.heading + angle, a.heading).astype(np.float32)
+    agents = dataclasses.replace(a, position=pos, heading=heading)
+    lanes = dataclasses.replace(
+        scene.lanes, start=scene.lanes.start @ rot.T + np.asarray(shift), end=scene.lanes.end @ rot.T + np.asarray(shift)
+    )
+    return dataclasses.replace(scene, agents=agents, lanes=lanes)
+
+
+@pytest.mark.parametrize("with_heading", [False, True])
+def test_se2_invariance_of_whole_scene(with_heading):
+    scene = _scene(3, agents=8, with_heading=with_heading)
+    moved = _transform_scene(scene, angle=2.1, shift=(1234.5, -987.25))
+    model = _model()
+    b0, b1 = _batch(scene), _batch(moved)
+    o0, o1 = _run(model, b0), _run(model, b1)
+    _close(o0.loc, o1.loc, atol=2e-3)
+    _close(o0.pred_error, o1.pred_error, atol=2e-3)
+    # world-frame outputs move with the scene
+    c, s = math.cos(2.1), math.sin(2.1)
+    rot = torch.tensor([[c, -s], [s, c]], dtype=torch.float64)
+    w0 = o0.world(b0) @ rot.T + torch.tensor([1234.5, -987.25], dtype=torch.float64)
+    assert torch.allclose(w0, o1.world(b1), atol=5e-3)
+
+
+def test_se2_invariance_at_batch_level():
+    """Rotating/translating the scene-frame tensors directly: outputs must not change."""
+    batch = _batch(_scene(4, agents=8), _scene(5, agents=6))
+    ang, t = 0.9, torch.tensor([30.0, -12.0])
+    c, s = math.cos(ang), math.sin(ang)
+    rot = torch.tensor([[c, -s], [s, c]])
+
+    def tf(x):
+        return x @ rot.T + t
+
+    moved = _replace(
+        batch,
+        pos=tf(batch.pos),
+        heading=batch.heading + ang,
+        lane_start=tf(batch.lane_start),
+        lane_end=tf(batch.lane_end),
+    )
+    for matching in ("affinity", "nearest", "radius"):
+        model = _model(dataclasses.replace(TINY, matching=matching))
+        o0, o1 = _run(model, batch), _run(model, moved)
+        m = batch.agent_mask
+        _close(o0.loc[m], o1.loc[m], atol=1e-3)
+        _close(o0.pred_error[m], o1.pred_error[m], atol=1e-3)
+
+
+def test_isolated_agent_and_empty_lane_set_give_finite_outputs():
+    batch = _batch(_scene(0, agents=4))
+    pos = batch.pos.clone()
+    pos[0, 3] = torch.tensor([5000.0, 5000.0])  # far from every agent and every lane
+    moved = _replace(batch, pos=pos)
+    out = _run(_model(), moved)
+    assert torch.isfinite(out.loc).all() and torch.isfinite(out.pred_error).all()
+    # no lanes at all in the scene
+    nolanes = _replace(batch, lane_mask=torch.zeros_like(batch.lane_mask))
+    out = _run(_model(), nolanes)
+    assert torch.isfinite(out.loc).all()
+
+
+def test_attention_blocks_leave_queries_without_keys_unchanged():
+    torch.manual_seed(0)
+    blk = CrossAttentionBlock(16, 4, 2, 0.0).eval()
+    x, keys = torch.randn(3, 2, 16), torch.randn(3, 5, 16)
+    mask = torch.tensor([[1, 0, 1, 0, 0], [0, 0, 0, 0, 0], [1, 1, 1, 1, 1]], dtype=torch.bool)
+    y = blk(x, keys, mask)
+    assert torch.equal(y[1], x[1]) and not torch.allclose(y[0], x[0])
+    # masked keys do not matter
+    keys2 = keys.clone()
+    keys2[0, 1] = 100.0
+    _close(blk(x, keys2, mask), y)
+
+    pair = PairAttentionBlock(16, 4, 2, 0.0).eval()
+    xp, rel = torch.randn(1, 2, 3, 16), torch.randn(1, 3, 3, 4)
+    pm = torch.tensor([[[0, 1, 1], [0, 0, 0], [1, 0, 0]]], dtype=torch.bool)[:, None]
+    yp = pair(xp, rel, pm)
+    assert torch.equal(yp[:, :, 1], xp[:, :, 1]) and torch.isfinite(yp).all()
+
+
+def test_pair_attention_equals_naive_pairwise_keys():
+    """The decomposed keys W(MLP(x_j) + MLP(rel_ij)) equal an explicit per-pair computation."""
+    torch.manual_seed(1)
+    blk = PairAttentionBlock(16, 4, 2, 0.0).eval()
+    x, rel = torch.randn(2, 3, 5, 16), torch.randn(2, 5, 5, 4)
+    mask = torch.rand(2, 3, 5, 5) > 0.3
+    bias = torch.randn(2, 3, 5, 5)
+    y = blk(x, rel, mask, bias)
+    # naive: keys [B, G, i, j, C]
+    with torch.no_grad():
+        pairs = blk.src(x)[:, :, None, :, :] + blk.rel(rel)[:, None]
+        k, v = blk.kv(pairs).chunk(2, -1)
+        q = blk.q(blk.norm_q(x))
+        h, d = 4, 4
+        qh = q.reshape(2, 3, 5, h, d)
+        kh, vh = k.reshape(2, 3, 5, 5, h, d), v.reshape(2, 3, 5, 5, h, d)
+        logit = torch.einsum("bgihd,bgijhd->bgihj", qh, kh) / math.sqrt(d) + bias[:, :, :, None, :]
+        logit = logit.masked_fill(~mask[:, :, :, None, :], float("-inf"))
+        att = torch.nan_to_num(torch.softmax(logit, -1))
+        msg = torch.einsum("bgihj,bgijhd->bgihd", att, vh).reshape(2, 3, 5, 16)
+        z = x + blk.out(msg)
+        z = z + blk.ffn(blk.norm2(z))
+        has = mask.any(-1, keepdim=True)
+        want = torch.where(has, z, x)
+    _close(y, want, atol=1e-5)
+
+
+# --------------------------------------------------------------------------- affinity and top-k
+
+
+def test_affinity_decomposition_equals_naive_distance():
+    torch.manual_seed(0)
+    fa = torch.randn(2, 3, 7, 16, dtype=torch.float64)
+    naive = -((fa[..., :, None, :] - fa[..., None, :, :]) ** 2).sum(-1)
+    assert torch.allclose(pairwise_affinity(fa), naive, atol=1e-10)
+
+
+def test_select_topk_equals_brute_force():
+    torch.manual_seed(0)
+    mask_agents = torch.tensor([[1, 1, 1, 1, 1, 1], [1, 1, 1, 0, 0, 0]], dtype=torch.bool)
+    allowed = candidate_mask(mask_agents)[:, None]  # [B, 1, N, N]
+    score = torch.randn(2, 4, 6, 6)
+    mask, idx = select_topk(score, allowed, 3)
+    for b in range(2):
+        for g in range(4):
+            for i in range(6):
+                cand = [j for j in range(6) if allowed[b, 0, i, j]]
+                want = sorted(sorted(cand, key=lambda j: -float(score[b, g, i, j]))[:3])
+                got = sorted(int(j) for j in idx[b, g, i] if j >= 0)
+                assert got == want, (b, g, i)
+                assert sorted(torch.nonzero(mask[b, g, i]).flatten().tolist()) == want
+                assert i not in got
+
+
+def test_model_topk_is_brute_force_over_its_affinity():
+    batch = _batch(_scene(0, agents=8), _scene(1, agents=3))
+    out = _run(_model(), batch)
+    aff, idx = out.affinity, out.topk_index
+    b, m, z, n, k = idx.shape
+    counts = batch.agent_mask.sum(1)
+    for bb in range(b):
+        nb = int(counts[bb])
+        for mm in range(m):
+            for zz in range(z):
+                for i in range(n):
+                    got = sorted(int(j) for j in idx[bb, mm, zz, i] if j >= 0)
+                    if i >= nb:
+                        assert got == []  # padded agents select nothing
+                        continue
+                    cand = [j for j in range(nb) if j != i]  # same scene, real, not self
+                    want = sorted(sorted(cand, key=lambda j: -float(aff[bb, mm, zz, i, j]))[: TINY.top_k])
+                    assert got == want
+                    assert len(got) == min(TINY.top_k, nb - 1)
+
+
+def test_nearest_matching_selects_closest_agents():
+    batch = _batch(_scene(2, agents=8))
+    out = _run(_model(dataclasses.replace(TINY, matching="nearest")), batch)
+    d = torch.cdist(batch.pos[0], batch.pos[0])
+    for i in range(8):
+        want = sorted(sorted((j for j in range(8) if j != i), key=lambda j: float(d[i, j]))[: TINY.top_k])
+        assert sorted(out.topk_index[0, 0, 0, i].tolist()) == want
+    assert out.affinity is None
+
+
+def test_radius_matching_uses_neighbours_within_radius():
+    batch = _batch(_scene(2, agents=8))
+    cfg = dataclasses.replace(TINY, matching="radius", match_radius=20.0)
+    out = _run(_model(cfg), batch)
+    d = torch.cdist(batch.pos[0], batch.pos[0])
+    want = (d <= 20.0) & ~torch.eye(8, dtype=torch.bool)
+    assert torch.equal(out.match_mask[0, 0, 0], want) and out.topk_index is None
+
+
+def test_gradients_reach_affinity_projection():
+    batch = _batch(_scene(0), _scene(1, agents=5))
+    model = _model()
+    model.train()
+    losses = model.loss(model(batch), batch)
+    losses["loss"].backward()
+    for mod in (model.affinity_feat, model.affinity_pose):
+        for name, p in mod.named_parameters():
+            assert p.grad is not None and p.grad.abs().sum() > 0, name
+    assert model.affinity_log_scale.grad is not None and model.affinity_log_scale.grad != 0
+
+
+# --------------------------------------------------------------------------- training
+
+
+def test_loss_decreases_when_overfitting_one_batch():
+    torch.manual_seed(0)
+    batch = _batch(_scene(0, agents=5, lanes=30), _scene(1, agents=4, lanes=30))
+    model = FIMP(TINY).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-2)
+    history = []
+    for _ in range(30):
+        losses = model.loss(model(batch), batch)
+        opt.zero_grad()
+        losses["loss"].backward()
+        opt.step()
+        history.append(tuple(float(losses[k].detach()) for k in ("loss", "reg", "cls")))
+    assert all(math.isfinite(v) for row in history for v in row)
+    (loss0, reg0, cls0), (loss1, reg1, cls1) = history[0], history[-1]
+    assert reg1 < 0.6 * reg0 and cls1 < cls0 and loss1 < 0.8 * loss0, history[::5]
+
+
+# --------------------------------------------------------------------------- ablation switches
+
+
+def _count(model: torch.nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+@pytest.mark.parametrize(
+    "field,value,attrs",
+    [
+        ("history_agent_lane", False, ["history_lane"]),
+        ("history_agent_agent", False, ["history_agent"]),
+        ("future_agent_lane", False, ["future_lane"]),
+        ("future_agent_agent", False, ["future_agent", "affinity_feat", "affinity_pose"]),
+        ("matching", "none", ["future_agent", "affinity_feat"]),
+        ("matching", "nearest", ["affinity_feat", "affinity_pose"]),
+        ("matching", "radius", ["affinity_feat", "affinity_pose"]),
+        ("agent_type_embedding", True, []),
+    ],
+)
+def test_each_switch_changes_modules_and_output(field, value, attrs):
+    batch = _batch(_scene(0), _scene(1, agents=5))
+    full = _model(TINY)
+    cfg = dataclasses.replace(TINY, **{field: value})
+    other = _model(cfg)
+    for a in attrs:
+        assert hasattr(full, a) and not hasattr(other, a), a
+    if field == "agent_type_embedding":
+        assert _count(other) > _count(full)
+    else:
+        assert _count(other) < _count(full)
+    # same seed, so shared modules have the same weights; the output must still differ
+    diff = (_run(full, batch).loc - _run(other, batch).loc)[batch.agent_mask].abs().max()
+    assert diff > 1e-4
+
+
+def test_lane_switches_off_removes_lane_encoder():
+    cfg = dataclasses.replace(TINY, history_agent_lane=False, future_agent_lane=False)
+    model = _model(cfg)
+    assert not hasattr(model, "lane_encoder")
+    out = _run(model, _batch(_scene(0)))
+    assert torch.isfinite(out.loc).all()
+
+
+def test_num_zones_must_divide_future():
+    with pytest.raises(ValueError, match="num_zones=7 must divide num_future=30"):
+        FIMPConfig(num_zones=7)
+    for z in (1, 3, 6, 10):
+        cfg = dataclasses.replace(TINY, num_zones=z)
+        out = _run(_model(cfg), _batch(_scene(0, agents=4)))
+        assert out.loc.shape[3] == 30 and out.match_mask.shape[2] == z
+
+
+def test_config_roundtrip_presets_and_errors():
+    for name in ("paper", "small", "paper-av2", "small-av2"):
+        cfg = FIMPConfig.preset(name)
+        assert FIMPConfig.from_dict(cfg.to_dict()) == cfg
+    paper, small, av2 = FIMPConfig.preset("paper"), FIMPConfig.preset("small"), FIMPConfig.preset("paper-av2")
+    assert (paper.hidden, paper.heads, paper.top_k, paper.num_zones, paper.dropout) == (128, 8, 10, 5, 0.1)
+    assert (paper.num_history, paper.num_future) == (20, 30) and small.hidden == 64
+    assert (av2.num_history, av2.num_future) == (50, 60)
+    with pytest.raises(ValueError, match="unknown FIMPConfig keys: hiden"):
+        FIMPConfig.from_dict({"hiden": 3})
+    with pytest.raises(ValueError, match="unknown FIMP preset"):
+        FIMPConfig.preset("huge")
+    with pytest.raises(ValueError, match="matching"):
+        FIMPConfig(matching="closest")
+
+
+def test_wrong_horizon_batch_is_refused():
+    model = _model(dataclasses.replace(TINY, num_history=50, num_future=60))
+    with pytest.raises(ValueError, match="20 history / 30 future"):
+        model(_batch(_scene(0, agents=3)))
