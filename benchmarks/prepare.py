@@ -214,7 +214,10 @@ def main() -> int:
         lines += ["", f"AV1 map: {r['map_lanes']} generated lanes parsed and indexed in {r['map_parse_s']} s "
                   f"(once per worker process; RSS after the map {r['rss_after_map_mib']} MiB)."]
     lines += ["", "Targets: AV1 >= 15 scenes/s per worker (train split < 30 min on 8 cores); "
-              "AV2 train split < 60 min on 8 cores (>= 6.94 scenes/s per worker).", ""]
+              "AV2 train split < 60 min on 8 cores (>= 6.94 scenes/s per worker).", "",
+              "Caveats: the AV1 scenes and map are generated (real PIT/MIA maps and busier sequences cost more "
+              "per scene); the AV2 copies of one scenario sit in the page cache, so disk reads of a real split "
+              "are not measured; the 2-core machine was shared with other jobs while this ran.", ""]
     (out / "prepare.md").write_text("\n".join(lines))
     print("\n".join(lines))
     return 0

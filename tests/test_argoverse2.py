@@ -156,6 +156,14 @@ def test_test_split_scenario(tmp_path: Path, table: pa.Table) -> None:
     assert len(s.agents) == 38 and s.agents.valid[:, :50].sum() == obs.num_rows
 
 
+def test_unpredictable_scored_track_becomes_context(tmp_path: Path, table: pa.Table) -> None:
+    # drop the SCORED track 139344 from step 48 on: it is no longer observed at the current step
+    gone = pc.and_(pc.equal(table["track_id"], "139344"), pc.greater_equal(table["timestep"], 48))
+    s = av2a.load_scenario(_copy_with(tmp_path, pc.filter(table, pc.invert(gone))))
+    a = s.agents
+    assert a.track_id[a.is_scored].tolist() == ["138951"] and "139344" in a.track_id.tolist()
+
+
 def test_unreadable_files(tmp_path: Path, table: pa.Table) -> None:
     # truncated parquet
     d = _copy_with(tmp_path / "a", table)

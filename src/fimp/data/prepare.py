@@ -294,6 +294,14 @@ def _work(task: tuple) -> dict:
     return part
 
 
+def _ignore_sigint() -> None:
+    # Ctrl-C goes to the whole process group: let only the parent handle it (it terminates
+    # the pool; finished shards stay, unfinished ones never got their final name)
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _rel(p: Path, root: Path) -> str:
     try:
         return str(p.relative_to(root))
@@ -416,7 +424,7 @@ def prepare(opts: PrepareOptions, log: Callable[[str], None] | None = None) -> d
             import multiprocessing as mp
 
             ctx = mp.get_context("spawn")  # no fork of a parent that may hold threads or torch
-            with ctx.Pool(min(opts.workers, len(todo))) as pool:
+            with ctx.Pool(min(opts.workers, len(todo)), initializer=_ignore_sigint) as pool:
                 try:
                     for res in pool.imap_unordered(_work, todo, chunksize=1):
                         consume(res)
@@ -427,6 +435,7 @@ def prepare(opts: PrepareOptions, log: Callable[[str], None] | None = None) -> d
         if bar is not None:
             bar.close()
     elapsed = time.perf_counter() - t0
+    skipped.sort(key=lambda d: d["path"])  # workers finish in any order
     summary = {
         "dataset": opts.dataset,
         "split": opts.split,
@@ -575,7 +584,7 @@ def format_summary(s: dict) -> str:
         f"  scenes: {s['num_scenes']}" + (f" (with future: {s['scenes_with_future']})" if "scenes_with_future" in s else ""),
         f"  agents per scene: mean {a['mean']:.1f}, max {a['max']}",
         f"  lane segments per scene: mean {ln['mean']:.1f}, max {ln['max']}",
-        f"  history/future steps: {s['num_history']}/{s['num_future']}",
+        f"  history/future steps: {','.join(map(str, s['num_history']))}/{','.join(map(str, s['num_future']))}",
         "  roles: " + ", ".join(f"{k} {v}" for k, v in s.get("roles", {}).items()),
         "  object types: " + ", ".join(f"{k} {v}" for k, v in s["object_types"].items()),
     ]
