@@ -160,7 +160,8 @@ def _stats_path(out: Path, job: ShardJob) -> Path:
 
 
 def _config(preset: Preset, seed: int, horizon: str) -> dict:
-    return {"preset": asdict(preset), "seed": int(seed), "horizon": horizon}
+    # through JSON, so that a config read back from sim-config.json compares equal (tuples -> lists)
+    return json.loads(json.dumps({"preset": asdict(preset), "seed": int(seed), "horizon": horizon}))
 
 
 def _check_out(out: Path, config: dict) -> None:
