@@ -88,6 +88,17 @@ def test_prepare_strict_and_missing_map(av1_root: Path, tmp_path: Path) -> None:
     assert s["num_scenes"] == 4 and s["map_dir"] == str(maps)
 
 
+def test_prepare_av1_test_split_reads_test_obs(tmp_path: Path) -> None:
+    root = tmp_path / "av1"
+    write_map(root / "map_files")
+    for k in (4, 9):
+        write_sequence(root / "test_obs" / "data" / f"{k}.csv", sequence_rows(num_steps=20, seed=k))
+    s = prepare(opts(root, tmp_path / "cache", split="test"))
+    assert s["num_scenes"] == 2 and s["scenes_with_future"] == 0
+    assert s["num_history"] == [20] and s["num_future"] == [30]
+    assert SceneCache(tmp_path / "cache").manifest["extra"]["split"] == "test"
+
+
 def _av2_split(tmp_path: Path, n: int) -> Path:
     import pyarrow as pa
     import pyarrow.parquet as pq

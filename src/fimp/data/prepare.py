@@ -201,7 +201,13 @@ def list_files(dataset: str, root: str | Path, split: str | None) -> list[Path]:
         cands = ([root / split] if split else []) + ([root] if not split or root.name == split else [])
         for d in cands:
             if d.is_dir():
-                dirs = [p for p in d.iterdir() if p.is_dir() and any(p.glob("scenario_*.parquet"))]
+                # one stat per scenario (a glob per folder is slow over 200 000 folders)
+                dirs = [
+                    Path(e.path)
+                    for e in os.scandir(d)
+                    if e.is_dir()
+                    and (os.path.exists(os.path.join(e.path, f"scenario_{e.name}.parquet")) or any(Path(e.path).glob("scenario_*.parquet")))
+                ]
                 if dirs:
                     return sorted(dirs, key=lambda p: p.name)
         raise PrepareError(
