@@ -98,10 +98,8 @@ def markdown_table(result: dict) -> str:
     header = "| metric | " + " | ".join(names) + (" | FIMP vs CV |" if {"fimp", "constant_velocity"} <= set(names) else "")
     sep = "|---|" + "---|" * len(names) + ("---|" if header.endswith("CV |") else "")
     lines = [f"Evaluated on {result['num_scenes']} scenes of `{result.get('data', '?')}`.", "", header, sep]
-    keys = [k for k, _ in TABLE_ROWS]
-    extra = sorted({k for m in models.values() for k in m} - set(keys) - {"num_scenes"})
     labels = dict(TABLE_ROWS)
-    for key in keys + extra:
+    for key in labels:  # the JSON holds every other key of the accumulator
         if not any(key in m for m in models.values()):
             continue
         row = f"| {labels.get(key, key)} | " + " | ".join(_fmt(models[nm].get(key)) for nm in names) + " |"

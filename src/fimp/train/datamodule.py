@@ -261,7 +261,17 @@ class FimpDataModule(L.LightningDataModule):
 
     def train_dataloader(self) -> DataLoader:
         loader = self._loader("train", True, self.batch_size)
-        self.train_batch_sampler = loader.batch_sampler  # the module sets skip_batches on resume
+        sampler = loader.batch_sampler
+        # resuming: Lightning creates this epoch's iterator before any epoch hook runs, so the
+        # position (epoch, batches already done) must be set here, from the checkpoint
+        module = self.trainer.lightning_module if getattr(self, "trainer", None) is not None else None
+        position = getattr(module, "resume_position", None)
+        if position is not None and len(sampler):
+            epoch, step = position
+            done = max(0, step - epoch * len(sampler))
+            sampler.set_epoch(epoch + done // len(sampler))
+            sampler.skip_batches = done % len(sampler)
+        self.train_batch_sampler = sampler
         return loader
 
     def val_dataloader(self) -> DataLoader:

@@ -163,21 +163,22 @@ class FimpLightningModule(L.LightningModule):
         self._running_loss: float | None = None
         self._val_acc: Any = None
         self._last_batch_ids: list[str] = []
+        #: (epoch, global_step) of the checkpoint being resumed; read by the data module so the
+        #: resumed epoch continues with the same data order, after the batches already consumed
+        self.resume_position: tuple[int, int] | None = None
 
     # ---- forward -------------------------------------------------------------------------
     def forward(self, batch: Batch) -> Any:
         return self.model(batch)
 
     # ---- training ------------------------------------------------------------------------
-    def on_train_start(self) -> None:
-        # resuming in the middle of an epoch: skip the batches that epoch already consumed
-        dm = getattr(self.trainer, "datamodule", None)
-        sampler = getattr(dm, "train_batch_sampler", None)
-        if sampler is None:
-            return
-        done = int(self.trainer.fit_loop.epoch_loop.batch_progress.current.completed)
-        if 0 < done < len(sampler):
-            sampler.skip_batches = done
+    def on_train_epoch_start(self) -> None:
+        # the data order of epoch e depends only on (seed, e); the iterator of this epoch is
+        # created after this hook (epoch > 0) or by the data module (first / resumed epoch)
+        sampler = getattr(getattr(self.trainer, "datamodule", None), "train_batch_sampler", None)
+        if sampler is not None:
+            sampler.set_epoch(self.current_epoch)
+        self.resume_position = None
 
     def on_train_batch_start(self, batch: Batch, batch_idx: int) -> None:
         step_seed = (self.seed * 1_000_003 + int(self.global_step) * max(1, self.trainer.world_size) + self.global_rank) % (2**63)
@@ -278,6 +279,7 @@ class FimpLightningModule(L.LightningModule):
         checkpoint["fimp"] = self.checkpoint_meta()
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
+        self.resume_position = (int(checkpoint.get("epoch", 0)), int(checkpoint.get("global_step", 0)))
         meta = checkpoint.get("fimp")
         if not meta or meta.get("format") != CHECKPOINT_FORMAT:
             raise ValueError("this checkpoint was not written by `fimp train`")
