@@ -242,7 +242,7 @@ def _summary(out: Path, jobs: list[ShardJob], config: dict, wall_s: float, versi
         "agents_per_scene": _pct(agents),
         "lanes_per_scene": _pct(lanes),
         "focal_categories": {c: round(cats[c] / max(total, 1), 4) for c in CATEGORIES},
-        "focal_primary_category": {c: round(prim[c] / max(total, 1), 4) for c in ("turning", "braking", "queue",
+        "focal_primary_category": {c: round(prim[c] / max(total, 1), 4) for c in ("queue", "braking", "turning",
                                                                                  "junction", "following")},
         "object_types": {k: round(v / max(n_agents, 1), 4) for k, v in sorted(otypes.items())},
         "scenes_without_av": round(no_av / max(total, 1), 4),

@@ -3,8 +3,12 @@
 Windows of ``num_history + num_future`` steps are taken every ``stride`` steps. In each
 window, focal candidates are vehicles observed over all steps that move more than 2 m and
 have another agent within 30 m at the current step; each candidate is tagged with the
-interaction categories it shows (near a junction, queueing, turning, braking, following).
-The best-scoring candidates at least ``focal_spacing`` metres apart become focal agents.
+interaction categories it shows: ``junction`` (drives through a real junction), ``queue``
+(below 1 m/s with an agent 0.5-15 m ahead), ``turning`` (heading changes by more than 30
+degrees), ``braking`` (decelerates harder than 2 m/s^2 over 0.5 s), else ``following`` (only
+the neighbour within 30 m). Reacting to others (queue, braking) scores 1, the map (junction,
+turning) 0.5, plus a random term of up to 0.3; the best-scoring candidates at least
+``focal_spacing`` metres apart become focal agents.
 
 A scene holds every agent with a valid history step that comes within ``radius`` of the
 focal's current position during the window, and every lane segment whose midpoint lies
@@ -30,7 +34,7 @@ __all__ = ["SliceConfig", "SliceStats", "slice_scenes", "CATEGORIES", "MAX_STEP_
 #: the longest distance an agent may move in one 0.1 s step (45 m/s); longer is a teleport
 MAX_STEP_M = 4.5
 CATEGORIES = ("junction", "queue", "turning", "braking", "following")
-_PRIMARY_ORDER = ("turning", "braking", "queue", "junction", "following")
+_PRIMARY_ORDER = ("queue", "braking", "turning", "junction", "following")
 _FOCAL_TYPES = (int(ObjectType.VEHICLE), int(ObjectType.BUS))
 
 
@@ -162,7 +166,10 @@ def slice_scenes(
         if len(cand) == 0:
             continue
         cats = _categories(tracks, cand, present, s, e, cur, junction_tree)
-        score = cats.sum(axis=1) + 0.1 * np.minimum(neigh[cand], 5) / 5 + rng.uniform(0, 0.05, len(cand))
+        # reacting to other agents (queueing, braking) ranks first, then the map (junction, turn);
+        # the random term keeps the mix of focal behaviours close to that of the candidates
+        score = (1.0 * (cats[:, 1] | cats[:, 3]) + 0.5 * (cats[:, 0] | cats[:, 2])
+                 + 0.1 * np.minimum(neigh[cand], 5) / 5 + rng.uniform(0, 0.3, len(cand)))
         order = cand[np.argsort(-score, kind="stable")]
         cat_of = {int(r): cats[i] for i, r in enumerate(cand)}
         chosen: list[int] = []
