@@ -50,22 +50,29 @@ def main() -> int:
     threads = args.threads or sorted({1, os.cpu_count() or 1})
     rows = []
     t_start = time.time()
+    plan = []
     for preset in args.presets:
         for th in threads:
             for n in args.agents:
-                train = 0 if args.quick or n != 30 else args.train_batch
-                cli = [
-                    "--preset", preset, "--agents", str(n), "--lanes", "400", "--batch", "1",
-                    "--threads", str(th), "--train-batch", str(train), "--train-runs", str(args.train_runs),
-                    "--device", args.device,
-                ]
-                print(f"[{time.time() - t_start:6.0f}s] {preset} agents={n} threads={th} train_batch={train}", flush=True)
-                rows.append(_bench(cli, timeout=3600))
-                r = rows[-1]
-                msg = f"    latency {r['latency_ms']['median']:.1f} ms (p90 {r['latency_ms']['p90']:.1f})"
-                if "train_step_ms" in r:
-                    msg += f", train step {r['train_step_ms']['median'] / 1000:.2f} s"
-                print(msg, flush=True)
+                plan.append((preset, n, th, 0 if args.quick or n != 30 else args.train_batch, True))
+        if not args.quick and 1 in threads:
+            # the same 1-thread training row with glibc's default allocator settings
+            plan.append((preset, 30, 1, args.train_batch, False))
+    for preset, n, th, train, tune in plan:
+        cli = [
+            "--preset", preset, "--agents", str(n), "--lanes", "400", "--batch", "1",
+            "--threads", str(th), "--train-batch", str(train), "--train-runs", str(args.train_runs),
+            "--device", args.device,
+        ]
+        if not tune:
+            cli.append("--no-malloc-tune")
+        print(f"[{time.time() - t_start:6.0f}s] {preset} agents={n} threads={th} train_batch={train} malloc_tune={tune}", flush=True)
+        rows.append(_bench(cli, timeout=3600))
+        r = rows[-1]
+        msg = f"    latency {r['latency_ms']['median']:.1f} ms (p90 {r['latency_ms']['p90']:.1f}, cpu {r['latency_cpu_ms']['median']:.1f})"
+        if "train_step_ms" in r:
+            msg += f", train step {r['train_step_ms']['median'] / 1000:.2f} s (cpu {r['train_step_cpu_ms']['median'] / 1000:.2f} s)"
+        print(msg, flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     meta = {"machine": rows[0]["machine"] if rows else "", "torch_version": rows[0]["torch_version"] if rows else ""}
     (args.out / "latency.json").write_text(json.dumps({"meta": meta, "results": rows}, indent=2) + "\n")
@@ -76,24 +83,31 @@ def main() -> int:
         "Forward: batch 1, eval, median / p90 of 20 calls after 3 warm-up calls. Train step: batch 32,",
         "forward + backward + AdamW, median of the timed steps after one warm-up step.",
         "",
-        "| preset | params | agents | threads | forward ms (median / p90) | target ms | train step s | target s | peak RSS MB |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| preset | params | agents | threads | malloc tuned | forward ms (median / p90) | forward CPU ms | target ms "
+        "| train step s | train step CPU s | target s | peak RSS MB |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         tgt = TARGETS.get(r["preset"], (None, None))
-        one = r["threads"] == 1 and args.device == "cpu"
-        train = f"{r['train_step_ms']['median'] / 1000:.2f}" if "train_step_ms" in r else "-"
+        one = r["threads"] == 1 and args.device == "cpu" and r["agents"] == 30
+        has_train = "train_step_ms" in r
+        train = f"{r['train_step_ms']['median'] / 1000:.2f}" if has_train else "-"
+        train_cpu = f"{r['train_step_cpu_ms']['median'] / 1000:.2f}" if has_train else "-"
         lines.append(
             f"| {r['preset']} | {r['params'] / 1e6:.2f} M | {r['agents']} | {r['threads']} | "
-            f"{r['latency_ms']['median']:.1f} / {r['latency_ms']['p90']:.1f} | "
-            f"{tgt[0] if one and r['agents'] == 30 and tgt[0] else '-'} | {train} | "
-            f"{tgt[1] / 1000 if one and 'train_step_ms' in r and tgt[1] else '-'} | {r['peak_memory_mb']:.0f} |"
+            f"{'yes' if r.get('malloc_tuned') else 'no'} | "
+            f"{r['latency_ms']['median']:.1f} / {r['latency_ms']['p90']:.1f} | {r['latency_cpu_ms']['median']:.1f} | "
+            f"{tgt[0] if one and tgt[0] else '-'} | {train} | {train_cpu} | "
+            f"{tgt[1] / 1000 if one and has_train and tgt[1] else '-'} | {r['peak_memory_mb']:.0f} |"
         )
     lines += [
         "",
         "Targets: HiVT (the paper's baseline, official code, same sizes) measured on this machine kind",
         "with 1 thread; they apply to the 30-agent, 1-thread rows. The development machine is shared",
-        "with other jobs, so timings vary by 20% or more between runs.",
+        "with other jobs, so wall times vary by 20% or more between runs; the CPU-time columns count",
+        "only this process's time (closer to what an idle machine gives). 'malloc tuned': glibc",
+        "mmap/trim thresholds raised (fimp.commands.bench.tune_glibc_malloc), which removes the page",
+        "faults of re-allocating large activations every training step.",
     ]
     (args.out / "latency.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out / 'latency.json'} and {args.out / 'latency.md'}")

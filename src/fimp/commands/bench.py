@@ -20,7 +20,28 @@ import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ["register", "run_benchmark", "machine_description"]
+__all__ = ["register", "run_benchmark", "machine_description", "tune_glibc_malloc"]
+
+
+def tune_glibc_malloc() -> bool:
+    """Keep freed large blocks in the process instead of returning them to the OS (glibc only).
+
+    By default glibc serves every allocation above 32 MB with a fresh ``mmap`` and unmaps it on
+    free, so a CPU training step page-faults (and the kernel zeroes) every large activation
+    again on each step. Raising ``M_MMAP_THRESHOLD`` / ``M_TRIM_THRESHOLD`` removes most of
+    that system time (about 10-15% of a batch-32 training step here); it is what tcmalloc or
+    jemalloc would give. Returns True when applied.
+    """
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        m_trim_threshold, m_mmap_threshold = -1, -3
+        ok = libc.mallopt(m_mmap_threshold, 1 << 30) == 1
+        return bool(ok and libc.mallopt(m_trim_threshold, 1 << 34) == 1)
+    except (OSError, AttributeError):
+        return False
 
 
 def machine_description() -> str:
@@ -56,8 +77,14 @@ def run_benchmark(
     device: str = "cpu",
     seed: int = 0,
     overrides: dict[str, Any] | None = None,
+    malloc_tune: bool = True,
 ) -> dict[str, Any]:
-    """Measure one configuration; returns the JSON-able result dict (see the module docstring)."""
+    """Measure one configuration; returns the JSON-able result dict (see the module docstring).
+
+    Times are wall-clock; ``*_cpu_ms`` are this process's CPU time for the same calls (on a
+    shared machine wall time also counts the time other processes held the core).
+    """
+    tuned = tune_glibc_malloc() if malloc_tune and not device.startswith("cuda") else False
     import torch
 
     from fimp.data.features import collate, scene_to_features
@@ -89,15 +116,17 @@ def run_benchmark(
     params = sum(p.numel() for p in model.parameters())
     data = scenes(batch)
     times: list[float] = []
+    cpu: list[float] = []
     with torch.no_grad():
         for _ in range(warmup):
             model(data)
         sync()
         for _ in range(runs):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             model(data)
             sync()
             times.append((time.perf_counter() - t0) * 1000.0)
+            cpu.append((time.process_time() - c0) * 1000.0)
     result: dict[str, Any] = {
         "preset": preset,
         "overrides": overrides or {},
@@ -113,16 +142,19 @@ def run_benchmark(
             "min": min(times),
             "runs": runs,
         },
+        "latency_cpu_ms": {"median": statistics.median(cpu), "p90": _percentile(cpu, 0.9)},
         "latency_ms_per_scene": statistics.median(times) / batch,
+        "malloc_tuned": tuned,
     }
     if train_batch > 0:
         tdata = scenes(train_batch)
         model.train()
         opt = torch.optim.AdamW(model.parameters(), lr=5e-4, weight_decay=1e-4)
         steps: list[float] = []
+        steps_cpu: list[float] = []
         for k in range(1 + train_runs):
             sync()
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             losses = model.loss(model(tdata), tdata)
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
@@ -130,8 +162,10 @@ def run_benchmark(
             sync()
             if k > 0:  # the first step warms up allocators and AdamW state
                 steps.append((time.perf_counter() - t0) * 1000.0)
+                steps_cpu.append((time.process_time() - c0) * 1000.0)
         result["train_batch"] = train_batch
         result["train_step_ms"] = {"median": statistics.median(steps), "min": min(steps), "runs": train_runs}
+        result["train_step_cpu_ms"] = {"median": statistics.median(steps_cpu), "min": min(steps_cpu)}
     result["peak_memory_mb"] = (
         torch.cuda.max_memory_allocated(dev) / 2**20 if cuda else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     )
@@ -177,6 +211,7 @@ def _handler(args: argparse.Namespace) -> int:
             train_runs=args.train_runs,
             device=args.device,
             overrides=overrides,
+            malloc_tune=not args.no_malloc_tune,
         )
     except (ValueError, TypeError) as e:
         raise UserError(str(e)) from None
@@ -207,6 +242,9 @@ def register(sub) -> None:
     p.add_argument("--train-runs", type=int, default=3, help="timed training steps (after one warm-up step)")
     p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default cpu)")
     p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override a FIMPConfig field (repeatable)")
+    p.add_argument(
+        "--no-malloc-tune", action="store_true", help="keep glibc's default mmap/trim thresholds (see tune_glibc_malloc)"
+    )
     p.add_argument("--json", metavar="PATH", help="also write the result to this JSON file")
     p.add_argument("--quiet", action="store_true", help="do not print the JSON result")
     p.set_defaults(func=_handler)
