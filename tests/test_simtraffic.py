@@ -252,6 +252,7 @@ def test_generate_writes_splits_summary_and_resumes(tmp_path):
     mtime = shard.stat().st_mtime_ns
     s2 = generate(out, TINY, scenes=6, workers=1, seed=5, progress=False)  # resumes: nothing to redo
     assert shard.stat().st_mtime_ns == mtime and s2["scenes"] == s["scenes"]
+    assert s2["generation_time_s"]["wall"] == s["generation_time_s"]["wall"] > 0
     with pytest.raises(SimError, match="other settings"):
         generate(out, TINY, scenes=6, workers=1, seed=6, progress=False)
 

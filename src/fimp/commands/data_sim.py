@@ -59,7 +59,7 @@ def run_sim(args: argparse.Namespace) -> int:
     print(
         f"{sc['total']} scenes (train {sc['train']}, val {sc['val']}, test {sc['test']}) in {args.out}; "
         f"{s['shards']['written']}/{s['shards']['planned']} networks, {len(s['shards']['skipped'])} skipped; "
-        f"{t['last_run_wall']:.1f} s; {s['disk_mb']:.1f} MB; agents/scene median {s['agents_per_scene']['p50']:.0f}, "
+        f"{t['last_run_wall']:.1f} s (dataset total {t['wall']:.1f} s); {s['disk_mb']:.1f} MB; agents/scene median {s['agents_per_scene']['p50']:.0f}, "
         f"lanes/scene median {s['lanes_per_scene']['p50']:.0f}; summary: {args.out}/summary.json"
     )
     return 0

@@ -195,7 +195,7 @@ def _pct(values: list[int]) -> dict:
             "p90": float(np.percentile(a, 90)), "max": int(a.max())}
 
 
-def _summary(out: Path, jobs: list[ShardJob], config: dict, wall_s: float, version: str) -> dict:
+def _summary(out: Path, jobs: list[ShardJob], config: dict, wall_s: float, version: str, did_work: bool) -> dict:
     per_split = {s: 0 for s in SPLITS}
     agents, lanes, skipped = [], [], []
     cats, prim, otypes, kinds = Counter(), Counter(), Counter(), Counter()
@@ -248,7 +248,8 @@ def _summary(out: Path, jobs: list[ShardJob], config: dict, wall_s: float, versi
         "scenes_without_av": round(no_av / max(total, 1), 4),
         "teleports": teleports,
         "scenes_dropped_for_teleports": dropped,
-        "generation_time_s": {"last_run_wall": round(wall_s, 2), "sum_over_shards": round(shard_time, 2),
+        "generation_time_s": {"wall": round(_previous_wall(out) + (wall_s if did_work else 0.0), 2),
+                              "last_run_wall": round(wall_s, 2), "sum_over_shards": round(shard_time, 2),
                               "stages_sum": {k: round(v, 2) for k, v in stage.items()}},
         "disk_mb": round(disk / 1e6, 3),
         "kb_per_scene": round(disk / 1e3 / max(total, 1), 3),
@@ -337,9 +338,17 @@ def generate(
             raise SimError(f"split {s}: every network was skipped (gridlock or no valid scenario); see "
                            f"{out / s}/stats-*.json")
         writers[s].finalize(extra={"generator": "fimp.data.simtraffic", **config, "split": s})
-    summary = _summary(out, jobs, config, time.perf_counter() - t0, version)
+    summary = _summary(out, jobs, config, time.perf_counter() - t0, version, did_work=bool(todo))
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     return summary
+
+
+def _previous_wall(out: Path) -> float:
+    """Wall time of the earlier runs into ``out`` that finished (a resumed dataset adds them up)."""
+    try:
+        return float(json.loads((out / "summary.json").read_text())["generation_time_s"]["wall"])
+    except (OSError, KeyError, TypeError, ValueError):
+        return 0.0
 
 
 def _is_skipped(out: Path, job: ShardJob) -> bool:
