@@ -433,3 +433,25 @@ def test_wrong_horizon_batch_is_refused():
     model = _model(dataclasses.replace(TINY, num_history=50, num_future=60))
     with pytest.raises(ValueError, match="20 history / 30 future"):
         model(_batch(_scene(0, agents=3)))
+
+
+def test_cross_attention_equals_standard_multihead_attention():
+    """The query-side absorption of the K/V projections is exact standard MHA."""
+    torch.manual_seed(2)
+    blk = CrossAttentionBlock(16, 4, 2, 0.0).eval()
+    proj = torch.nn.Linear(16, 16)
+    x, hidden = torch.randn(3, 2, 16), torch.randn(3, 6, 16)
+    mask = torch.rand(3, 6) > 0.3
+    mask[:, 0] = True
+    y = blk(x, hidden, mask, proj)
+    with torch.no_grad():
+        keys = proj(hidden)
+        k, v = blk.kv(keys).chunk(2, -1)
+        q = blk.q(blk.norm_q(x))
+        qh, kh, vh = q.reshape(3, 2, 4, 4), k.reshape(3, 6, 4, 4), v.reshape(3, 6, 4, 4)
+        logit = torch.einsum("rqhd,rkhd->rhqk", qh, kh) / 2.0
+        logit = logit.masked_fill(~mask[:, None, None, :], float("-inf"))
+        msg = torch.einsum("rhqk,rkhd->rqhd", torch.softmax(logit, -1), vh).reshape(3, 2, 16)
+        z = x + blk.out(msg)
+        want = z + blk.ffn(blk.norm2(z))
+    _close(y, want, atol=1e-5)

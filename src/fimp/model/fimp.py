@@ -159,8 +159,10 @@ class TemporalAttention(nn.Module):
 class LaneEncoder(nn.Module):
     """Eq. 7: L_iw = MLP([l_start, l_end - l_start, attr]) in agent frame i, gathered per agent.
 
-    Each agent gets only the lanes of its region, padded to the largest count in the batch, so
-    the cost is sum over agents of (lanes in region), not N x L.
+    Each agent gets only the lanes of its regions, padded to the largest count in the batch, so
+    the cost is sum over agents of (lanes in region), not N x L. The history and future regions
+    share one gathered set (the history region is a subset of the future one by default); each
+    attention gets its own mask over it.
     """
 
     def __init__(self, cfg: FIMPConfig) -> None:
@@ -180,27 +182,33 @@ class LaneEncoder(nn.Module):
         vec: torch.Tensor,
         attr: torch.Tensor,
         lane_ok: torch.Tensor,
-        radius: float,
-        shift: float,
-    ) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """Hidden lane features [A, K, C] (before the MLP's last Linear, see ``out_proj``) and mask
-        [A, K] of the lanes within the region, or None if there is none.
+        regions: list[tuple[float, float]],
+    ) -> tuple[torch.Tensor, list[torch.Tensor]] | None:
+        """Gather, per agent, the lanes of the union of ``regions`` and embed them once.
 
         Args:
             start, vec: [A, L, 2] lane start and direction in each agent's frame.
             attr: [A, L, S] one-hot lane attributes (a view of the scene's lanes).
             lane_ok: [A, L] real lanes of the agent's scene.
+            regions: (radius, forward shift) per consumer (history / future region).
+        Returns:
+            hidden lane features [A, K, C] (before the MLP's last Linear, see ``out_proj``)
+            and one mask [A, K] per region, or None when no agent has any lane.
         """
         a = start.shape[0]
-        near = lane_neighbours(start[:, None], vec[:, None], lane_ok.new_ones(a, 1), lane_ok, radius, shift)[:, 0]
-        k = int(near.sum(-1).max()) if a else 0
+        ones = lane_ok.new_ones(a, 1)
+        near = [lane_neighbours(start[:, None], vec[:, None], ones, lane_ok, r, sh)[:, 0] for r, sh in regions]
+        union = near[0]
+        for m in near[1:]:
+            union = union | m
+        k = int(union.sum(-1).max()) if a else 0
         if k == 0:
             return None
-        idx = torch.sort(near.to(torch.uint8), dim=-1, descending=True, stable=True).indices[:, :k]
+        idx = torch.sort(union.to(torch.uint8), dim=-1, descending=True, stable=True).indices[:, :k]
         rows = torch.arange(a, device=start.device)[:, None]
         feats = torch.cat([start[rows, idx], vec[rows, idx], attr[rows, idx]], -1)
         # the last Linear of the MLP is folded into each attention's K/V projection
-        return self.mlp.net[:-1](feats), near[rows, idx]
+        return self.mlp.net[:-1](feats), [m[rows, idx] for m in near]
 
     @property
     def out_proj(self) -> nn.Linear:
@@ -304,15 +312,25 @@ class FIMP(nn.Module):
             attr = self.lane_encoder.onehot(batch.lane_attr)[bi]
             lane_ok = batch.lane_mask[bi]
 
+        # lanes of the history and future regions, gathered and embedded once (Eq. 7)
+        lanes = lane_masks = None
+        if cfg.history_agent_lane or cfg.future_agent_lane:
+            regions = []
+            if cfg.history_agent_lane:
+                regions.append((cfg.lane_radius, 0.0))
+            if cfg.future_agent_lane:
+                regions.append((cfg.future_lane_radius, cfg.future_lane_shift))
+            got = self.lane_encoder(start, vec, attr, lane_ok, regions)
+            if got is not None:
+                lanes, lane_masks = got
+
         # 2. history agent-lane -> H^L
         x = h
-        if cfg.history_agent_lane:
-            lanes = self.lane_encoder(start, vec, attr, lane_ok, cfg.lane_radius, 0.0)
-            if lanes is not None:
-                xq = x[:, None]
-                for layer in self.history_lane:
-                    xq = layer(xq, *lanes, self.lane_encoder.out_proj)
-                x = xq[:, 0]
+        if cfg.history_agent_lane and lanes is not None:
+            xq = x[:, None]
+            for layer in self.history_lane:
+                xq = layer(xq, lanes, lane_masks[0], self.lane_encoder.out_proj)
+            x = xq[:, 0]
 
         # 3. history agent-agent -> H~ (dense scenes)
         geom = _pair_geometry(batch.pos, batch.heading)  # [B, N, N, 4]
@@ -327,11 +345,9 @@ class FIMP(nn.Module):
         fm = self.projection(x)
 
         # 5. future agent-lane over the future region
-        if cfg.future_agent_lane:
-            lanes = self.lane_encoder(start, vec, attr, lane_ok, cfg.future_lane_radius, cfg.future_lane_shift)
-            if lanes is not None:
-                for layer in self.future_lane:
-                    fm = layer(fm, *lanes, self.lane_encoder.out_proj)
+        if cfg.future_agent_lane and lanes is not None:
+            for layer in self.future_lane:
+                fm = layer(fm, lanes, lane_masks[-1], self.lane_encoder.out_proj)
 
         # 6. GRU_1: h0 = H, input F^m repeated Z times -> F^{m,z} [A, M, Z, C]
         fm_rows = fm.reshape(a * m, c)

@@ -140,21 +140,36 @@ class CrossAttentionBlock(nn.Module):
     def forward(
         self, x: torch.Tensor, keys: torch.Tensor, key_mask: torch.Tensor, key_proj: nn.Linear | None = None
     ) -> torch.Tensor:
-        """``key_proj``: when given, ``keys`` are the hidden layer of the key MLP and ``key_proj``
+        """Args: x [R, Q, C] queries, keys [R, K, C_k] key inputs, key_mask [R, K].
+
+        ``key_proj``: when given, ``keys`` are the hidden layer of the key MLP and ``key_proj``
         its last Linear; it is folded into the K/V projection (``W_kv (W x + b) = (W_kv W) x +
-        W_kv b``), which is exact and saves one C x C matmul per key."""
+        W_kv b``).
+
+        The K/V projections are *absorbed* into the queries instead of being applied to the
+        keys: per head, ``q.(W_k l + b_k) = (W_k^T q).l + const`` (the constant cancels in the
+        softmax) and ``sum_j a_j (W_v l_j + b_v) = W_v (sum_j a_j l_j) + b_v``. The result is
+        exactly standard multi-head attention, but no [R, K, 2C] key/value tensor is built:
+        with Q = 1..6 queries and hundreds of lanes per agent this is several times cheaper
+        in time and memory.
+        """
+        r, nq, c = x.shape
+        h, d = self.heads, c // self.heads
         has = key_mask.any(-1)  # [R]
         # rows without keys attend to everything (finite result) and are then discarded
         mask = key_mask | ~has[:, None]
-        q = _split_heads(self.q(self.norm_q(x)), self.heads)
-        if key_proj is None:
-            kv = self.kv(keys)
-        else:
-            kv = F.linear(keys, self.kv.weight @ key_proj.weight, self.kv.weight @ key_proj.bias + self.kv.bias)
-        k, v = (_split_heads(t, self.heads) for t in kv.chunk(2, dim=-1))
-        a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])
+        w, bias = self.kv.weight, self.kv.bias
+        if key_proj is not None:
+            w, bias = w @ key_proj.weight, w @ key_proj.bias + bias
+        ck = w.shape[1]
+        wk, wv = w[:c].reshape(h, d, ck), w[c:].reshape(h, d, ck)
+        q = self.q(self.norm_q(x)).reshape(r, nq, h, d)
+        qt = torch.einsum("rqhd,hdk->rhqk", q, wk).reshape(r, 1, h * nq, ck)
+        kk = keys[:, None]
+        ctx = F.scaled_dot_product_attention(qt, kk, kk, attn_mask=mask[:, None, None, :], scale=1.0 / math.sqrt(d))
+        o = torch.einsum("rhqk,hdk->rqhd", ctx.reshape(r, h, nq, ck), wv).reshape(r, nq, c) + bias[c:]
         keep = has.to(x.dtype)[:, None, None]
-        y = x + self.drop(self.out(_merge_heads(a)))
+        y = x + self.drop(self.out(o))
         y = y + self.drop(self.ffn(self.norm2(y)))
         return x + keep * (y - x)
 
