@@ -168,10 +168,9 @@ class CrossAttentionBlock(nn.Module):
         kk = keys[:, None]
         ctx = F.scaled_dot_product_attention(qt, kk, kk, attn_mask=mask[:, None, None, :], scale=1.0 / math.sqrt(d))
         o = torch.einsum("rhqk,hdk->rqhd", ctx.reshape(r, h, nq, ck), wv).reshape(r, nq, c) + bias[c:]
-        keep = has.to(x.dtype)[:, None, None]
         y = x + self.drop(self.out(o))
         y = y + self.drop(self.ffn(self.norm2(y)))
-        return x + keep * (y - x)
+        return torch.where(has[:, None, None], y, x)
 
 
 class PairAttentionBlock(nn.Module):
@@ -207,8 +206,12 @@ class PairAttentionBlock(nn.Module):
         b, g, n, c = x.shape
         h, d = self.heads, c // self.heads
         q = _split_heads(self.q(self.norm_q(x)), h)  # [B, G, h, N, d]
-        ks, vs = (_split_heads(t, h) for t in self.kv(self.src(x)).chunk(2, dim=-1))  # [B, G, h, N, d]
-        kr, vr = F.linear(self.rel(rel), self.kv.weight).chunk(2, dim=-1)  # [B, N, N, C] each
+        # the last Linear of both key MLPs is folded into the K/V projection (exact)
+        w, src_out, rel_out = self.kv.weight, self.src.net[-1], self.rel.net[-1]
+        kv_src = F.linear(self.src.net[:-1](x), w @ src_out.weight, w @ src_out.bias + self.kv.bias)
+        ks, vs = (_split_heads(t, h) for t in kv_src.chunk(2, dim=-1))  # [B, G, h, N, d]
+        kv_rel = F.linear(self.rel.net[:-1](rel), w @ rel_out.weight, w @ rel_out.bias)
+        kr, vr = kv_rel.chunk(2, dim=-1)  # [B, N, N, C] each
         kr = kr.reshape(b, n, n, h, d)
         vr = vr.reshape(b, n, n, h, d)
         logits = q @ ks.transpose(-1, -2) + torch.einsum("bghid,bijhd->bghij", q, kr)
@@ -222,5 +225,4 @@ class PairAttentionBlock(nn.Module):
         msg = att @ vs + torch.einsum("bghij,bijhd->bghid", att, vr)  # [B, G, h, N, d]
         y = x + self.drop(self.out(_merge_heads(msg)))
         y = y + self.drop(self.ffn(self.norm2(y)))
-        keep = has.to(x.dtype)[..., None]
-        return x + keep * (y - x)
+        return torch.where(has[..., None], y, x)
