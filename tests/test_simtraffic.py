@@ -305,3 +305,19 @@ def test_gridlock_detection(tmp_path):
     check_gridlock(replace(st, teleports=3), max_vehicles=200)  # a few teleports are fine
     with pytest.raises(GridlockError, match="could be inserted"):
         check_gridlock(replace(st, teleports=0, inserted=10), max_vehicles=200)
+
+
+def test_pedestrians_and_cyclists_on_a_network_with_sidewalks(tmp_path):
+    job = plan_shards(replace(TINY, peds_bikes_share=1.0, scenes=12), 20, 30, 3, tmp_path)[0]
+    res = run_shard(job)
+    assert res.skipped is None and res.stats["network"]["peds_bikes"]
+    types = np.concatenate([s.agents.object_type for s in res.scenes])
+    assert (types == ObjectType.PEDESTRIAN).any() and (types == ObjectType.CYCLIST).any()
+    for s in res.scenes:
+        a = s.agents
+        assert a.object_type[s.focal_index] == ObjectType.VEHICLE
+        for kind, limit in ((ObjectType.PEDESTRIAN, 1.0), (ObjectType.CYCLIST, 1.0)):
+            m = a.object_type == kind
+            both = a.valid[m][:, 1:] & a.valid[m][:, :-1]
+            step = np.hypot(*(a.position[m][:, 1:] - a.position[m][:, :-1]).transpose(2, 0, 1))
+            assert step[both].max(initial=0) < limit, (s.scene_id, kind)
