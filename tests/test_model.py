@@ -463,3 +463,16 @@ def test_cross_attention_equals_standard_multihead_attention():
         z = x + blk.out(msg)
         want = z + blk.ffn(blk.norm2(z))
     _close(y, want, atol=1e-5)
+
+
+def test_zone_gru_equals_nn_gru_on_repeated_inputs():
+    from fimp.model.fimp import zone_gru
+
+    torch.manual_seed(3)
+    gru = torch.nn.GRU(8, 8, batch_first=True)
+    x, h0 = torch.randn(4, 3, 8), torch.randn(4, 8)
+    want = gru(x.repeat_interleave(2, 1), h0[None])[0]
+    with torch.no_grad():
+        got = zone_gru(gru, x, h0, 2)  # the loop path
+    _close(got, want, atol=1e-6)
+    _close(zone_gru(gru, x, h0, 2), want, atol=1e-6)  # the autograd path

@@ -30,7 +30,7 @@ from fimp.data.geometry import agent_neighbours, lane_neighbours, lanes_in_agent
 from fimp.model.config import FIMPConfig
 from fimp.model.layers import MLP, CrossAttentionBlock, MultiMLP, PairAttentionBlock, SelfAttentionBlock
 
-__all__ = ["FIMP", "FIMPOutput", "pairwise_affinity", "select_topk", "candidate_mask"]
+__all__ = ["FIMP", "FIMPOutput", "pairwise_affinity", "select_topk", "candidate_mask", "zone_gru"]
 
 _LANE_IN = 4 + sum(LANE_ATTR_CARDINALITY)  # start (2), end - start (2), one-hot attributes
 
@@ -108,6 +108,33 @@ def select_topk(score: torch.Tensor, allowed: torch.Tensor, k: int) -> tuple[tor
     sel = torch.isfinite(val)
     mask = torch.zeros(score.shape, dtype=torch.bool, device=score.device).scatter(-1, idx, sel)
     return mask, idx.masked_fill(~sel, -1)
+
+
+def zone_gru(gru: nn.GRU, inputs: torch.Tensor, h0: torch.Tensor, repeat: int) -> torch.Tensor:
+    """Run a 1-layer GRU over ``inputs`` [R, S, C], each step repeated ``repeat`` times.
+
+    Equals ``gru(inputs.repeat_interleave(repeat, 1), h0[None])[0]`` ([R, S * repeat, C]). Without
+    autograd the input projection is computed once per distinct input (S instead of
+    S * repeat times) in a plain loop, which is faster on CPU; with autograd ``nn.GRU`` itself
+    runs (its fused backward is the faster one).
+    """
+    if torch.is_grad_enabled() or gru.num_layers != 1 or gru.bidirectional or not gru.batch_first:
+        seq = inputs.repeat_interleave(repeat, dim=1) if repeat > 1 else inputs
+        return gru(seq, h0[None].contiguous())[0]
+    gi = F.linear(inputs, gru.weight_ih_l0, gru.bias_ih_l0)  # [R, S, 3C]
+    w_hh, b_hh = gru.weight_hh_l0, gru.bias_hh_l0
+    h = h0
+    out = []
+    for s in range(inputs.shape[1]):
+        i_r, i_z, i_n = gi[:, s].chunk(3, -1)
+        for _ in range(repeat):
+            h_r, h_z, h_n = F.linear(h, w_hh, b_hh).chunk(3, -1)
+            r = torch.sigmoid(i_r + h_r)
+            z = torch.sigmoid(i_z + h_z)
+            n = torch.tanh(i_n + r * h_n)
+            h = n + z * (h - n)
+            out.append(h)
+    return torch.stack(out, 1)
 
 
 class MotionEncoder(nn.Module):
@@ -351,8 +378,8 @@ class FIMP(nn.Module):
 
         # 6. GRU_1: h0 = H, input F^m repeated Z times -> F^{m,z} [A, M, Z, C]
         fm_rows = fm.reshape(a * m, c)
-        h0 = h[:, None].expand(a, m, c).reshape(1, a * m, c).contiguous()
-        fz, _ = self.gru1(fm_rows[:, None].expand(a * m, z, c), h0)
+        h0 = h[:, None].expand(a, m, c).reshape(a * m, c)
+        fz = zone_gru(self.gru1, fm_rows[:, None], h0, z)
 
         # 7. future agent-agent interaction per (m, z), dense scenes [B, M*Z, N, C]
         topk_index = match_mask = affinity = None
@@ -371,7 +398,7 @@ class FIMP(nn.Module):
 
         # 8. temporal attention over zones, 9. GRU_2 (h0 = F^m, input F~^{m,z} repeated T/Z times)
         fz = self.temporal(fz)
-        ft, _ = self.gru2(fz.repeat_interleave(cfg.steps_per_zone, dim=1), fm_rows[None].contiguous())  # [A*M, T, C]
+        ft = zone_gru(self.gru2, fz, fm_rows, cfg.steps_per_zone)  # [A*M, T, C]
 
         # 10. Laplace head and confidence
         out = self.head(ft)
