@@ -272,8 +272,10 @@ class FIMP(nn.Module):
             self.future_agent = nn.ModuleList(PairAttentionBlock(c, *blk) for _ in range(cfg.future_agent_layers))
         self.temporal = TemporalAttention(cfg)
         self.gru2 = nn.GRU(c, c, batch_first=True)
-        self.head = MLP(c, 4)  # loc (2), scale (2)
-        self.confidence = MLP(c, 1)
+        # hidden width C: MLP(c, 4) would squeeze through LayerNorm(4) (loc stuck near 1 m) and
+        # MLP(c, 1) through LayerNorm(1), whose output is always 0 (confidence independent of input)
+        self.head = MLP(c, 4, c)  # loc (2), scale (2)
+        self.confidence = MLP(c, 1, c)
 
     # ------------------------------------------------------------------ helpers
     def _check(self, batch: Batch) -> None:
@@ -384,7 +386,7 @@ class FIMP(nn.Module):
         # 7. future agent-agent interaction per (m, z), dense scenes [B, M*Z, N, C]
         topk_index = match_mask = affinity = None
         if cfg.uses_future_agent_agent:
-            fd = _to_dense(fz.reshape(a, m * z, c), am).transpose(1, 2)
+            fd = _to_dense(fz.reshape(a, m * z, c), am).transpose(1, 2).contiguous()
             mask, bias, idx, aff = self._match(fd, batch)
             for layer in self.future_agent:
                 fd = layer(fd, geom, mask, bias)

@@ -110,8 +110,10 @@ class SelfAttentionBlock(nn.Module):
     def forward(self, x: torch.Tensor, key_mask: torch.Tensor | None = None, pos: torch.Tensor | None = None) -> torch.Tensor:
         if pos is not None:
             x = x + pos
-        q, k, v = self.qkv(self.norm1(x)).chunk(3, dim=-1)
-        q, k, v = (_split_heads(t, self.heads) for t in (q, k, v))
+        r, n, c = x.shape
+        # one contiguous [3, R, heads, S, d] copy: the fused kernel is much slower on strided views
+        qkv = self.qkv(self.norm1(x)).reshape(r, n, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4).contiguous()
+        q, k, v = qkv[0], qkv[1], qkv[2]
         mask = None if key_mask is None else key_mask[:, None, None, :]
         a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         x = x + self.drop(self.out(_merge_heads(a)))
