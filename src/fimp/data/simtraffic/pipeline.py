@@ -44,6 +44,9 @@ __all__ = ["SPLITS", "ShardJob", "ShardResult", "plan_shards", "run_shard", "gen
 SPLITS = ("train", "val", "test")
 _SPLIT_CODE = {"train": 0, "val": 1, "test": 2}
 _WORK = ".sim-work"
+#: bump whenever a change makes the generator write other scenes for the same settings, so that
+#: a folder written by an older version is never resumed (mixed) by a newer one
+GENERATOR_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -161,7 +164,8 @@ def _stats_path(out: Path, job: ShardJob) -> Path:
 
 def _config(preset: Preset, seed: int, horizon: str) -> dict:
     # through JSON, so that a config read back from sim-config.json compares equal (tuples -> lists)
-    return json.loads(json.dumps({"preset": asdict(preset), "seed": int(seed), "horizon": horizon}))
+    return json.loads(json.dumps({"generator_version": GENERATOR_VERSION, "preset": asdict(preset), "seed": int(seed),
+                                  "horizon": horizon}))
 
 
 def _check_out(out: Path, config: dict) -> None:
