@@ -476,3 +476,15 @@ def test_zone_gru_equals_nn_gru_on_repeated_inputs():
         got = zone_gru(gru, x, h0, 2)  # the loop path
     _close(got, want, atol=1e-6)
     _close(zone_gru(gru, x, h0, 2), want, atol=1e-6)  # the autograd path
+
+
+def test_self_attention_paths_agree():
+    """The training (matmul) and inference (fused) paths of the temporal block are the same function."""
+    from fimp.model.layers import SelfAttentionBlock
+
+    torch.manual_seed(4)
+    blk = SelfAttentionBlock(16, 4, 2, 0.0).eval()
+    x, pos = torch.randn(6, 5, 16), torch.randn(5, 16)
+    with torch.no_grad():
+        fused = blk(x, None, pos)
+    _close(blk(x, None, pos), fused, atol=1e-5)

@@ -114,8 +114,12 @@ class SelfAttentionBlock(nn.Module):
         # one contiguous [3, R, heads, S, d] copy: the fused kernel is much slower on strided views
         qkv = self.qkv(self.norm1(x)).reshape(r, n, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4).contiguous()
         q, k, v = qkv[0], qkv[1], qkv[2]
-        mask = None if key_mask is None else key_mask[:, None, None, :]
-        a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        if key_mask is None and torch.is_grad_enabled():
+            # unmasked short sequences (the Z zones): plain matmuls have the faster backward on CPU
+            a = torch.softmax((q @ k.transpose(-1, -2)) * (1.0 / math.sqrt(q.shape[-1])), dim=-1) @ v
+        else:
+            mask = None if key_mask is None else key_mask[:, None, None, :]
+            a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         x = x + self.drop(self.out(_merge_heads(a)))
         return x + self.drop(self.ffn(self.norm2(x)))
 
