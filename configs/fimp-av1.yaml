@@ -1,6 +1,6 @@
 # FIMP on Argoverse 1, the paper's recipe (C = 128, batch 32, 64 epochs, AdamW lr 5e-4,
 # wd 1e-4, dropout 0.1, top-k = 10, Z = 5 zones, cosine annealing).
-# Prepare the caches first:  fimp data prepare --source av1 --split train --root AV1 --out data/av1/train  (etc.)
+# Prepare the caches first:  fimp data prepare --dataset av1 --root AV1_ROOT --split train --out data/av1/train  (and val, test)
 # Train:  fimp train --config configs/fimp-av1.yaml --devices 4 --precision bf16-mixed
 seed: 2024
 out: outputs/fimp-av1

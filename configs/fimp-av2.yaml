@@ -1,5 +1,6 @@
 # FIMP on Argoverse 2 (50 history / 60 future steps): the paper's recipe with AV2 horizons.
 # 60 future steps with Z = 5 zones gives 12 steps per zone.
+# Prepare:  fimp data prepare --dataset av2 --root AV2_ROOT --split train --out data/av2/train  (and val, test)
 seed: 2024
 out: outputs/fimp-av2
 model:

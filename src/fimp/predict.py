@@ -128,7 +128,14 @@ class Predictor:
         except (TypeError, ValueError, KeyError) as e:
             raise CheckpointError(f"{path}: its model config does not fit this fimp version ({e})") from None
         state = {k[len("model."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
-        result = model.load_state_dict(state, strict=False)
+        try:
+            result = model.load_state_dict(state, strict=False)
+        except RuntimeError as e:  # shape mismatches
+            lines = [ln.strip() for ln in str(e).splitlines() if "size mismatch" in ln][:2]
+            raise CheckpointError(
+                f"{path}: the weights do not match the model config stored with them ({'; '.join(lines)}); "
+                "the checkpoint comes from another model version"
+            ) from None
         if result.missing_keys or result.unexpected_keys:
             raise CheckpointError(
                 f"{path}: the weights do not match the model config stored with them "

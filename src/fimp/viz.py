@@ -219,8 +219,9 @@ def save_scene_png(path: str | Path, scene: Scene, prediction: Any = None, outpu
 
 
 def save_scene_gif(path: str | Path, scene: Scene, prediction: Any = None, output: Any = None, over: str = "steps",
-                   fps: int = 5, **kw) -> Path:
-    """Animated GIF over future steps (``over="steps"``) or interaction zones (``over="zones"``)."""
+                   fps: int = 5, every: int = 1, **kw) -> Path:
+    """Animated GIF over future steps (``over="steps"``, one frame every ``every`` steps, the
+    last step always included) or interaction zones (``over="zones"``, one frame per zone)."""
     plt = _matplotlib()
     from matplotlib.animation import FuncAnimation, PillowWriter
 
@@ -232,7 +233,9 @@ def save_scene_gif(path: str | Path, scene: Scene, prediction: Any = None, outpu
         frames = list(range(int(topk.shape[2])))
         T = scene.num_future
     elif over == "steps":
-        frames = list(range(1, scene.num_future + 1))
+        frames = list(range(1, scene.num_future + 1, max(1, int(every))))
+        if frames[-1] != scene.num_future:
+            frames.append(scene.num_future)
     else:
         raise ValueError(f"over must be 'steps' or 'zones', got {over!r}")
 

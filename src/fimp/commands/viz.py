@@ -24,6 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--interactions", action="store_true", help="draw the top-k future interaction pairs")
     p.add_argument("--mode", type=int, default=0, help="mode m whose interaction pairs are drawn (default 0)")
     p.add_argument("--zone", type=int, default=0, help="zone z whose interaction pairs are drawn (default 0)")
+    p.add_argument("--every", type=int, default=1, help="GIF over steps: one frame every N future steps (default 1)")
+    p.add_argument("--fps", type=int, default=5, help="GIF frames per second (default 5)")
     p.add_argument("--radius", type=float, default=60.0, help="half-width of the view in metres (default 60)")
     p.add_argument("--device", default="cpu", help="torch device")
     p.set_defaults(func=run)
@@ -65,7 +67,9 @@ def run(args: argparse.Namespace) -> int:
     kw = dict(interactions=args.interactions, mode=args.mode, zone=args.zone, radius=args.radius)
     if args.gif:
         over = "zones" if args.interactions else "steps"
-        path = save_scene_gif(args.gif, scene, prediction, output, over=over, **{k: v for k, v in kw.items() if k not in ("interactions", "zone")} if over == "zones" else kw)
+        if over == "zones":  # the frames walk through the zones of the chosen mode
+            kw = {k: v for k, v in kw.items() if k not in ("interactions", "zone")}
+        path = save_scene_gif(args.gif, scene, prediction, output, over=over, fps=args.fps, every=args.every, **kw)
     else:
         out = args.out or Path(f"{scene.scene_id}.png")
         path = save_scene_png(out, scene, prediction, output, **kw)

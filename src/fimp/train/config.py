@@ -85,6 +85,7 @@ DEFAULTS: dict[str, Any] = {
         "num_nodes": 1,
         "precision": "32",
         "check_val_every_n_epoch": 1,
+        "val_check_interval": None,  # also validate every N training steps (int) or fraction of an epoch
         "checkpoint_every_n_steps": 500,  # last.ckpt refresh interval (resume granularity)
         "log_every_n_steps": 10,
         "deterministic": False,

@@ -153,6 +153,7 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
         default_root_dir=str(out),
         log_every_n_steps=int(tr.get("log_every_n_steps", 10)),
         check_val_every_n_epoch=int(tr.get("check_val_every_n_epoch", 1)),
+        val_check_interval=tr.get("val_check_interval"),
         deterministic=bool(tr.get("deterministic", False)),
         enable_progress_bar=bool(tr.get("progress_bar", True)),
         enable_model_summary=False,

@@ -1,0 +1,146 @@
+"""``make demo`` / ``python -m fimp.demo``: the whole of fimp on one 2-core CPU in about 10 minutes.
+
+1. generate the embedded SUMO dataset (``fimp data sim --preset demo``) into ``data/sim-demo``
+   unless it is already there;
+2. train the small config (``configs/fimp-sim-small.yaml``) on CPU for a bounded time
+   (Lightning ``max_time``; a finished run is reused, an interrupted one resumed);
+3. evaluate FIMP and the constant-velocity baseline on the test split;
+4. write ``outputs/demo/metrics.json`` (the ``fimp eval --json`` layout), ``metrics.md`` and a
+   few prediction plots ``outputs/demo/*.png``, and print where they are.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _config_path() -> Path:
+    for root in (Path.cwd(), REPO):
+        p = root / "configs" / "fimp-sim-small.yaml"
+        if p.is_file():
+            return p
+    raise SystemExit("fimp demo: configs/fimp-sim-small.yaml not found (run the demo from the fimp repository)")
+
+
+def ensure_data(data: Path, workers: int) -> None:
+    """Generate the demo dataset unless its three splits exist."""
+    if all((data / s / "manifest.json").is_file() for s in ("train", "val", "test")):
+        print(f"[1/4] dataset: using {data}")
+        return
+    from fimp.data.simtraffic import SimError, generate
+
+    print(f"[1/4] dataset: generating the SUMO demo dataset into {data} (about a minute) ...", flush=True)
+    try:
+        generate(data, preset="demo", workers=workers, seed=0)
+    except SimError as e:
+        raise SystemExit(f"fimp demo: dataset generation failed: {e}") from None
+
+
+def pick_scenes(predictor, test: Path, n: int = 3, pool: int = 64) -> list[str]:
+    """Scenes worth looking at: the largest constant-velocity endpoint errors of the focal agent."""
+    import torch
+
+    from fimp.baselines import constant_velocity
+
+    scores: list[tuple[float, str]] = []
+    for batch, _, _ in predictor.iter_cache(test, batch_size=32, limit=pool, progress=False):
+        cv, _ = constant_velocity(batch)
+        b = torch.arange(batch.num_scenes)
+        f = batch.focal_index
+        err = (cv[b, f, 0, -1] - batch.fut[b, f, -1]).norm(dim=-1)
+        ok = batch.fut_mask[b, f, -1]
+        scores += [(float(e), sid) for e, sid, k in zip(err, batch.scene_id, ok, strict=True) if bool(k)]
+    return [sid for _, sid in sorted(scores, reverse=True)[:n]]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m fimp.demo", description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=Path("data/sim-demo"), help="dataset folder (generated if absent)")
+    ap.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
+    ap.add_argument("--minutes", type=float, default=None, help="training time budget (default: the config's max_time)")
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: the config's)")
+    ap.add_argument("--retrain", action="store_true", help="train again even if a finished run exists")
+    ap.add_argument("--plots", type=int, default=3, help="number of prediction plots")
+    args = ap.parse_args(argv)
+    t0 = time.time()
+
+    import shutil
+
+    import torch
+
+    from fimp.evaluate import evaluate, markdown_table, write_results
+    from fimp.predict import Predictor
+    from fimp.train.config import load_config
+    from fimp.train.runner import fit
+
+    ensure_data(args.data, workers=2)
+    run = args.out / "run"
+    overrides = [f"out={run}", f"data.train={args.data / 'train'}", f"data.val={args.data / 'val'}",
+                 f"data.test={args.data / 'test'}"]
+    if args.minutes is not None:
+        overrides.append(f"trainer.max_time={args.minutes}")
+    if args.threads is not None:
+        overrides.append(f"trainer.threads={args.threads}")
+    cfg = load_config(_config_path(), overrides)
+    summary_file = run / "train_summary.json"
+    if args.retrain and run.exists():
+        shutil.rmtree(run)
+    if summary_file.is_file():
+        print(f"[2/4] training: reusing the finished run in {run} (pass --retrain to train again)")
+    else:
+        resume = (run / "checkpoints" / "last.ckpt").is_file()
+        budget = cfg["trainer"].get("max_time")
+        print(f"[2/4] training: {'resuming' if resume else 'training'} the small config on CPU "
+              f"for at most {budget} minutes -> {run}", flush=True)
+        fit(cfg, resume=resume)
+    best = run / "checkpoints" / "best.ckpt"
+    ckpt = best if best.is_file() else run / "checkpoints" / "last.ckpt"
+
+    if cfg["trainer"].get("threads"):
+        torch.set_num_threads(int(cfg["trainer"]["threads"]))
+    print(f"[3/4] evaluating {ckpt.name} and constant velocity on {args.data / 'test'}", flush=True)
+    predictor = Predictor.from_checkpoint(ckpt)
+    result = evaluate(predictor, args.data / "test", checkpoint=str(ckpt))
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_results(result, args.out / "metrics.json", args.out / "metrics.md")
+
+    print("[4/4] plotting", flush=True)
+    from fimp.data.cache import SceneCache
+    from fimp.data.features import collate, scene_to_features
+    from fimp.viz import save_scene_png
+
+    cache = SceneCache(args.data / "test")
+    plots = []
+    for k, sid in enumerate(pick_scenes(predictor, args.data / "test", n=args.plots)):
+        scene = cache.find(sid)
+        out, preds = predictor.predict_batch(collate([scene_to_features(scene)]))
+        interactions = k == 0 and getattr(out, "topk_index", None) is not None
+        path = args.out / f"scene-{sid}{'-interactions' if interactions else ''}.png"
+        save_scene_png(path, scene, preds[0], out, interactions=interactions, mode=int(preds[0].focal_probabilities.argmax()),
+                       zone=out.topk_index.shape[2] - 1 if interactions else 0)
+        plots.append(path)
+
+    f, c = result["models"]["fimp"], result["models"]["constant_velocity"]
+    print()
+    print(markdown_table(result))
+    gain = 100.0 * (c["minFDE_6"] - f["minFDE_6"]) / c["minFDE_6"]
+    print(f"FIMP minFDE_6 {f['minFDE_6']:.3f} m vs constant velocity {c['minFDE_6']:.3f} m ({gain:.0f}% lower); "
+          f"minADE_6 {f['minADE_6']:.3f} vs {c['minADE_6']:.3f}; MR_6 {f['MR_6']:.3f} vs {c['MR_6']:.3f}")
+    print(f"metrics: {args.out / 'metrics.json'}, {args.out / 'metrics.md'}")
+    print("plots:   " + ", ".join(str(p) for p in plots))
+    print(f"run:     {run} (TensorBoard: tensorboard --logdir {run / 'logs'})")
+    print(f"demo finished in {time.time() - t0:.0f} s")
+    (args.out / "demo_summary.json").write_text(json.dumps(
+        {"wall_time_s": round(time.time() - t0, 1), "checkpoint": str(ckpt), "plots": [str(p) for p in plots],
+         "minFDE_6": {"fimp": f["minFDE_6"], "constant_velocity": c["minFDE_6"]}}, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
