@@ -488,3 +488,17 @@ def test_self_attention_paths_agree():
     with torch.no_grad():
         fused = blk(x, None, pos)
     _close(blk(x, None, pos), fused, atol=1e-5)
+
+
+def test_fast_dropout_statistics():
+    from fimp.model.layers import Dropout
+
+    torch.manual_seed(5)
+    d = Dropout(0.1)
+    x = torch.ones(200_000)
+    assert torch.equal(d.eval()(x), x)
+    y = d.train()(x)
+    dropped = float((y == 0).float().mean())
+    assert abs(dropped - 26 / 256) < 0.005
+    assert abs(float(y.mean()) - 1.0) < 0.01  # unbiased
+    assert torch.equal(Dropout(0.0).train()(x), x)

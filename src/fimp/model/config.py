@@ -71,6 +71,9 @@ class FIMPConfig:
     num_agent_types: int = 7
     # head
     min_scale: float = 1e-3
+    #: "position": the head outputs each step's location (paper); "delta": it outputs per-step
+    #: displacements that are summed over the horizon, which learns far faster on short budgets
+    loc_parametrization: str = "position"
     # loss weights (paper: equal)
     reg_weight: float = 1.0
     cls_weight: float = 1.0
@@ -89,6 +92,8 @@ class FIMPConfig:
             raise ValueError(f"matching={self.matching!r} is not one of {MATCHING_STRATEGIES}")
         if self.top_k < 1:
             raise ValueError(f"top_k must be >= 1, got {self.top_k}")
+        if self.loc_parametrization not in ("position", "delta"):
+            raise ValueError(f"loc_parametrization must be 'position' or 'delta', got {self.loc_parametrization!r}")
         if self.num_modes < 1:
             raise ValueError(f"num_modes must be >= 1, got {self.num_modes}")
         if not 0.0 <= self.dropout < 1.0:

@@ -405,6 +405,8 @@ class FIMP(nn.Module):
         # 10. Laplace head and confidence
         out = self.head(ft)
         loc = out[..., :2].reshape(a, m, t, 2)
+        if cfg.loc_parametrization == "delta":
+            loc = loc.cumsum(dim=2)
         scale = (F.elu(out[..., 2:]) + 1.0 + cfg.min_scale).reshape(a, m, t, 2)
         d = F.softplus(self.confidence(ft[:, -1])).reshape(a, m)
 

@@ -15,6 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 __all__ = [
+    "Dropout",
     "MLP",
     "MultiMLP",
     "FeedForward",
@@ -22,6 +23,35 @@ __all__ = [
     "CrossAttentionBlock",
     "PairAttentionBlock",
 ]
+
+
+class Dropout(nn.Module):
+    """Dropout whose CPU random mask is drawn 7 bytes per 64-bit random number.
+
+    ``torch.nn.Dropout`` draws one Bernoulli sample per element, which on CPU costs several
+    times the matmul it follows. Here the keep-mask is ``byte >= round(256 p)`` over random
+    bytes, so the drop probability is ``p`` rounded to a multiple of 1/256 (0.1 -> 0.1016) and
+    kept values are scaled by 1 / (1 - that). On other devices ``F.dropout`` is used.
+    """
+
+    def __init__(self, p: float) -> None:
+        super().__init__()
+        self.p = float(p)
+        self.threshold = int(round(self.p * 256))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training or self.p == 0.0:
+            return x
+        if x.device.type != "cpu" or self.threshold == 0:
+            return F.dropout(x, self.p, True)
+        n = x.numel()
+        words = torch.empty((n + 6) // 7, dtype=torch.int64).random_()  # 63 random bits each
+        rnd = words.view(torch.uint8).view(-1, 8)[:, :7].reshape(-1)[:n].view(x.shape)
+        scale = 256.0 / (256 - self.threshold)
+        return torch.where(rnd >= self.threshold, x * scale, x.new_zeros(()))
+
+    def extra_repr(self) -> str:
+        return f"p={self.p} (effective {self.threshold / 256:.4f} on CPU)"
 
 
 class MLP(nn.Module):
@@ -105,7 +135,7 @@ class SelfAttentionBlock(nn.Module):
         self.out = nn.Linear(dim, dim)
         self.norm2 = nn.LayerNorm(dim)
         self.ffn = FeedForward(dim, ffn_ratio, dropout)
-        self.drop = nn.Dropout(dropout)
+        self.drop = Dropout(dropout)
 
     def forward(self, x: torch.Tensor, key_mask: torch.Tensor | None = None, pos: torch.Tensor | None = None) -> torch.Tensor:
         if pos is not None:
@@ -141,7 +171,7 @@ class CrossAttentionBlock(nn.Module):
         self.out = nn.Linear(dim, dim)
         self.norm2 = nn.LayerNorm(dim)
         self.ffn = FeedForward(dim, ffn_ratio, dropout)
-        self.drop = nn.Dropout(dropout)
+        self.drop = Dropout(dropout)
 
     def forward(
         self, x: torch.Tensor, keys: torch.Tensor, key_mask: torch.Tensor, key_proj: nn.Linear | None = None
@@ -204,7 +234,7 @@ class PairAttentionBlock(nn.Module):
         self.out = nn.Linear(dim, dim)
         self.norm2 = nn.LayerNorm(dim)
         self.ffn = FeedForward(dim, ffn_ratio, dropout)
-        self.drop = nn.Dropout(dropout)
+        self.drop = Dropout(dropout)
 
     def forward(
         self, x: torch.Tensor, rel: torch.Tensor, mask: torch.Tensor, bias: torch.Tensor | None = None
