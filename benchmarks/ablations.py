@@ -504,7 +504,8 @@ def topk_hit_stats(batch: Any, out: Any, k: int) -> dict[str, Any]:
     near_now, _ = select_topk(-cur, allowed, k)  # [B, N, N]
     best = out.prob.argmax(-1)  # [B, N]
     sums = {key: torch.zeros(z, dtype=torch.float64) for key in
-            ("affinity_best", "affinity_all_modes", "nearest_now", "random", "affinity_vs_nearest_overlap", "agents")}
+            ("affinity_best", "affinity_all_modes", "nearest_now", "random", "affinity_vs_nearest_overlap", "agents",
+             "affinity_best_recall3", "nearest_now_recall3", "random_recall3")}
     sums["focal_affinity_best"] = torch.zeros(z, dtype=torch.float64)
     sums["focal_nearest_now"] = torch.zeros(z, dtype=torch.float64)
     sums["focal_agents"] = torch.zeros(z, dtype=torch.float64)
@@ -542,6 +543,12 @@ def topk_hit_stats(batch: Any, out: Any, k: int) -> dict[str, Any]:
         sums["focal_affinity_best"][zi] += h_best[fo].sum()
         sums["focal_nearest_now"][zi] += h_near[fo].sum()
         sums["focal_agents"][zi] += fo.sum()
+        # recall of the 3 agents nearest in the ground truth: does the selection contain them?
+        g3, _ = select_topk(-d, c, 3)
+        n3 = g3.sum(-1).double().clamp_min(1)
+        sums["affinity_best_recall3"][zi] += ((aff_best & g3).sum(-1).double() / n3)[ok].sum()
+        sums["nearest_now_recall3"][zi] += ((near_now & g3).sum(-1).double() / n3)[ok].sum()
+        sums["random_recall3"][zi] += (float(k) / csize.clamp_min(1).double())[ok].sum()
     return sums
 
 
@@ -615,6 +622,9 @@ def analyse(ckpt_fimp: Path, ckpt_before: Path | None, test: Path, figures: int 
             "nearest_k_current_distance": rate("nearest_now"),
             "random_k": rate("random"),
             "affinity_overlap_with_nearest_k": rate("affinity_vs_nearest_overlap"),
+            "recall3_affinity_topk_best_mode": rate("affinity_best_recall3"),
+            "recall3_nearest_k_current_distance": rate("nearest_now_recall3"),
+            "recall3_random_k": rate("random_recall3"),
             "focal_agents_judged": int(total["focal_agents"].sum()),
             "focal_affinity_topk_best_mode": rate("focal_affinity_best", "focal_agents"),
             "focal_nearest_k_current_distance": rate("focal_nearest_now", "focal_agents"),
@@ -633,7 +643,38 @@ def analyse(ckpt_fimp: Path, ckpt_before: Path | None, test: Path, figures: int 
         both = [(r["fimp_overlap"], r["before_overlap"]) for r in per_scene]
         res["overlap_flips"] = {"removed": sum(1 for f, b in both if b and not f),
                                 "added": sum(1 for f, b in both if f and not b)}
+        res["paired"] = paired_stats(per_scene, k)
     return res
+
+
+def paired_stats(per_scene: list[dict], k: int) -> dict:
+    """Scene-paired comparison of the two models on the same test scenes: the mean focal minFDE
+    difference (before - FIMP, > 0 = FIMP better) with its standard error, and the same split by
+    the number of predicted agents (with <= k + 1 agents the top-k selects every other agent)."""
+    import numpy as np
+
+    def block(rows: list[dict]) -> dict:
+        f = np.asarray([r["fimp_minFDE_6"] for r in rows], float)
+        b = np.asarray([r["before_minFDE_6"] for r in rows], float)
+        ok = np.isfinite(f) & np.isfinite(b)
+        f, b = f[ok], b[ok]
+        d = b - f
+        n = int(len(d))
+        return {
+            "scenes": n,
+            "fimp_minFDE_6": float(f.mean()) if n else None,
+            "before_minFDE_6": float(b.mean()) if n else None,
+            "diff_mean": float(d.mean()) if n else None,
+            "diff_se": float(d.std(ddof=1) / np.sqrt(n)) if n > 1 else None,
+            "share_fimp_better": float((d > 0).mean()) if n else None,
+            "fimp_overlap_rate": float(np.mean([r["fimp_overlap"] for r in rows])) if rows else None,
+            "before_overlap_rate": float(np.mean([r["before_overlap"] for r in rows])) if rows else None,
+        }
+
+    bins = {f"<= {k + 1} agents": [r for r in per_scene if r["agents"] <= k + 1],
+            f"{k + 2}-{2 * k + 1} agents": [r for r in per_scene if k + 1 < r["agents"] <= 2 * k + 1],
+            f"> {2 * k + 1} agents": [r for r in per_scene if r["agents"] > 2 * k + 1]}
+    return {"all": block(per_scene), "by_agents": {name: block(rows) for name, rows in bins.items()}}
 
 
 def draw_figures(ckpt_fimp: Path, ckpt_before: Path, test: Path, scenes: list[dict], fig_dir: Path) -> list[str]:
@@ -678,6 +719,27 @@ def draw_figures(ckpt_fimp: Path, ckpt_before: Path, test: Path, scenes: list[di
 
 
 # ------------------------------------------------------------------------------ aggregation
+def train_loss_tail(run_dir: Path, points: int = 4) -> dict:
+    """Mean training loss (total, reg, cls) over the last ``points`` logged steps of a run's CSV
+    log (single-batch values every log_every_n_steps: a noisy diagnostic); {} without a log."""
+    import csv
+
+    logs = sorted(run_dir.glob("logs/version_*/metrics.csv"))
+    if not logs:
+        return {}
+    rows = []
+    for log in logs:
+        with open(log, newline="") as fh:
+            rows += [r for r in csv.DictReader(fh) if r.get("train/loss_step")]
+    rows.sort(key=lambda r: int(r["step"]))
+    tail = rows[-points:]
+    if not tail:
+        return {}
+    mean = {key: sum(float(r[key]) for r in tail) / len(tail) for key in ("train/loss_step", "train/reg", "train/cls") if key in tail[0]}
+    return {"train_loss_tail": {"loss": mean.get("train/loss_step"), "reg": mean.get("train/reg"), "cls": mean.get("train/cls"),
+                                "steps": [int(r["step"]) for r in tail]}}
+
+
 def aggregate(names: list[str], seeds: list[int], paths: Paths, budget: dict, cv: dict | None,
               latency: dict[str, float]) -> dict:
     """ablations.json from the per-job result files (mean and std over the finished seeds)."""
@@ -698,7 +760,8 @@ def aggregate(names: list[str], seeds: list[int], paths: Paths, budget: dict, cv
         if not found:
             continue
         per_seed[name] = {str(s): r["metrics"] for s, r in found.items()}
-        train_info[name] = {str(s): {k: r["train"].get(k) for k in ("steps", "epochs", "wall_s", "eval_s", "threads")}
+        train_info[name] = {str(s): {**{k: r["train"].get(k) for k in ("steps", "epochs", "wall_s", "eval_s", "threads")},
+                                     **train_loss_tail(paths.run_dir(name, s))}
                             for s, r in found.items()}
         keys = [k for k in next(iter(found.values()))["metrics"] if isinstance(next(iter(found.values()))["metrics"][k], (int, float))]
         mean, std = {}, {}
@@ -804,6 +867,15 @@ def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) ->
             st = [s["steps"] for s in seeds.values() if s.get("steps") is not None]
             tr.append(f"`{name}` {min(st)}–{max(st)} steps, {ep[0]:.2f} epochs, {min(w) / 60:.1f}–{max(w) / 60:.1f} min")
         lines += ["Training wall time per job (2 jobs side by side on 2 cores): " + "; ".join(tr) + ".", ""]
+        tl = []
+        for name, seeds in summary["train"].items():
+            vals = [s["train_loss_tail"] for s in seeds.values() if s.get("train_loss_tail")]
+            if vals:
+                tl.append(f"`{name}` {sum(x['loss'] for x in vals) / len(vals):.2f} "
+                          f"(reg {sum(x['reg'] for x in vals) / len(vals):.2f}, cls {sum(x['cls'] for x in vals) / len(vals):.2f})")
+        if tl:
+            lines += ["Training loss at the end of the budget (mean of the last 4 logged single-batch values, all "
+                      "seeds; noisy): " + "; ".join(tl) + ".", ""]
     h = headline(summary)
     lines += ["## Headline: full FIMP vs no future interaction", ""]
     if h is None:
@@ -856,7 +928,10 @@ def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) ->
                                ("nearest_k_current_distance", "nearest k by current distance (`nearest_10`)"),
                                ("random_k", "k random candidates (expected)"),
                                ("focal_affinity_topk_best_mode", "focal agents only: affinity top-k"),
-                               ("focal_nearest_k_current_distance", "focal agents only: nearest k")):
+                               ("focal_nearest_k_current_distance", "focal agents only: nearest k"),
+                               ("recall3_affinity_topk_best_mode", "recall of the 3 GT-nearest: affinity top-k"),
+                               ("recall3_nearest_k_current_distance", "recall of the 3 GT-nearest: nearest k"),
+                               ("recall3_random_k", "recall of the 3 GT-nearest: k random (expected)")):
                 e = hr[key]
                 lines.append(f"| {label} | {_f(e['mean'])} | {' / '.join(_f(x) for x in e['per_zone'])} |")
             e = hr["affinity_overlap_with_nearest_k"]
@@ -878,6 +953,19 @@ def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) ->
                 f"scenes and adds one in {fl.get('added', 0)}. Drawn with `fimp.viz.plot_scene` (the `fimp viz` plot).",
                 "",
             ]
+            pr = analysis.get("paired")
+            if pr:
+                lines += ["Scene-paired on the same test scenes (seed-0 checkpoints; difference = before − FIMP, "
+                          "> 0 means FIMP is better; ± one standard error over scenes):", "",
+                          "| scenes | n | focal minFDE₆ before | FIMP | difference | FIMP better in | overlap before | FIMP |",
+                          "|---|---|---|---|---|---|---|---|"]
+                for label, e in [("all", pr["all"]), *pr["by_agents"].items()]:
+                    if not e["scenes"]:
+                        continue
+                    lines.append(f"| {label} | {e['scenes']} | {_f(e['before_minFDE_6'])} | {_f(e['fimp_minFDE_6'])} | "
+                                 f"{_f(e['diff_mean'])} ± {_f(e['diff_se'])} | {100 * e['share_fimp_better']:.0f}% | "
+                                 f"{_f(e['before_overlap_rate'])} | {_f(e['fimp_overlap_rate'])} |")
+                lines.append("")
             for name, info in zip(figures, analysis["most_changed"], strict=False):
                 lines += [f"![scene {info['scene_id']}](figures/{name})", "",
                           f"*{info['scene_id']}: focal minFDE₆ {info['before_minFDE_6']:.2f} → {info['fimp_minFDE_6']:.2f} m, "
@@ -1005,6 +1093,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--no-analysis", action="store_true", help="skip the top-k analysis and the figures")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--test-limit", type=int, default=None, help="evaluate only the first N test scenes (quick checks)")
+    p.add_argument("--no-pin", action="store_true", help="use the installed fimp instead of snapshotting src/fimp")
     p.add_argument("--job", nargs=2, metavar=("VARIANT", "SEED"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.budget_minutes is not None and args.budget_minutes <= 0:
@@ -1016,9 +1105,39 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+def pin_code(out: Path, create: bool) -> str | None:
+    """Run every job of a benchmark with the same fimp code, even while ``src/fimp`` changes.
+
+    The first (non-job) run copies ``src/fimp`` to ``OUT/ablations/runs/_code/src`` and records the
+    git commit; every later run and job puts that copy first on ``sys.path``. Delete
+    ``OUT/ablations/runs`` to start a benchmark over with new code. Returns the recorded commit.
+    """
+    import shutil
+
+    snap = Paths(out).runs / "_code"
+    src = snap / "src"
+    if not (src / "fimp" / "__init__.py").is_file():
+        if not create:
+            return None
+        shutil.copytree(ROOT / "src" / "fimp", src / "fimp", ignore=shutil.ignore_patterns("__pycache__"))
+        try:
+            head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
+            dirty = subprocess.run(["git", "status", "--porcelain", "src/fimp"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+        except (OSError, subprocess.CalledProcessError):
+            head, dirty = "unknown", ""
+        (snap / "COMMIT").write_text(head + (" + uncommitted changes in src/fimp" if dirty else "") + "\n")
+    if any(m == "fimp" or m.startswith("fimp.") for m in sys.modules):
+        raise AblationError("fimp was imported before the pinned code could be put on sys.path")
+    sys.path.insert(0, str(src))
+    return (snap / "COMMIT").read_text().strip() if (snap / "COMMIT").is_file() else "unknown"
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
+        code = pin_code(args.out, create=not args.job and not args.no_pin)
+        if code:
+            print(f"fimp code pinned at {Paths(args.out).runs / '_code'}: {code.splitlines()[0]}", flush=True)
         for split in ("train", "test"):
             if not (args.data / split / "manifest.json").is_file():
                 raise AblationError(

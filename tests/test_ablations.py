@@ -194,6 +194,7 @@ def test_topk_hit_rate_on_a_synthetic_batch(abl):
     agents = s["agents"]
     assert float(agents.sum()) > 0
     assert torch.allclose(s["affinity_best"] / agents, torch.ones(z, dtype=torch.float64))
+    assert torch.allclose(s["affinity_best_recall3"] / agents, torch.ones(z, dtype=torch.float64))  # k = 3
     # the nearest-by-current-distance selection is a real baseline: at most perfect, and above chance here
     near = s["nearest_now"] / agents
     assert bool((near <= 1 + 1e-9).all())
@@ -203,3 +204,28 @@ def test_topk_hit_rate_on_a_synthetic_batch(abl):
     empty = torch.full_like(oracle, -1)
     s2 = abl.topk_hit_stats(batch, SimpleNamespace(topk_index=empty, prob=prob), k)
     assert float(s2["agents"].sum()) == 0
+
+
+def test_paired_stats_sign_and_agent_bins(abl):
+    rows = [{"fimp_minFDE_6": 1.0, "before_minFDE_6": 2.0, "fimp_overlap": False, "before_overlap": True, "agents": 5},
+            {"fimp_minFDE_6": 3.0, "before_minFDE_6": 2.0, "fimp_overlap": False, "before_overlap": False, "agents": 30},
+            {"fimp_minFDE_6": 1.0, "before_minFDE_6": 1.5, "fimp_overlap": True, "before_overlap": True, "agents": 15}]
+    p = abl.paired_stats(rows, k=10)
+    assert p["all"]["scenes"] == 3 and p["all"]["diff_mean"] == pytest.approx(0.5 / 3)
+    assert p["all"]["share_fimp_better"] == pytest.approx(2 / 3)
+    assert p["all"]["before_overlap_rate"] == pytest.approx(2 / 3) and p["all"]["fimp_overlap_rate"] == pytest.approx(1 / 3)
+    bins = p["by_agents"]
+    assert [b["scenes"] for b in bins.values()] == [1, 1, 1]  # <= 11, 12-21, > 21 agents
+    assert bins["<= 11 agents"]["diff_mean"] == pytest.approx(1.0) and bins["> 21 agents"]["diff_mean"] == pytest.approx(-1.0)
+
+
+def test_pin_code_snapshots_src_and_refuses_after_fimp_import(abl, tmp_path):
+    import fimp  # noqa: F401 - the test process has fimp imported already
+
+    assert abl.pin_code(tmp_path, create=False) is None  # nothing pinned, nothing created
+    before = list(sys.path)
+    with pytest.raises(abl.AblationError, match="imported before"):
+        abl.pin_code(tmp_path, create=True)
+    snap = abl.Paths(tmp_path).runs / "_code"
+    assert (snap / "src" / "fimp" / "model" / "fimp.py").is_file() and (snap / "COMMIT").read_text().strip()
+    assert sys.path == before
