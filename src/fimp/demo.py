@@ -28,6 +28,22 @@ def _config_path() -> Path:
     raise SystemExit("fimp demo: configs/fimp-sim-small.yaml not found (run the demo from the fimp repository)")
 
 
+def auto_threads() -> int:
+    """CPU threads for the demo: the cores that are idle right now (at least 1).
+
+    On a shared machine, more torch threads than idle cores makes every step several times
+    slower (OpenMP threads wait for each other), so the demo does not ask for busy cores.
+    """
+    import os
+
+    cpus = os.cpu_count() or 1
+    try:
+        load = os.getloadavg()[0]
+    except OSError:  # not available on this platform
+        return cpus
+    return max(1, min(cpus, int(cpus - load + 0.5)))
+
+
 def ensure_data(data: Path, workers: int) -> None:
     """Generate the demo dataset unless its three splits exist."""
     if all((data / s / "manifest.json").is_file() for s in ("train", "val", "test")):
@@ -64,7 +80,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", type=Path, default=Path("data/sim-demo"), help="dataset folder (generated if absent)")
     ap.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
     ap.add_argument("--minutes", type=float, default=None, help="training time budget (default: the config's max_time)")
-    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: the config's)")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch CPU threads (default: the config's trainer.threads, or the idle cores when it is null)")
     ap.add_argument("--retrain", action="store_true", help="train again even if a finished run exists")
     ap.add_argument("--plots", type=int, default=3, help="number of prediction plots")
     args = ap.parse_args(argv)
@@ -85,9 +102,9 @@ def main(argv: list[str] | None = None) -> int:
                  f"data.test={args.data / 'test'}"]
     if args.minutes is not None:
         overrides.append(f"trainer.max_time={args.minutes}")
-    if args.threads is not None:
-        overrides.append(f"trainer.threads={args.threads}")
     cfg = load_config(_config_path(), overrides)
+    if args.threads is not None or not cfg["trainer"].get("threads"):
+        cfg["trainer"]["threads"] = args.threads or auto_threads()
     summary_file = run / "train_summary.json"
     if args.retrain and run.exists():
         shutil.rmtree(run)
@@ -97,13 +114,12 @@ def main(argv: list[str] | None = None) -> int:
         resume = (run / "checkpoints" / "last.ckpt").is_file()
         budget = cfg["trainer"].get("max_time")
         print(f"[2/4] training: {'resuming' if resume else 'training'} the small config on CPU "
-              f"for at most {budget} minutes -> {run}", flush=True)
+              f"({cfg['trainer']['threads']} threads) for at most {budget} minutes -> {run}", flush=True)
         fit(cfg, resume=resume)
     best = run / "checkpoints" / "best.ckpt"
     ckpt = best if best.is_file() else run / "checkpoints" / "last.ckpt"
 
-    if cfg["trainer"].get("threads"):
-        torch.set_num_threads(int(cfg["trainer"]["threads"]))
+    torch.set_num_threads(int(cfg["trainer"]["threads"]))
     print(f"[3/4] evaluating {ckpt.name} and constant velocity on {args.data / 'test'}", flush=True)
     predictor = Predictor.from_checkpoint(ckpt)
     result = evaluate(predictor, args.data / "test", checkpoint=str(ckpt))

@@ -2,7 +2,8 @@
 
 A plot shows, in metres relative to the focal agent's current position (north up):
 
-* lane segments: grey; intersection lanes dotted blue; traffic-controlled lanes orange;
+* lane segments: grey roads; intersection lanes dotted blue and traffic-controlled lanes orange
+  on top (a lane can be both);
 * every agent's history (thin grey; focal red, AV green, other predicted agents blue) and its
   current position (a dot);
 * the ground-truth future where the scene has one (dashed black);
@@ -10,7 +11,7 @@ A plot shows, in metres relative to the focal agent's current position (north up
   other predicted agents (blue, line opacity by probability);
 * with ``interactions=True``: the top-k future interaction partners FIMP selected for mode m in
   zone z (``FIMPOutput.topk_index``), as purple lines between the two agents' predicted
-  positions at the end of that zone (thick for the focal agent's partners);
+  positions at the end of that zone (thick for the focal agent's partners, faint for the others);
 * a legend, a 10 m scale bar and a title with the scene id.
 """
 
@@ -101,10 +102,10 @@ def plot_scene(
     lanes = scene.lanes
     if len(lanes):
         segs = np.stack([rel(lanes.start), rel(lanes.end)], 1)
-        plain = ~lanes.is_intersection & ~lanes.has_traffic_control
-        ax.add_collection(LineCollection(segs[plain], colors="#b0b0b0", linewidths=1.0, zorder=1))
-        ax.add_collection(LineCollection(segs[lanes.is_intersection], colors="#6baed6", linewidths=1.0, linestyles=":", zorder=1))
-        ax.add_collection(LineCollection(segs[lanes.has_traffic_control], colors="#fd8d3c", linewidths=1.4, zorder=1))
+        # every lane as a grey road, attributes drawn on top (a lane can have both)
+        ax.add_collection(LineCollection(segs, colors="#c8c8c8", linewidths=2.6, zorder=1, capstyle="round"))
+        ax.add_collection(LineCollection(segs[lanes.has_traffic_control], colors="#fd8d3c", linewidths=0.9, zorder=1.2))
+        ax.add_collection(LineCollection(segs[lanes.is_intersection], colors="#2171b5", linewidths=1.1, linestyles=(0, (1.5, 1.5)), zorder=1.3))
 
     scene_rows = {str(t): k for k, t in enumerate(a.track_id)}
     av = scene.av_index
@@ -146,17 +147,22 @@ def plot_scene(
             start = rel(a.position[scene_rows[str(p.track_id[r])], cur])
             for m in range(m_count):
                 line = np.concatenate([start[None], traj[m]])
-                ax.plot(line[:, 0], line[:, 1], color="#1f77b4", lw=1.0, alpha=float(0.25 + 0.75 * probs[m] / max(probs.max(), 1e-6)), zorder=7)
+                ax.plot(line[:, 0], line[:, 1], color="#6a9fd4", lw=0.9, ls=(0, (4, 1.5)),
+                        alpha=float(0.25 + 0.75 * probs[m] / max(probs.max(), 1e-6)), zorder=7)
         f = p.focal_index
         start = rel(a.position[fi, cur])
         order = np.argsort(-p.probabilities[f])
+        ends: list[np.ndarray] = []
         for rank, m in enumerate(order):
             traj = rel(p.trajectories[f, m, :upto])
             line = np.concatenate([start[None], traj])
             color = MODE_COLORS[rank % len(MODE_COLORS)]
             ax.plot(line[:, 0], line[:, 1], color=color, lw=2.0, zorder=9)
             ax.plot(line[-1, 0], line[-1, 1], "*", color=color, ms=9, zorder=10)
-            ax.annotate(f"{p.probabilities[f, m]:.2f}", line[-1], textcoords="offset points", xytext=(4, 4),
+            # stagger labels of endpoints that fall close to an earlier (more likely) one
+            close = sum(np.hypot(*(line[-1] - e)) < 0.08 * radius for e in ends)
+            ends.append(line[-1])
+            ax.annotate(f"{p.probabilities[f, m]:.2f}", line[-1], textcoords="offset points", xytext=(5, 4 - 10 * close),
                         fontsize=8, color=color, zorder=11, weight="bold")
 
         if interactions and output is not None:
@@ -170,8 +176,8 @@ def plot_scene(
                     k = scene_rows[str(p.track_id[j])]
                     pj = rel(a.position[k, np.flatnonzero(a.valid[k, :th])[-1]])
                 focal_pair = i == p.focal_index
-                ax.plot([pi[0], pj[0]], [pi[1], pj[1]], color="#7b2cbf", lw=2.2 if focal_pair else 0.7,
-                        alpha=0.9 if focal_pair else 0.45, zorder=8)
+                ax.plot([pi[0], pj[0]], [pi[1], pj[1]], color="#7b2cbf", lw=2.4 if focal_pair else 0.6,
+                        alpha=0.9 if focal_pair else 0.25, zorder=8.5 if focal_pair else 8)
 
     ax.set_xlim(-radius, radius)
     ax.set_ylim(-radius, radius)
@@ -184,19 +190,20 @@ def plot_scene(
     ax.text(x0 + 5, y0 + radius * 0.025, "10 m", ha="center", va="bottom", fontsize=9, zorder=12)
 
     handles = [
-        Line2D([], [], color="#b0b0b0", lw=1, label="lane"),
-        Line2D([], [], color="#6baed6", lw=1, ls=":", label="intersection lane"),
-        Line2D([], [], color="#fd8d3c", lw=1.4, label="traffic-controlled lane"),
+        Line2D([], [], color="#c8c8c8", lw=2.6, label="lane"),
+        Line2D([], [], color="#2171b5", lw=1.1, ls=(0, (1.5, 1.5)), label="intersection lane"),
+        Line2D([], [], color="#fd8d3c", lw=0.9, label="traffic-controlled lane"),
         Line2D([], [], color="#d62728", lw=2.2, marker="o", ms=5, label="focal agent history"),
         Line2D([], [], color="#2ca02c", lw=1.8, label="AV history"),
-        Line2D([], [], color="#1f77b4", lw=1.3, label="other predicted agents (history, modes)"),
+        Line2D([], [], color="#1f77b4", lw=1.3, label="other predicted agents (history)"),
         Line2D([], [], color="#707070", lw=1.0, label="context agents"),
         Line2D([], [], color="black", lw=1.2, ls="--", label="ground-truth future"),
     ]
     if prediction is not None:
         handles.append(Line2D([], [], color=MODE_COLORS[0], lw=2, marker="*", ms=8, label="focal modes (label = probability)"))
+        handles.append(Line2D([], [], color="#6a9fd4", lw=0.9, ls=(0, (4, 1.5)), label="other agents' modes (opacity = probability)"))
     if interactions and prediction is not None:
-        handles.append(Line2D([], [], color="#7b2cbf", lw=2.2, label=f"top-k future partners (mode {mode}, zone {zone})"))
+        handles.append(Line2D([], [], color="#7b2cbf", lw=2.4, label=f"top-k future partners (mode {mode}, zone {zone})"))
     ax.legend(handles=handles, loc="upper right", fontsize=7.5, framealpha=0.85)
     if title is None:
         title = f"scene {scene.scene_id} ({scene.source}, {scene.city}) - focal track {a.track_id[fi]}"
