@@ -233,14 +233,18 @@ def load_result(path: Path, budget: dict) -> dict | None:
 
 
 def pending_jobs(names: list[str], seeds: list[int], paths: Paths, budget: dict) -> list[tuple[str, int]]:
-    """(variant, seed) jobs without a result file, headline variants first, seed-major."""
+    """(variant, seed) jobs without a result file: the headline pair (full FIMP, no future
+    interaction) for every seed first, then the other variants, seed-major."""
     trained = [n for n in names if VARIANTS[n].trained]
     order = sorted(trained, key=lambda n: PRIORITY.index(n) if n in PRIORITY else len(PRIORITY))
+    head = [n for n in order if n in PRIORITY[:2]]
+    rest = [n for n in order if n not in PRIORITY[:2]]
     jobs = []
-    for seed in seeds:
-        for n in order:
-            if load_result(paths.result(n, seed), budget) is None:
-                jobs.append((n, seed))
+    for group in (head, rest):  # the headline pair for every seed first, then the other variants
+        for seed in seeds:
+            for n in group:
+                if load_result(paths.result(n, seed), budget) is None:
+                    jobs.append((n, seed))
     return jobs
 
 

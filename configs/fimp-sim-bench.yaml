@@ -7,6 +7,10 @@ out: outputs/ablations/run
 model:
   preset: small          # C = 64, 8 heads, paper depths; Z = 5, affinity top-10 (the full FIMP)
   dropout: 0.1
+  # per-step displacements summed over the horizon: the same outputs and loss, but it learns the metre
+  # scale of 3 s futures within a few hundred steps (with "position", the paper's default, every variant
+  # was still worse than constant velocity after 200 steps here: minFDE 16.9 m vs 9.1 m)
+  loc_parametrization: delta
 data:
   train: data/sim-bench/train
   val: null              # no validation during the benchmark runs: the last checkpoint is evaluated on test

@@ -121,8 +121,8 @@ def test_finished_jobs_are_skipped_and_foreign_budgets_refused(abl, tmp_path):
     names = abl.variant_names("core")
     jobs = abl.pending_jobs(names, [0, 1], paths, budget)
     # constant velocity is never trained; the headline pair comes first, seed-major
-    assert jobs == [("fimp", 0), ("no_future_interaction", 0), ("nearest_10", 0),
-                    ("fimp", 1), ("no_future_interaction", 1), ("nearest_10", 1)]
+    assert jobs == [("fimp", 0), ("no_future_interaction", 0), ("fimp", 1), ("no_future_interaction", 1),
+                    ("nearest_10", 0), ("nearest_10", 1)]
     _write_result(abl, paths, "fimp", 0, budget, 1.0, 0.1)
     assert ("fimp", 0) not in abl.pending_jobs(names, [0, 1], paths, budget)
     assert len(abl.pending_jobs(names, [0, 1], paths, budget)) == 5
