@@ -50,6 +50,7 @@ def main() -> int:
     threads = args.threads or sorted({1, os.cpu_count() or 1})
     rows = []
     t_start = time.time()
+    load_start = os.getloadavg()
     plan = []
     for preset in args.presets:
         for th in threads:
@@ -74,12 +75,18 @@ def main() -> int:
             msg += f", train step {r['train_step_ms']['median'] / 1000:.2f} s (cpu {r['train_step_cpu_ms']['median'] / 1000:.2f} s)"
         print(msg, flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
-    meta = {"machine": rows[0]["machine"] if rows else "", "torch_version": rows[0]["torch_version"] if rows else ""}
+    meta = {
+        "machine": rows[0]["machine"] if rows else "",
+        "torch_version": rows[0]["torch_version"] if rows else "",
+        "loadavg_start": load_start,
+        "loadavg_end": os.getloadavg(),
+    }
     (args.out / "latency.json").write_text(json.dumps({"meta": meta, "results": rows}, indent=2) + "\n")
     lines = [
         "# FIMP latency (synthetic AV1-sized scenes: 20 + 30 steps, 6 modes, ~400 lane segments)",
         "",
         f"Machine: {meta['machine']}; torch {meta['torch_version']}; device {args.device}.",
+        f"Load average (1 min) at start / end of the sweep: {meta['loadavg_start'][0]:.1f} / {meta['loadavg_end'][0]:.1f}.",
         "Forward: batch 1, eval, median / p90 of 20 calls after 3 warm-up calls. Train step: batch 32,",
         "forward + backward + AdamW, median of the timed steps after one warm-up step.",
         "",

@@ -118,6 +118,8 @@ def test_output_shapes_and_values():
     _close(out.prob.sum(-1), torch.ones(b, n))
     # softmin: the mode with the smallest predicted error is the most probable
     assert torch.equal(out.prob[real].argmax(-1), out.pred_error[real].argmin(-1))
+    # the confidence and the locations depend on the input (no collapsed head)
+    assert out.pred_error[real].std() > 1e-4 and out.loc[real].std(0).mean() > 1e-4
     world = out.world(batch)
     assert world.dtype == torch.float64 and world.shape == out.loc.shape
 
@@ -502,3 +504,13 @@ def test_fast_dropout_statistics():
     assert abs(dropped - 26 / 256) < 0.005
     assert abs(float(y.mean()) - 1.0) < 0.01  # unbiased
     assert torch.equal(Dropout(0.0).train()(x), x)
+
+
+def test_delta_location_parametrization_is_a_cumulative_sum():
+    batch = _batch(_scene(0, agents=4))
+    pos = _run(_model(TINY), batch)
+    delta = _run(_model(dataclasses.replace(TINY, loc_parametrization="delta")), batch)
+    m = batch.agent_mask
+    _close(delta.loc[m], pos.loc[m].cumsum(dim=2), atol=1e-4)  # same weights, summed steps
+    with pytest.raises(ValueError, match="loc_parametrization"):
+        FIMPConfig(loc_parametrization="velocity")

@@ -55,11 +55,15 @@ class Dropout(nn.Module):
 
 
 class MLP(nn.Module):
-    """Linear -> LayerNorm -> ReLU -> Linear (the embedding MLP used everywhere)."""
+    """Linear -> LayerNorm -> ReLU -> Linear (the embedding MLP used everywhere).
+
+    The hidden width defaults to ``max(d_in, d_out)``: a narrow output head (4 or 1 numbers)
+    must not squeeze through a LayerNorm of that width (LayerNorm(1) outputs only zeros).
+    """
 
     def __init__(self, d_in: int, d_out: int, d_hidden: int | None = None) -> None:
         super().__init__()
-        d_hidden = d_hidden or d_out
+        d_hidden = d_hidden or max(d_in, d_out)
         self.net = nn.Sequential(
             nn.Linear(d_in, d_hidden), nn.LayerNorm(d_hidden), nn.ReLU(inplace=True), nn.Linear(d_hidden, d_out)
         )
