@@ -84,16 +84,16 @@ def run_benchmark(
     Times are wall-clock; ``*_cpu_ms`` are this process's CPU time for the same calls (on a
     shared machine wall time also counts the time other processes held the core).
     """
-    tuned = tune_glibc_malloc() if malloc_tune and not device.startswith("cuda") else False
     import torch
 
     from fimp.data.features import collate, scene_to_features
     from fimp.data.synthetic import make_synthetic_scene
     from fimp.model import FIMP, FIMPConfig
 
+    cfg = FIMPConfig.preset(preset, **(overrides or {}))  # validate before any process-wide setting
+    tuned = tune_glibc_malloc() if malloc_tune and not device.startswith("cuda") else False
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
-    cfg = FIMPConfig.preset(preset, **(overrides or {}))
     dev = torch.device(device)
     cuda = dev.type == "cuda"
 
