@@ -29,8 +29,9 @@ def tune_glibc_malloc() -> bool:
     By default glibc serves every allocation above 32 MB with a fresh ``mmap`` and unmaps it on
     free, so a CPU training step page-faults (and the kernel zeroes) every large activation
     again on each step. Raising ``M_MMAP_THRESHOLD`` / ``M_TRIM_THRESHOLD`` removes most of
-    that system time (about 10-15% of a batch-32 training step here); it is what tcmalloc or
-    jemalloc would give. Returns True when applied.
+    that system time (a paper-preset batch-16 step: 7.4 -> 6.1 s CPU in one test; in the
+    recorded sweep the batch-32 CPU times with and without it were within noise). It is what
+    tcmalloc or jemalloc would give. Returns True when applied.
     """
     import ctypes
     import ctypes.util
