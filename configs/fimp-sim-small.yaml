@@ -1,26 +1,37 @@
 # Small CPU config for the embedded SUMO dataset (`fimp data sim --preset demo`), used by `make demo`.
-# Bounded by time: trainer.max_time minutes on 2 CPU cores.
+# Sized for a 2-core CPU and a fixed time budget (trainer.max_time minutes): C = 32 instead of the
+# small preset's 64 (about 2.5x faster per step here, which matters more than width in 6 minutes),
+# and per-step displacement outputs (model.loc_parametrization: delta), which reach useful
+# trajectories within a few hundred steps where absolute positions need thousands.
+# Measured on the 2-core dev machine (shared with other jobs, 1 thread): ~1.6 s per step,
+# ~200 steps in 5 minutes, test minFDE_6 4.3-4.5 m vs 6.8 m for constant velocity.
 seed: 2024
 out: outputs/demo/run
 model:
-  preset: small          # C = 64
+  preset: small
+  hidden: 32
+  heads: 4
   dropout: 0.1
   num_zones: 5
   top_k: 10
+  loc_parametrization: delta
 data:
   train: data/sim-demo/train
   val: data/sim-demo/val
   test: data/sim-demo/test
   batch_size: 16
   num_workers: 0
+  limit_val_scenes: 96     # validation every 50 steps stays cheap
 optim:
-  lr: 1.0e-3
+  lr: 3.0e-3
   weight_decay: 1.0e-4
+  warmup_steps: 20
   grad_clip: 5.0
 trainer:
-  max_epochs: 30
+  max_epochs: 3            # 450 steps; the cosine schedule spans them, max_time may stop earlier
   max_time: 6.0
   accelerator: cpu
-  threads: 2
-  checkpoint_every_n_steps: 100
+  threads: null            # the demo uses the idle cores (fimp train: torch's default)
+  val_check_interval: 50
+  checkpoint_every_n_steps: 50
   log_every_n_steps: 10

@@ -91,7 +91,9 @@ def test_shipped_configs_resolve():
     av2 = resolve_model_config(load_config(root / "fimp-av2.yaml")["model"], 50, 60)
     assert (av2["num_history"], av2["num_future"]) == (50, 60)
     small = load_config(root / "fimp-sim-small.yaml")
-    assert resolve_model_config(small["model"], 20, 30)["hidden"] == 64
+    sm = resolve_model_config(small["model"], 20, 30)
+    assert (sm["hidden"], sm["loc_parametrization"], sm["num_zones"], sm["top_k"]) == (32, "delta", 5, 10)
+    assert small["trainer"]["max_time"] <= 7 and small["trainer"]["accelerator"] == "cpu"
     with pytest.raises(ValueError, match="num_future"):
         resolve_model_config({"preset": "small", "num_future": 60}, 20, 30)
     with pytest.raises(ValueError, match="unknown model config"):

@@ -87,6 +87,8 @@ def run(args: argparse.Namespace) -> int:
     except NonFiniteLossError as e:
         print(f"fimp train: {e}", flush=True)
         return 1
+    if not summary.get("is_global_zero", True):
+        return 0  # DDP: only rank 0 reports
     best = summary.get("best_val_minFDE_6")
     print(
         f"fimp train: {summary['global_step']} steps, {summary['epochs_completed']} epochs in {summary['wall_time_s']:.0f} s; "

@@ -202,7 +202,7 @@ class FimpLightningModule(L.LightningModule):
         value = float(loss.detach())
         self._running_loss = value if self._running_loss is None else 0.98 * self._running_loss + 0.02 * value
         bs = batch.num_scenes
-        self.log("train/loss", loss.detach(), on_step=True, on_epoch=True, batch_size=bs, sync_dist=False)
+        self.log("train/loss", loss.detach(), on_step=True, on_epoch=True, batch_size=bs, sync_dist=True)
         for k, v in losses.items():
             if k != "loss":
                 self.log(f"train/{k}", v.detach(), on_step=True, on_epoch=False, batch_size=bs)

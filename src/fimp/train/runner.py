@@ -182,6 +182,7 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
         "interrupted": bool(trainer.interrupted),
         "wall_time_s": round(time.time() - t0, 2),
         "num_parameters": int(sum(p.numel() for p in module.model.parameters())),
+        "is_global_zero": bool(trainer.is_global_zero),
     }
     if trainer.is_global_zero:
         (out / "train_summary.json").write_text(json.dumps(summary, indent=2))
