@@ -850,7 +850,8 @@ def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) ->
     budget_txt = (f"{b['steps']} optimiser steps" if b["mode"] == "steps" else f"{b['minutes']} minutes (per-variant steps from a 10-step probe)")
     lines += [
         f"**Machine:** {summary['machine']}. **Budget per variant:** {budget_txt}, batch {b['batch_size']}, "
-        f"lr {b['lr']} (AdamW, cosine over the budget), {b['threads_per_job']} torch thread per job, recipe `{b['config']}`. "
+        f"lr {b['lr']} (AdamW, cosine over the budget), {b['threads_per_job']} torch thread per job, recipe `{b['config']}`; "
+        f"fimp code `{summary.get('code', '?').splitlines()[0][:60]}`. "
         f"**Data:** `{d.get('path', '?')}` (preset `{d.get('preset')}`, generator seed {d.get('seed')}): "
         f"{sc.get('train', '?')} train / {sc.get('val', '?')} val / {sc.get('test', '?')} test scenes; the test split "
         "comes from networks and simulation seeds unseen in training; all numbers below are on the test split, "
@@ -1063,6 +1064,8 @@ def finish(names: list[str], seeds: list[int], args: argparse.Namespace, analysi
                                 lambda ck=ck: latency_ms_b1(ck, test))
     summary = aggregate(names, seeds, paths, budget, cv, latency)
     summary["data"] = data_info(Path(args.data))
+    commit = paths.runs / "_code" / "COMMIT"
+    summary["code"] = commit.read_text().strip() if commit.is_file() else "installed fimp (not pinned)"
     analysis, figures = None, []
     if analysis_on and "fimp" in summary["variants"]:
         s0 = next(s for s in seeds if paths.checkpoint("fimp", s).is_file())
@@ -1093,6 +1096,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     g.add_argument("--budget-steps", type=int, default=200, help="optimiser steps per variant (default 200, about 7 min for full FIMP on an idle 2-core machine)")
     g.add_argument("--budget-minutes", type=float, default=None, help="wall-clock minutes per variant instead")
     p.add_argument("--workers", type=int, default=2, help="training processes side by side (1 thread each)")
+    p.add_argument("--only", type=lambda t: [x.strip() for x in t.split(",") if x.strip()], default=None,
+                   metavar="V1,V2", help="train only these variants (e.g. an extra seed of the headline pair); "
+                   "the report still covers every finished variant of --tables")
     p.add_argument("--only-report", action="store_true", help="train nothing; rebuild the JSON and the report")
     p.add_argument("--no-analysis", action="store_true", help="skip the top-k analysis and the figures")
     p.add_argument("--no-progress", action="store_true")
@@ -1160,7 +1166,13 @@ def main(argv: list[str] | None = None) -> int:
         seeds = list(range(args.seeds))
         paths = Paths(args.out)
         budget = make_budget(args, base_config(args.config, args.data))
-        jobs = [] if args.only_report else pending_jobs(names, seeds, paths, budget)
+        run_names = names
+        if args.only:
+            unknown = sorted(set(args.only) - set(names))
+            if unknown:
+                raise AblationError(f"--only: {', '.join(unknown)} not in --tables {args.tables} ({', '.join(names)})")
+            run_names = [n for n in names if n in args.only]
+        jobs = [] if args.only_report else pending_jobs(run_names, seeds, paths, budget)
         print(f"{len(jobs)} job(s) to run: {', '.join(f'{n}/s{s}' for n, s in jobs) or 'none'}; budget {budget}", flush=True)
         failed = _run_pool(jobs, args, paths.jobs / "logs") if jobs else []
         summary = finish(names, seeds, args, analysis_on=not args.no_analysis)
