@@ -39,7 +39,7 @@ def test_plot_has_legend_title_scale_and_modes(scene_and_prediction):
     fig = plot_scene(scene, pred, out)
     ax = fig.axes[0]
     texts = _legend_texts(fig)
-    for label in ("intersection lane", "traffic-controlled lane", "ground-truth future", "focal agent history"):
+    for label in ("intersection lane", "traffic-controlled lane", "ground-truth future (focal)", "focal agent history"):
         assert label in texts
     assert "viz-1" in ax.get_title() and any(t.get_text() == "10 m" for t in ax.texts)
     # the focal agent's 6 modes are labelled with their probabilities, in descending order
@@ -62,7 +62,7 @@ def test_interaction_pairs_follow_topk(scene_and_prediction):
     n0 = len(without.axes[0].lines)
     with_pairs = plot_scene(scene, pred, out, interactions=True, mode=2, zone=4)
     assert len(with_pairs.axes[0].lines) - n0 == len(pairs)
-    assert "top-k future partners (mode 2, zone 4)" in _legend_texts(with_pairs)
+    assert any(t.startswith("top-k future partners (mode 2, zone 4") for t in _legend_texts(with_pairs))
     plt.close("all")
 
 

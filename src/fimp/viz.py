@@ -134,7 +134,10 @@ def plot_scene(
         if fv.any() and (i == fi or tid in predicted_ids or prediction is None):
             fut = rel(a.position[i, th : th + upto][fv])
             fut = np.concatenate([last[None], fut])
-            ax.plot(fut[:, 0], fut[:, 1], "--", color="black", lw=1.2 if i == fi else 0.8, alpha=0.8, zorder=z)
+            if i == fi:
+                ax.plot(fut[:, 0], fut[:, 1], "--", color="black", lw=2.0, zorder=z + 6)
+            else:
+                ax.plot(fut[:, 0], fut[:, 1], "--", color="#555555", lw=0.8, alpha=0.7, zorder=z)
 
     if prediction is not None:
         p = prediction
@@ -177,7 +180,8 @@ def plot_scene(
                     pj = rel(a.position[k, np.flatnonzero(a.valid[k, :th])[-1]])
                 focal_pair = i == p.focal_index
                 ax.plot([pi[0], pj[0]], [pi[1], pj[1]], color="#7b2cbf", lw=2.4 if focal_pair else 0.6,
-                        alpha=0.9 if focal_pair else 0.25, zorder=8.5 if focal_pair else 8)
+                        alpha=0.9 if focal_pair else 0.25, zorder=8.5 if focal_pair else 8,
+                        marker="o" if focal_pair else None, markevery=[1], ms=6)
 
     ax.set_xlim(-radius, radius)
     ax.set_ylim(-radius, radius)
@@ -197,13 +201,15 @@ def plot_scene(
         Line2D([], [], color="#2ca02c", lw=1.8, label="AV history"),
         Line2D([], [], color="#1f77b4", lw=1.3, label="other predicted agents (history)"),
         Line2D([], [], color="#707070", lw=1.0, label="context agents"),
-        Line2D([], [], color="black", lw=1.2, ls="--", label="ground-truth future"),
+        Line2D([], [], color="black", lw=2.0, ls="--", label="ground-truth future (focal)"),
+        Line2D([], [], color="#555555", lw=0.8, ls="--", label="ground-truth future (others)"),
     ]
     if prediction is not None:
         handles.append(Line2D([], [], color=MODE_COLORS[0], lw=2, marker="*", ms=8, label="focal modes (label = probability)"))
         handles.append(Line2D([], [], color="#6a9fd4", lw=0.9, ls=(0, (4, 1.5)), label="other agents' modes (opacity = probability)"))
     if interactions and prediction is not None:
-        handles.append(Line2D([], [], color="#7b2cbf", lw=2.4, label=f"top-k future partners (mode {mode}, zone {zone})"))
+        handles.append(Line2D([], [], color="#7b2cbf", lw=2.4, marker="o", markevery=[1], ms=6,
+                              label=f"top-k future partners (mode {mode}, zone {zone}; o = partner)"))
     ax.legend(handles=handles, loc="upper right", fontsize=7.5, framealpha=0.85)
     if title is None:
         title = f"scene {scene.scene_id} ({scene.source}, {scene.city}) - focal track {a.track_id[fi]}"
