@@ -179,3 +179,22 @@ def test_sigkill_then_resume_matches_uninterrupted_run(data, tmp_path):
     assert a.keys() == b.keys()
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=1e-6, msg=f"parameter {k} differs after resume")
+
+
+def test_demo_runs_end_to_end_on_a_tiny_dataset(data, tmp_path, capsys):
+    """`python -m fimp.demo` with a few seconds of training: metrics.json in the eval layout, plots, reuse."""
+    from fimp import demo
+
+    ds = tmp_path / "ds"
+    ds.mkdir()
+    for split, src in (("train", data["train"]), ("val", data["val"]), ("test", data["val"])):
+        (ds / split).symlink_to(src)
+    out = tmp_path / "demo"
+    assert demo.main(["--data", str(ds), "--out", str(out), "--minutes", "0.03", "--threads", "1", "--plots", "2"]) == 0
+    result = json.loads((out / "metrics.json").read_text())
+    assert set(result["models"]) == {"fimp", "constant_velocity"} and result["num_scenes"] == 4
+    assert len(list(out.glob("scene-*.png"))) == 2 and (out / "metrics.md").is_file()
+    assert "constant velocity" in capsys.readouterr().out
+    # a second run reuses the finished training run
+    assert demo.main(["--data", str(ds), "--out", str(out), "--plots", "1", "--threads", "1"]) == 0
+    assert "reusing the finished run" in capsys.readouterr().out

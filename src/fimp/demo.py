@@ -152,8 +152,11 @@ def main(argv: list[str] | None = None) -> int:
     print("plots:   " + ", ".join(str(p) for p in plots))
     print(f"run:     {run} (TensorBoard: tensorboard --logdir {run / 'logs'})")
     print(f"demo finished in {time.time() - t0:.0f} s")
+    train = json.loads(summary_file.read_text()) if summary_file.is_file() else {}
     (args.out / "demo_summary.json").write_text(json.dumps(
-        {"wall_time_s": round(time.time() - t0, 1), "checkpoint": str(ckpt), "plots": [str(p) for p in plots],
+        {"wall_time_s": round(time.time() - t0, 1), "train_wall_time_s": train.get("wall_time_s"),
+         "train_steps": train.get("global_step"), "threads": cfg["trainer"]["threads"], "checkpoint": str(ckpt),
+         "plots": [str(p) for p in plots],
          "minFDE_6": {"fimp": f["minFDE_6"], "constant_velocity": c["minFDE_6"]}}, indent=2) + "\n")
     return 0
 

@@ -13,6 +13,7 @@ Run folder layout (``out``)::
 from __future__ import annotations
 
 import json
+import math
 import time
 import warnings
 from collections.abc import Callable
@@ -137,6 +138,12 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
     devices = tr.get("devices", 1)
     num_nodes = int(tr.get("num_nodes", 1))
     multi = (isinstance(devices, int) and devices > 1) or num_nodes > 1
+    vci = tr.get("val_check_interval")
+    if isinstance(vci, int) and has_val:
+        world = (devices if isinstance(devices, int) else 1) * num_nodes
+        per_epoch = math.ceil(len(dm.datasets["train"]) / (dm.batch_size * world))
+        if vci >= per_epoch:  # Lightning refuses an interval longer than an epoch: validate at epoch ends
+            vci = None
     clip = tr.get("grad_clip", None)
     clip = cfg["optim"].get("grad_clip") if clip is None else clip
     trainer = L.Trainer(
@@ -153,7 +160,7 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
         default_root_dir=str(out),
         log_every_n_steps=int(tr.get("log_every_n_steps", 10)),
         check_val_every_n_epoch=int(tr.get("check_val_every_n_epoch", 1)),
-        val_check_interval=tr.get("val_check_interval"),
+        val_check_interval=vci,
         deterministic=bool(tr.get("deterministic", False)),
         enable_progress_bar=bool(tr.get("progress_bar", True)),
         enable_model_summary=False,
