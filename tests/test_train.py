@@ -93,6 +93,7 @@ def test_shipped_configs_resolve():
     small = load_config(root / "fimp-sim-small.yaml")
     sm = resolve_model_config(small["model"], 20, 30)
     assert (sm["hidden"], sm["loc_parametrization"], sm["num_zones"], sm["top_k"]) == (32, "delta", 5, 10)
+    assert (sm["dropout"], sm["cls_weight"]) == (0.0, 2.0)
     assert small["trainer"]["max_time"] <= 7 and small["trainer"]["accelerator"] == "cpu"
     with pytest.raises(ValueError, match="num_future"):
         resolve_model_config({"preset": "small", "num_future": 60}, 20, 30)
