@@ -6,7 +6,7 @@
 # and a doubled confidence-loss weight: a few hundred steps neither overfit nor learn the mode
 # probabilities otherwise (test minFDE_1 7.7 m instead of 13 m, minFDE_6 4.2 instead of 4.3).
 # Measured on the 2-core dev machine (shared with other jobs, 1 thread): 0.9-1.6 s per step,
-# 200-300 steps in 5.5 minutes, test minFDE_6 4.2-4.5 m vs 6.8 m for constant velocity.
+# 200-330 steps in 5.5-6 minutes, test minFDE_6 3.6-4.5 m vs 6.8 m for constant velocity.
 seed: 2024
 out: outputs/demo/run
 model:
