@@ -193,3 +193,63 @@ def test_unreadable_files(tmp_path: Path, table: pa.Table) -> None:
     (d / f"log_map_archive_{SID}.json").write_text('{"lane_segments": {"1": {"id": 1}}}')
     with pytest.raises(DataFileError, match=r"log_map_archive_.*malformed lane segment record"):
         av2a.load_scenario(d)
+
+
+# ------------------------------------------------------------------- reader="av2" (official path)
+
+
+@pytest.mark.parametrize("centerline", ["json", "midpoint"])
+def test_av2_reader_gives_the_same_scene(scene, centerline: str) -> None:
+    pytest.importorskip("av2", reason="the av2 extra is not installed (pip install 'fimp[av2]')")
+    fast = scene if centerline == "json" else av2a.load_scenario(SAMPLE, centerline=centerline)
+    off = av2a.load_scenario(SAMPLE, centerline=centerline, reader="av2")
+    # exact equality, no tolerance: both readers keep av2's float64 values and cast headings once
+    assert off.equals(fast)
+    assert off.agents.track_id.tolist() == fast.agents.track_id.tolist() and len(off.agents) == 38
+    assert off.lanes.polyline_id.tolist() == fast.lanes.polyline_id.tolist() and len(off.lanes.polyline_id) == 71
+
+
+def test_reader_errors(tmp_path: Path, table: pa.Table, monkeypatch) -> None:
+    pytest.importorskip("av2", reason="the av2 extra is not installed (pip install 'fimp[av2]')")
+    with pytest.raises(ValueError, match="reader must be one of fast, av2"):
+        av2a.load_scenario(SAMPLE, reader="pandas")
+    # a file av2 cannot read: one line naming the file, as with the fast reader
+    d = _copy_with(tmp_path / "a", table.drop_columns(["heading"]))
+    with pytest.raises(DataFileError, match=rf"scenario_{SID}.parquet: av2 cannot read the parquet \(KeyError"):
+        av2a.load_scenario(d, reader="av2")
+    d = _copy_with(tmp_path / "b", table)
+    (d / f"log_map_archive_{SID}.json").write_text('{"lane_segments": {"1": {"id": 1}}}')
+    with pytest.raises(DataFileError, match=r"log_map_archive_.*: av2 cannot read the map"):
+        av2a.load_scenario(d, reader="av2")
+    # av2 not installed: the install hint, from the loader and from prepare
+    import sys
+
+    for name in [m for m in sys.modules if m == "av2" or m.startswith("av2.")]:
+        monkeypatch.setitem(sys.modules, name, None)
+    with pytest.raises(ImportError, match=r"pip install 'fimp\[av2\]'"):
+        av2a.load_scenario(SAMPLE, reader="av2")
+    from fimp.data.prepare import PrepareError, PrepareOptions, prepare
+
+    root = tmp_path / "root"
+    shutil.copytree(SAMPLE, root / "val" / SID)
+    o = PrepareOptions(dataset="av2", root=str(root), split="val", out=str(tmp_path / "c"), reader="av2", progress=False)
+    with pytest.raises(PrepareError, match=r"pip install 'fimp\[av2\]'"):
+        prepare(o)
+
+
+def test_prepare_cli_reader_av2(tmp_path: Path, scene) -> None:
+    pytest.importorskip("av2", reason="the av2 extra is not installed (pip install 'fimp[av2]')")
+    from fimp.cli import main
+    from fimp.data.cache import SceneCache
+
+    root = tmp_path / "av2"
+    shutil.copytree(SAMPLE, root / "val" / SID)  # the released files, unchanged
+    for reader in ("av2", "fast"):
+        out = tmp_path / f"cache-{reader}"
+        argv = ["data", "prepare", "--dataset", "av2", "--root", str(root), "--split", "val", "--out", str(out)]
+        argv += ["--workers", "1", "--no-progress"] + (["--reader", reader] if reader == "av2" else [])
+        assert main(argv) == 0
+        cache = SceneCache(out)
+        assert len(cache) == 1 and cache[0].equals(scene)
+        assert cache.manifest["extra"]["reader"] == reader  # "fast" is the default
+        assert json.loads((out / "summary.json").read_text())["reader"] == reader

@@ -35,6 +35,12 @@ def register(dsub: argparse._SubParsersAction) -> None:
         default="json",
         help="AV2 lane centerline: the map JSON's (default, as QCNet) or av2's 10-point boundary midpoints",
     )
+    p.add_argument(
+        "--reader",
+        choices=("fast", "av2"),
+        default="fast",
+        help="AV2 reader: direct pyarrow/json (default, faster) or the av2 package's official loaders (same scenes)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_prepare)
 
@@ -67,6 +73,7 @@ def run_prepare(args: argparse.Namespace) -> int:
         map_dir=args.map_dir,
         centerline=args.centerline,
         progress=not args.no_progress,
+        reader=args.reader,
     )
     try:
         summary = prepare(opts)

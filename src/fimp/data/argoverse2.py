@@ -10,7 +10,19 @@ The files follow the ``av2`` package's schema (``av2.datasets.motion_forecasting
 parquet with one vectorised ``pyarrow`` read (about 2 ms, against 30-100 ms for
 ``load_argoverse_scenario_parquet``, which builds a Python object per state), and the map JSON
 with :mod:`json`, because the av2 ``LaneSegment`` drops the JSON ``centerline`` that is used
-here. ``av2`` (``pip install 'fimp[av2]'``) is needed only for ``centerline="midpoint"``.
+here. ``av2`` (``pip install 'fimp[av2]'``) is needed only for ``centerline="midpoint"`` and
+for ``reader="av2"``.
+
+Two readers give the same :class:`Scene` (``Scene.equals`` on the real sample, tested):
+
+* ``reader="fast"`` (default): the direct pyarrow/json read above.
+* ``reader="av2"``: the official path, ``load_argoverse_scenario_parquet`` (an
+  ``ArgoverseScenario`` of ``Track`` objects) and ``ArgoverseStaticMap.from_json``, whose
+  tracks, categories, object types and lane attributes then go through the same conversion.
+  Two differences follow from av2 itself: av2 orders tracks by ``track_id`` (pandas
+  ``groupby``), the fast reader by first appearance in the file (the released files are written
+  in ``track_id`` order, so the two agree on them); and av2's ``LaneSegment`` has no
+  ``centerline``, so for ``centerline="json"`` the centerline points still come from the JSON.
 
 Decisions (documented in ``docs/data.md``):
 
@@ -53,6 +65,7 @@ __all__ = [
     "read_map_lanes",
     "load_scenario",
     "require_av2",
+    "READERS",
 ]
 
 NUM_HISTORY = 50
@@ -85,16 +98,37 @@ REQUIRED_COLUMNS = (
     "city",
 )
 AV2_HINT = "pip install 'fimp[av2]'"
+READERS = ("fast", "av2")
 
 
 def require_av2():
-    """Import av2 or raise a one-line error saying how to install it."""
+    """Import av2 (map and scenario APIs) or raise a one-line error saying how to install it."""
     try:
         import av2  # noqa: F401
+        from av2.datasets.motion_forecasting import scenario_serialization  # noqa: F401
         from av2.map.map_api import ArgoverseStaticMap
     except ImportError:
         raise ImportError(f"the av2 package is needed for this ({AV2_HINT})") from None
     return ArgoverseStaticMap
+
+
+def _av2_scenario_loader():
+    """av2's ``load_argoverse_scenario_parquet``, or a one-line error saying how to install av2."""
+    try:
+        from av2.datasets.motion_forecasting.scenario_serialization import load_argoverse_scenario_parquet
+    except ImportError:
+        raise ImportError(f"the av2 package is needed for reader='av2' ({AV2_HINT})") from None
+    return load_argoverse_scenario_parquet
+
+
+def _check_reader(reader: str) -> None:
+    if reader not in READERS:
+        raise ValueError(f"reader must be one of {', '.join(READERS)}, not {reader!r}")
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return f"{type(e).__name__}: {text.splitlines()[0]}" if text else type(e).__name__
 
 
 def scenario_files(scenario: str | Path) -> tuple[Path, Path]:
@@ -157,39 +191,97 @@ def _schema_names(path: Path) -> list[str] | None:
         return None
 
 
-def read_map_lanes(path: str | Path, centerline: str = "json") -> LaneSegments:
-    """Lane segments of a ``log_map_archive_<id>.json`` (all lanes of the local map, by id)."""
+def read_scenario_av2(path: str | Path) -> dict[str, np.ndarray]:
+    """The scenario parquet read through av2's ``load_argoverse_scenario_parquet``, flattened to
+    the same numpy columns as :func:`read_scenario_table` (tracks in av2's order)."""
+    load = _av2_scenario_loader()
+    path = Path(path)
+    if not path.exists():
+        raise DataFileError(path, "file not found")
+    try:
+        sc = load(path)
+    except Exception as e:  # av2 lets pandas/pyarrow errors through (bad file, missing column, bad enum)
+        raise DataFileError(path, f"av2 cannot read the parquet ({_first_line(e)})") from None
+    tid, otype, cat, ts, x, y, hd = [], [], [], [], [], [], []
+    for tr in sc.tracks:
+        k = len(tr.object_states)
+        tid += [str(tr.track_id)] * k
+        otype += [tr.object_type.value] * k
+        cat += [int(tr.category.value)] * k
+        for st in tr.object_states:
+            ts.append(st.timestep)
+            x.append(st.position[0])
+            y.append(st.position[1])
+            hd.append(st.heading)
+    if not ts:
+        raise DataFileError(path, "no rows")
+    # scenario-level fields: one value suffices (only [0] / unique values are used)
+    return {
+        "track_id": np.asarray(tid, object),
+        "object_type": np.asarray(otype, object),
+        "object_category": np.asarray(cat, np.int64),
+        "timestep": np.asarray(ts, np.int64),
+        "position_x": np.asarray(x, np.float64),
+        "position_y": np.asarray(y, np.float64),
+        "heading": np.asarray(hd, np.float64),
+        "scenario_id": np.asarray([str(sc.scenario_id)], object),
+        "focal_track_id": np.asarray([str(sc.focal_track_id)], object),
+        "city": np.asarray([str(sc.city_name)], object),
+    }
+
+
+def read_map_lanes(path: str | Path, centerline: str = "json", reader: str = "fast") -> LaneSegments:
+    """Lane segments of a ``log_map_archive_<id>.json`` (all lanes of the local map, by id).
+
+    ``reader="av2"`` takes lane ids, ``is_intersection`` and ``lane_type`` from
+    ``ArgoverseStaticMap.from_json``; av2's ``LaneSegment`` drops the JSON centerline, so with
+    ``centerline="json"`` the points are still read from the JSON.
+    """
     path = Path(path)
     if centerline not in ("json", "midpoint"):
         raise ValueError(f"centerline must be 'json' or 'midpoint', not {centerline!r}")
-    try:
-        with open(path, "rb") as f:
-            data = json.load(f)
-        records = data["lane_segments"]
-    except FileNotFoundError:
-        raise DataFileError(path, "map file not found") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise DataFileError(path, f"map JSON is not valid ({e})") from None
-    except (KeyError, TypeError):
-        raise DataFileError(path, "map JSON has no 'lane_segments'") from None
+    _check_reader(reader)
+    records = None
+    if reader == "fast" or centerline == "json":
+        try:
+            with open(path, "rb") as f:
+                data = json.load(f)
+            records = data["lane_segments"]
+            records.values()  # a dict, else AttributeError below
+        except FileNotFoundError:
+            raise DataFileError(path, "map file not found") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise DataFileError(path, f"map JSON is not valid ({e})") from None
+        except (KeyError, TypeError, AttributeError):
+            raise DataFileError(path, "map JSON has no 'lane_segments'") from None
     avmap = None
-    if centerline == "midpoint":
-        avmap = require_av2().from_json(path)
+    if reader == "av2" or centerline == "midpoint":
+        static_map = require_av2()
+        if not path.exists():
+            raise DataFileError(path, "map file not found")
+        try:
+            avmap = static_map.from_json(path)
+        except Exception as e:  # av2 lets json/KeyError/enum errors through
+            raise DataFileError(path, f"av2 cannot read the map ({_first_line(e)})") from None
     try:
-        recs = sorted(records.values(), key=lambda r: int(r["id"]))
+        if reader == "av2":
+            attrs = [(int(s.id), bool(s.is_intersection), s.lane_type.value) for s in avmap.vector_lane_segments.values()]
+        else:
+            attrs = [(int(r["id"]), bool(r["is_intersection"]), r["lane_type"]) for r in records.values()]
+        attrs.sort(key=lambda a: a[0])
+        by_id = {int(r["id"]): r for r in records.values()} if centerline == "json" else {}
         lines, ids, inter, ltype = [], [], [], []
-        for r in recs:
-            lid = int(r["id"])
-            if avmap is None:
-                pts = np.asarray([(p["x"], p["y"]) for p in r["centerline"]], np.float64)
+        for lid, is_inter, lt in attrs:
+            if centerline == "json":
+                pts = np.asarray([(p["x"], p["y"]) for p in by_id[lid]["centerline"]], np.float64)
             else:
                 pts = np.asarray(avmap.get_lane_segment_centerline(lid)[:, :2], np.float64)
             lines.append(pts.reshape(-1, 2))
             ids.append(str(lid))
-            inter.append(bool(r["is_intersection"]))
-            if r["lane_type"] not in LANE_TYPES:
-                raise ValueError(f"lane {lid} has unknown lane_type {r['lane_type']!r}")
-            ltype.append(int(LANE_TYPES[r["lane_type"]]))
+            inter.append(is_inter)
+            if lt not in LANE_TYPES:
+                raise ValueError(f"lane {lid} has unknown lane_type {lt!r}")
+            ltype.append(int(LANE_TYPES[lt]))
     except (KeyError, TypeError, ValueError) as e:
         raise DataFileError(path, f"malformed lane segment record ({type(e).__name__}: {e})") from None
     lanes = LaneSegments.from_polylines(lines, ids, inter, lane_type=ltype)
@@ -198,15 +290,24 @@ def read_map_lanes(path: str | Path, centerline: str = "json") -> LaneSegments:
     return lanes
 
 
-def load_scenario(scenario: str | Path, centerline: str = "json") -> Scene:
+def load_scenario(scenario: str | Path, centerline: str = "json", reader: str = "fast") -> Scene:
     """Read one scenario folder (or its parquet path) into a :class:`Scene`.
 
+    Args:
+        scenario: the scenario folder or its ``scenario_<id>.parquet``.
+        centerline: ``"json"`` (the map JSON's centerline) or ``"midpoint"`` (av2's).
+        reader: ``"fast"`` (pyarrow + json, default) or ``"av2"`` (the av2 package's
+            ``load_argoverse_scenario_parquet`` and ``ArgoverseStaticMap.from_json``; same Scene).
+
     Raises:
+        ImportError: ``reader="av2"`` or ``centerline="midpoint"`` without av2 installed.
+        ValueError: an unknown ``reader`` or ``centerline``.
         DataFileError: naming the file and the reason (unreadable parquet or map, missing
             columns, non-finite values, no or unobserved focal track, ...).
     """
+    _check_reader(reader)
     parquet, map_json = scenario_files(scenario)
-    c = read_scenario_table(parquet)
+    c = read_scenario_table(parquet) if reader == "fast" else read_scenario_av2(parquet)
     steps_total = NUM_HISTORY + NUM_FUTURE
     ts = c["timestep"].astype(np.int64)
     if ts.min() < 0 or ts.max() >= steps_total:
@@ -272,7 +373,7 @@ def load_scenario(scenario: str | Path, centerline: str = "json") -> Scene:
         heading_valid=valid[keep].copy(),
         valid=valid[keep],
     )
-    lanes = read_map_lanes(map_json, centerline)
+    lanes = read_map_lanes(map_json, centerline, reader)
     sids = pd.unique(c["scenario_id"])
     scene = Scene(
         scene_id=str(sids[0]) if len(sids) == 1 else parquet.stem.removeprefix("scenario_"),

@@ -217,15 +217,16 @@ def list_files(dataset: str, root: str | Path, split: str | None) -> list[Path]:
     raise PrepareError(f"unknown dataset {dataset!r} (choose from {', '.join(DATASETS)})")
 
 
-def load_file(dataset: str, path: Path, map_dir: str | None = None, centerline: str = "json"):
-    """One raw input -> validated Scene (raises :class:`DataFileError`)."""
+def load_file(dataset: str, path: Path, map_dir: str | None = None, centerline: str = "json", reader: str = "fast"):
+    """One raw input -> validated Scene (raises :class:`DataFileError`); ``reader`` is AV2's
+    (``"fast"`` pyarrow/json or ``"av2"`` through the av2 package, same scenes)."""
     if dataset == "av1":
         from fimp.data.argoverse1 import load_sequence
 
         return load_sequence(path, map_dir)
     from fimp.data.argoverse2 import load_scenario
 
-    return load_scenario(path, centerline=centerline)
+    return load_scenario(path, centerline=centerline, reader=reader)
 
 
 # ------------------------------------------------------------------------------- prepare
@@ -244,6 +245,7 @@ class PrepareOptions:
     map_dir: str | None = None
     centerline: str = "json"
     progress: bool = True
+    reader: str = "fast"
 
 
 def _horizons(dataset: str) -> tuple[int, int]:
@@ -277,7 +279,7 @@ def _work(task: tuple) -> dict:
     stats = SceneStats()
     for f in files:
         try:
-            scene = load_file(opts.dataset, Path(f), opts.map_dir, opts.centerline)
+            scene = load_file(opts.dataset, Path(f), opts.map_dir, opts.centerline, opts.reader)
         except DataFileError as e:
             if opts.strict:
                 return {"key": key, "error": str(e)}
@@ -337,7 +339,13 @@ def prepare(opts: PrepareOptions, log: Callable[[str], None] | None = None) -> d
             opts.map_dir = str(find_map_dir(root, opts.map_dir))
         except MapError as e:
             raise PrepareError(str(e)) from None
-    elif opts.centerline == "midpoint":
+    from fimp.data.argoverse2 import READERS
+
+    if opts.reader not in READERS:
+        raise PrepareError(f"unknown reader {opts.reader!r} (choose from {', '.join(READERS)})")
+    if opts.dataset == "av1" and opts.reader != "fast":
+        raise PrepareError("--reader av2 applies to --dataset av2 only")
+    if opts.dataset == "av2" and (opts.centerline == "midpoint" or opts.reader == "av2"):
         from fimp.data.argoverse2 import require_av2
 
         try:
@@ -469,6 +477,7 @@ def prepare(opts: PrepareOptions, log: Callable[[str], None] | None = None) -> d
         summary["lane_radius"] = {"agents_m": a1.AGENT_LANE_RADIUS, "focal_and_av_m": a1.FOCAL_LANE_RADIUS}
     else:
         summary["centerline"] = opts.centerline
+        summary["reader"] = opts.reader
     if total.num_scenes == 0:
         atomic_write_text(out / SUMMARY, json.dumps(summary, indent=2))
         raise PrepareError(f"no scene could be read ({len(skipped)} skipped; see {out / SUMMARY})")
@@ -476,7 +485,7 @@ def prepare(opts: PrepareOptions, log: Callable[[str], None] | None = None) -> d
         k: summary[k]
         for k in ("dataset", "split", "root", "num_files", "num_skipped", "shard_size", "limit")
     }
-    extra.update({k: summary[k] for k in ("lane_radius", "centerline", "map_dir") if k in summary})
+    extra.update({k: summary[k] for k in ("lane_radius", "centerline", "reader", "map_dir") if k in summary})
     writer.finalize(extra=extra)
     atomic_write_text(out / SUMMARY, json.dumps(summary, indent=2))
     return summary
