@@ -23,9 +23,9 @@ import json
 import os
 import tempfile
 from collections import OrderedDict
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Iterator
 
 import numpy as np
 
@@ -329,7 +329,7 @@ class SceneCache:
 
     def shard_ranges(self) -> list[range]:
         """Global index range of each shard."""
-        return [range(int(a), int(b)) for a, b in zip(self._offsets[:-1], self._offsets[1:])]
+        return [range(int(a), int(b)) for a, b in zip(self._offsets[:-1], self._offsets[1:], strict=True)]
 
     def _locate(self, i: int) -> _Loc:
         if i < 0:

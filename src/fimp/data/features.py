@@ -269,14 +269,14 @@ class Batch:
     def num_future(self) -> int:
         return int(self.fut.shape[2])
 
-    def to(self, device: torch.device | str) -> "Batch":
+    def to(self, device: torch.device | str) -> Batch:
         kw = {}
         for f in fields(self):
             v = getattr(self, f.name)
             kw[f.name] = v.to(device) if isinstance(v, torch.Tensor) else v
         return Batch(**kw)
 
-    def pin_memory(self) -> "Batch":
+    def pin_memory(self) -> Batch:
         kw = {}
         for f in fields(self):
             v = getattr(self, f.name)

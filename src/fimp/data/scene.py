@@ -93,7 +93,7 @@ class AgentTracks:
         return int(self.position.shape[0])
 
     @classmethod
-    def empty(cls, num_steps: int) -> "AgentTracks":
+    def empty(cls, num_steps: int) -> AgentTracks:
         return cls(
             track_id=np.zeros((0,), dtype="<U1"),
             object_type=np.zeros((0,), np.int8),
@@ -106,7 +106,7 @@ class AgentTracks:
             valid=np.zeros((0, num_steps), bool),
         )
 
-    def select(self, index: np.ndarray) -> "AgentTracks":
+    def select(self, index: np.ndarray) -> AgentTracks:
         """Rows ``index`` (an int or bool array) as a new AgentTracks."""
         return AgentTracks(**{k: getattr(self, k)[index] for k in AGENT_FIELDS})
 
@@ -139,7 +139,7 @@ class LaneSegments:
         return int(self.start.shape[0])
 
     @classmethod
-    def empty(cls) -> "LaneSegments":
+    def empty(cls) -> LaneSegments:
         return cls(
             start=np.zeros((0, 2), np.float64),
             end=np.zeros((0, 2), np.float64),
@@ -160,7 +160,7 @@ class LaneSegments:
         has_traffic_control: list[bool] | np.ndarray | None = None,
         turn_direction: list[int] | np.ndarray | None = None,
         lane_type: list[int] | np.ndarray | None = None,
-    ) -> "LaneSegments":
+    ) -> LaneSegments:
         """Cut each centerline polyline [P_k, 2] into its consecutive segments.
 
         Per-polyline attributes are repeated onto every segment of that polyline. A polyline
@@ -273,7 +273,7 @@ class Scene:
         v = self.agents.valid
         return v[:, self.current_step] & (self.history_counts() >= MIN_HISTORY_STEPS)
 
-    def validate(self, num_history: int | None = None, num_future: int | None = None) -> "Scene":
+    def validate(self, num_history: int | None = None, num_future: int | None = None) -> Scene:
         """Check the scene; raise :class:`SceneError` naming the scene and the problem.
 
         Args:
@@ -349,7 +349,7 @@ class Scene:
             raise SceneError(f"scene {sid}: lane polyline_index out of range")
         return self
 
-    def equals(self, other: "Scene") -> bool:
+    def equals(self, other: Scene) -> bool:
         """Exact equality of every field (used by cache round-trip tests)."""
         if not isinstance(other, Scene):
             return False
