@@ -700,6 +700,49 @@ def paired_stats(per_scene: list[dict], k: int) -> dict:
     return {"all": block(per_scene), "by_agents": {name: block(rows) for name, rows in bins.items()}}
 
 
+def extra_hit_rates(paths: Paths, test: Path, seeds: list[int], limit: int = 1000) -> dict:
+    """Top-k hit rates (same definitions as :func:`analyse`) of every trained full-FIMP seed and of
+    an untrained FIMP of the same config (torch seed 0): does training make the affinity pick the
+    agents that are near in the future more often than at initialisation?"""
+    import torch
+
+    from fimp.model import FIMP, FIMPConfig
+    from fimp.predict import Predictor
+    from fimp.train.datamodule import SceneDataset, make_loader
+
+    torch.set_num_threads(1)
+    models: dict[str, Any] = {}
+    cfg = None
+    for s in seeds:
+        if paths.checkpoint("fimp", s).is_file():
+            p = Predictor.from_checkpoint(paths.checkpoint("fimp", s))
+            models[f"fimp_seed{s}_trained"] = p.model
+            cfg = p.meta["model_config"]
+    if cfg is None:
+        return {}
+    torch.manual_seed(0)
+    models["fimp_untrained_init_seed0"] = FIMP(FIMPConfig.from_dict(cfg)).eval()
+    k = int(cfg["top_k"])
+    out: dict[str, Any] = {"note": f"first {limit} test scenes, k = {k}, definitions of analysis.json; "
+                                   f"trained seeds {', '.join(map(str, seeds))}"}
+    for name, model in models.items():
+        tot: dict[str, Any] = {}
+        with torch.no_grad():
+            for batch in make_loader(SceneDataset(test, limit=limit), 16):
+                s = topk_hit_stats(batch, model(batch), k)
+                tot = {key: tot.get(key, 0) + v for key, v in s.items()}
+
+        def r(key: str, tot: dict = tot) -> float:
+            return float(tot[key].sum() / tot["agents"].sum().clamp_min(1))
+
+        out[name] = {"agents_judged": int(tot["agents"].sum()), "affinity_topk_best_mode": r("affinity_best"),
+                     "nearest_k_current_distance": r("nearest_now"), "random_k": r("random"),
+                     "recall3_affinity_topk_best_mode": r("affinity_best_recall3"),
+                     "recall3_nearest_k_current_distance": r("nearest_now_recall3"),
+                     "affinity_overlap_with_nearest_k": r("affinity_vs_nearest_overlap")}
+    return out
+
+
 def draw_figures(ckpt_fimp: Path, ckpt_before: Path, test: Path, scenes: list[dict], fig_dir: Path) -> list[str]:
     """Before/after PNGs (fimp.viz.plot_scene) of the given scenes; returns the file names."""
     import matplotlib
@@ -725,11 +768,11 @@ def draw_figures(ckpt_fimp: Path, ckpt_before: Path, test: Path, scenes: list[di
         of, [after] = pf.predict_batch(batch)
         mode = int(after.probabilities[after.focal_index].argmax())
         zone = int(of.topk_index.shape[2]) - 1
-        fig, axes = plt.subplots(1, 2, figsize=(14, 7), dpi=62)
-        plot_scene(scene, before, ob, ax=axes[0], radius=50.0,
+        fig, axes = plt.subplots(1, 2, figsize=(14, 7), dpi=74)
+        plot_scene(scene, before, ob, ax=axes[0], radius=40.0,
                    title=f"before: no future interaction - focal minFDE6 {info['before_minFDE_6']:.2f} m"
                          f"{', overlap' if info['before_overlap'] else ''}")
-        plot_scene(scene, after, of, interactions=True, mode=mode, zone=zone, ax=axes[1], radius=50.0,
+        plot_scene(scene, after, of, interactions=True, mode=mode, zone=zone, ax=axes[1], radius=40.0,
                    title=f"after: full FIMP - focal minFDE6 {info['fimp_minFDE_6']:.2f} m"
                          f"{', overlap' if info['fimp_overlap'] else ''}")
         fig.suptitle(f"scene {scene.scene_id}: predicted endpoints moved by {info['change_m']:.1f} m "
@@ -848,6 +891,13 @@ _COLS = (("minADE_6", "minADE₆"), ("minFDE_6", "minFDE₆"), ("MR_6", "MR₆")
          ("overlap_rate", "overlap"), ("overlap_rate_all_worlds", "overlap, all 6 worlds"))
 
 
+def _change(reduction: float) -> str:
+    """'12.3% lower' / '4.5% higher' for a relative reduction (b - f) / b."""
+    if reduction is None or not math.isfinite(reduction):
+        return "n/a"
+    return f"{100 * abs(reduction):.1f}% {'lower' if reduction >= 0 else 'higher'}"
+
+
 def _row(label: str, name: str, v: dict, paper: tuple[float, float] | None, spread: bool) -> str:
     if name not in v:
         return f"| {label} | `{name}` | " + " | ".join("not run" if i == 0 else "" for i in range(len(_COLS) + 3)) + " |"
@@ -869,7 +919,7 @@ def _header() -> str:
     return "| row | variant (seeds) | " + " | ".join(names) + " |\n|---|---|" + "---|" * len(names)
 
 
-def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) -> str:
+def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) -> str:  # noqa: C901
     """The generated part of docs/results.md."""
     v, b, d = summary["variants"], summary["budget"], summary.get("data", {})
     lines = [BEGIN, ""]
@@ -918,8 +968,8 @@ def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) ->
             lines.append(
                 f"- {label}: FIMP {_f(e['fimp'])} (seeds {_f(e['fimp_range'][0])}–{_f(e['fimp_range'][1])}) vs "
                 f"{_f(e['no_future_interaction'])} ({_f(e['no_future_interaction_range'][0])}–"
-                f"{_f(e['no_future_interaction_range'][1])}): **{100 * e['reduction']:+.1f}%** reduction "
-                f"(goal ≥ {100 * e['target']:.0f}%); beyond the seed spread: {'yes' if e['beyond_seed_spread'] else 'no'}; "
+                f"{_f(e['no_future_interaction_range'][1])}): FIMP **{_change(e['reduction'])}** "
+                f"(goal ≥ {100 * e['target']:.0f}% lower); beyond the seed spread: {'yes' if e['beyond_seed_spread'] else 'no'}; "
                 f"**{'met' if e['met'] else 'not met'}**."
             )
         f, nb = summary["variants"]["fimp"], summary["variants"]["no_future_interaction"]
@@ -929,7 +979,7 @@ def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) ->
                 f"- for reference (not part of the goal): overlap averaged over all 6 joint worlds, FIMP {_f(fa)} "
                 f"({_f(f['min']['overlap_rate_all_worlds'])}–{_f(f['max']['overlap_rate_all_worlds'])}) vs {_f(na)} "
                 f"({_f(nb['min']['overlap_rate_all_worlds'])}–{_f(nb['max']['overlap_rate_all_worlds'])}): "
-                f"{100 * (na - fa) / na:+.1f}% reduction; world minFDE₆ FIMP {_f(f['world_minFDE_6'])} vs {_f(nb['world_minFDE_6'])}.")
+                f"FIMP {_change((na - fa) / na)}; world minFDE₆ FIMP {_f(f['world_minFDE_6'])} vs {_f(nb['world_minFDE_6'])}.")
         lines += ["", f"**Goal (≥ 5% lower minFDE and ≥ 30% lower overlap rate, beyond the seed spread): "
                       f"{'MET' if h['goal_met'] else 'NOT MET'}** with {min(h['seeds'])} seed(s).", ""]
     lines += ["## Core comparison", "", _header()]
@@ -974,6 +1024,16 @@ def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) ->
                                ("recall3_random_k", "recall of the 3 GT-nearest: k random (expected)")):
                 e = hr[key]
                 lines.append(f"| {label} | {_f(e['mean'])} | {' / '.join(_f(x) for x in e['per_zone'])} |")
+            ex = summary.get("analysis_extra") or {}
+            if ex:
+                lines += ["", f"Trained seeds vs an untrained FIMP ({ex.get('note', '')}):", "",
+                          "| model | affinity top-k hit rate | nearest-k hit rate | random | recall of 3 GT-nearest: affinity | nearest-k |",
+                          "|---|---|---|---|---|---|"]
+                for name, e in ex.items():
+                    if isinstance(e, dict):
+                        lines.append(f"| `{name}` | {_f(e['affinity_topk_best_mode'])} | {_f(e['nearest_k_current_distance'])} | "
+                                     f"{_f(e['random_k'])} | {_f(e['recall3_affinity_topk_best_mode'])} | "
+                                     f"{_f(e['recall3_nearest_k_current_distance'])} |")
             e = hr["affinity_overlap_with_nearest_k"]
             lines += ["", f"Share of the affinity top-k that is also in the nearest-k-by-current-distance set: "
                           f"{_f(e['mean'])} (per zone {' / '.join(_f(x) for x in e['per_zone'])}).", ""]
@@ -1018,9 +1078,11 @@ def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) ->
                           f"*{info['scene_id']}: focal minFDE₆ {info['before_minFDE_6']:.2f} → {info['fimp_minFDE_6']:.2f} m, "
                           f"overlap {'yes' if info['before_overlap'] else 'no'} → {'yes' if info['fimp_overlap'] else 'no'}, "
                           f"{info['agents']} predicted agents.*", ""]
-    lines += [f"Reproduce: `python benchmarks/ablations.py --tables core --seeds {len(summary['seeds'])} "
-              f"{'--budget-steps ' + str(b['steps']) if b['mode'] == 'steps' else '--budget-minutes ' + str(b['minutes'])}` "
-              "(finished jobs are skipped; raw numbers in `benchmarks/results/ablations.json`).", "", END]
+    bud = f"--budget-steps {b['steps']}" if b["mode"] == "steps" else f"--budget-minutes {b['minutes']}"
+    lines += [f"Reproduce: `python benchmarks/ablations.py --tables core --seeds {len(summary['seeds'])} {bud}` "
+              "(finished jobs are skipped, so `--only V1,V2` runs can add seeds or rows later; per-seed numbers and "
+              "training times in `benchmarks/results/ablations.json`, one file per (variant, seed) in "
+              "`benchmarks/results/ablations/`).", "", END]
     return "\n".join(lines) + "\n"
 
 
@@ -1120,6 +1182,11 @@ def finish(names: list[str], seeds: list[int], args: argparse.Namespace, analysi
             fig_dir = Path(args.docs).parent / "figures"
             figures = draw_figures(paths.checkpoint("fimp", s0), before, test, analysis["most_changed"], fig_dir)
         summary["analysis"] = analysis
+        if args.extra_hit_rates:
+            found = [s for s in seeds if paths.checkpoint("fimp", s).is_file()]
+            extra = _cached(paths.jobs / "analysis-extra.json", {"budget": budget_key(budget)},
+                            lambda: extra_hit_rates(paths, test, found))
+            summary["analysis_extra"] = extra
     summary["headline"] = headline(summary)
     _atomic_json(paths.summary, _clean(summary))
     write_docs(Path(args.docs), render_markdown(summary, analysis, figures))
@@ -1142,6 +1209,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    metavar="V1,V2", help="train only these variants (e.g. an extra seed of the headline pair); "
                    "the report still covers every finished variant of --tables")
     p.add_argument("--only-report", action="store_true", help="train nothing; rebuild the JSON and the report")
+    p.add_argument("--extra-hit-rates", action="store_true",
+                   help="also the top-k hit rates of every FIMP seed and of an untrained FIMP (analysis-extra.json)")
     p.add_argument("--no-analysis", action="store_true", help="skip the top-k analysis and the figures")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--test-limit", type=int, default=None, help="evaluate only the first N test scenes (quick checks)")
