@@ -891,6 +891,14 @@ _COLS = (("minADE_6", "minADE₆"), ("minFDE_6", "minFDE₆"), ("MR_6", "MR₆")
          ("overlap_rate", "overlap"), ("overlap_rate_all_worlds", "overlap, all 6 worlds"))
 
 
+def _rel(path: str) -> str:
+    """A path relative to the repository when it lies inside it."""
+    try:
+        return str(Path(path).resolve().relative_to(ROOT))
+    except ValueError:
+        return str(path)
+
+
 def _change(reduction: float) -> str:
     """'12.3% lower' / '4.5% higher' for a relative reduction (b - f) / b."""
     if reduction is None or not math.isfinite(reduction):
@@ -929,7 +937,7 @@ def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) ->
         f"**Machine:** {summary['machine']}. **Budget per variant:** {budget_txt}, batch {b['batch_size']}, "
         f"lr {b['lr']} (AdamW, cosine over the budget), {b['threads_per_job']} torch thread per job, recipe `{b['config']}`; "
         f"fimp code `{summary.get('code', '?').splitlines()[0][:60]}`. "
-        f"**Data:** `{d.get('path', '?')}` (preset `{d.get('preset')}`, generator seed {d.get('seed')}): "
+        f"**Data:** `{_rel(d.get('path', '?'))}` (preset `{d.get('preset')}`, generator seed {d.get('seed')}): "
         f"{sc.get('train', '?')} train / {sc.get('val', '?')} val / {sc.get('test', '?')} test scenes; the test split "
         "comes from networks and simulation seeds unseen in training; all numbers below are on the test split, "
         "last checkpoint (no selection on val). "
@@ -948,7 +956,8 @@ def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) ->
             ep = [s["epochs"] for s in seeds.values() if s.get("epochs") is not None]
             st = [s["steps"] for s in seeds.values() if s.get("steps") is not None]
             tr.append(f"`{name}` {min(st)}–{max(st)} steps, {ep[0]:.2f} epochs, {min(w) / 60:.1f}–{max(w) / 60:.1f} min")
-        lines += ["Training wall time per job (2 jobs side by side on 2 cores): " + "; ".join(tr) + ".", ""]
+        lines += ["Training wall time per job (2 to 4 jobs side by side on the 2 cores of a machine shared with other "
+                  "work, so not a speed measurement; see the latency column): " + "; ".join(tr) + ".", ""]
         tl = []
         for name, seeds in summary["train"].items():
             vals = [s["train_loss_tail"] for s in seeds.values() if s.get("train_loss_tail")]
