@@ -209,3 +209,16 @@ def test_synthetic_scene_is_valid_and_sized():
     s.validate(20, 30)
     assert len(s.agents) == 12 and len(s.lanes) == 50
     assert s.focal_index == 0 and s.av_index == 1
+
+
+def test_from_polylines_rejects_attribute_lists_of_the_wrong_length():
+    import numpy as np
+    import pytest
+
+    from fimp.data.scene import LaneSegments
+
+    lines = [np.array([[0.0, 0.0], [1.0, 0.0]]), np.array([[0.0, 1.0], [1.0, 1.0], [2.0, 1.0]])]
+    with pytest.raises(ValueError, match="turn_direction must have one value per polyline"):
+        LaneSegments.from_polylines(lines, ["a", "b"], [False, True], None, [0])
+    seg = LaneSegments.from_polylines(lines, ["a", "b"], [False, True], None, [0, 1])
+    assert len(seg) == 3 and seg.turn_direction.tolist() == [0, 1, 1]

@@ -173,6 +173,9 @@ class LaneSegments:
         turn = np.zeros(n, np.int8) if turn_direction is None else np.asarray(turn_direction, np.int8)
         ltype = np.zeros(n, np.int8) if lane_type is None else np.asarray(lane_type, np.int8)
         inter = np.asarray(is_intersection, bool)
+        for name, arr in (("is_intersection", inter), ("has_traffic_control", htc), ("turn_direction", turn), ("lane_type", ltype)):
+            if arr.shape != (n,):
+                raise ValueError(f"{name} must have one value per polyline ({n}), got shape {arr.shape}")
         starts, ends, owner = [], [], []
         for k, line in enumerate(polylines):
             line = np.asarray(line, np.float64)[:, :2]
