@@ -116,24 +116,30 @@ def _estimate_headings(
     """
     n = pos.shape[0]
     out = np.full(n, np.nan)
-    for i in range(n):
-        t_end = pose_step[i]
-        ts = np.flatnonzero(valid[i, : t_end + 1])
-        p_end = pos[i, t_end]
-        # walk back from the pose step: the most recent earlier point far enough away
-        for t in ts[::-1]:
-            d = p_end - pos[i, t]
-            if np.hypot(d[0], d[1]) > cfg.min_heading_displacement:
-                out[i] = np.arctan2(d[1], d[0])
-                break
-        if np.isnan(out[i]) and len(lanes_start):
-            seg = lanes_end - lanes_start
-            ln2 = np.maximum((seg**2).sum(-1), 1e-9)
-            u = np.clip(((p_end - lanes_start) * seg).sum(-1) / ln2, 0.0, 1.0)
-            dist = np.linalg.norm(lanes_start + u[:, None] * seg - p_end, axis=-1)
-            k = int(np.argmin(dist))
-            if dist[k] <= cfg.lane_heading_radius:
-                out[i] = np.arctan2(seg[k, 1], seg[k, 0])
+    if n == 0:
+        return out
+    rows = np.arange(n)
+    p_end = pos[rows, pose_step]  # [n, 2]
+    steps = np.arange(pos.shape[1])
+    # candidates: observed points at or before the pose step that lie far enough away;
+    # the most recent one wins (same rule as walking back from the pose step)
+    far = np.linalg.norm(p_end[:, None] - pos, axis=-1) > cfg.min_heading_displacement
+    cand = valid & far & (steps[None, :] <= pose_step[:, None])
+    has = cand.any(axis=1)
+    last = pos.shape[1] - 1 - np.argmax(cand[:, ::-1], axis=1)
+    d = p_end - pos[rows, last]
+    out[has] = np.arctan2(d[has, 1], d[has, 0])
+    rest = np.flatnonzero(~has)
+    if len(rest) and len(lanes_start):
+        # never moved far enough: face along the nearest lane segment, if one is close
+        seg = lanes_end - lanes_start  # [L, 2]
+        ln2 = np.maximum((seg**2).sum(-1), 1e-9)
+        q = p_end[rest][:, None, :]  # [r, 1, 2]
+        u = np.clip(((q - lanes_start) * seg).sum(-1) / ln2, 0.0, 1.0)  # [r, L]
+        dist = np.linalg.norm(lanes_start + u[..., None] * seg - q, axis=-1)
+        k = np.argmin(dist, axis=1)
+        close = dist[np.arange(len(rest)), k] <= cfg.lane_heading_radius
+        out[rest[close]] = np.arctan2(seg[k[close], 1], seg[k[close], 0])
     return out
 
 
