@@ -91,6 +91,9 @@ VARIANTS: dict[str, Variant] = {
                 "A-L + future A-A", (0.93, 0.65)),
         Variant("no_future_lane", {"future_agent_lane": False}, "A-L + history A-A + future A-A", (0.92, 0.65)),
         Variant("fimp", {}, "full FIMP (+ future A-L; affinity top-10, Z = 5)", (0.92, 0.64)),
+        # not in the paper: the same network, trained with fimp's optional auxiliary affinity loss
+        Variant("fimp_aux", {"affinity_aux_weight": 1.0},
+                "full FIMP + auxiliary affinity loss (fimp option, not in the paper)"),
         # Table II: how future partners are matched
         Variant("radius_50", {"matching": "radius", "match_radius": 50.0}, "radius 50 m", (0.96, 0.66)),
         Variant("radius_100", {"matching": "radius", "match_radius": 100.0}, "radius 100 m", (0.95, 0.66)),
@@ -131,10 +134,12 @@ TABLES: dict[str, list[tuple[str, str, tuple[float, float] | None]]] = {
     ],
 }
 
-CORE = ("constant_velocity", "no_future_interaction", "nearest_10", "fimp")
+CORE = ("constant_velocity", "no_future_interaction", "nearest_10", "fimp", "fimp_aux")
 ALL = tuple(VARIANTS)
-#: job order: the headline pair first (so a cut-short run still has it for every seed)
-PRIORITY = ("fimp", "no_future_interaction", "nearest_10")
+#: job order: the headline variants first (so a cut-short run still has them for every seed)
+PRIORITY = ("fimp", "no_future_interaction", "fimp_aux", "nearest_10")
+#: variants trained for every seed before any other variant
+HEADLINE = PRIORITY[:3]
 
 
 def variant_names(tables: str) -> list[str]:
@@ -234,12 +239,12 @@ def load_result(path: Path, budget: dict) -> dict | None:
 
 
 def pending_jobs(names: list[str], seeds: list[int], paths: Paths, budget: dict) -> list[tuple[str, int]]:
-    """(variant, seed) jobs without a result file: the headline pair (full FIMP, no future
-    interaction) for every seed first, then the other variants, seed-major."""
+    """(variant, seed) jobs without a result file: the headline variants (full FIMP, no future
+    interaction, FIMP + auxiliary affinity loss) for every seed first, then the others, seed-major."""
     trained = [n for n in names if VARIANTS[n].trained]
     order = sorted(trained, key=lambda n: PRIORITY.index(n) if n in PRIORITY else len(PRIORITY))
-    head = [n for n in order if n in PRIORITY[:2]]
-    rest = [n for n in order if n not in PRIORITY[:2]]
+    head = [n for n in order if n in HEADLINE]
+    rest = [n for n in order if n not in HEADLINE]
     jobs = []
     for group in (head, rest):  # the headline pair for every seed first, then the other variants
         for seed in seeds:
@@ -1204,14 +1209,14 @@ def finish(names: list[str], seeds: list[int], args: argparse.Namespace, analysi
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--tables", default="core", choices=("core", "all"), help="core: 4 variants; all: every row of Tables I-III")
+    p.add_argument("--tables", default="core", choices=("core", "all"), help="core: constant velocity, no future interaction, nearest 10, full FIMP, FIMP + auxiliary affinity loss; all: every row of Tables I-III (+ the auxiliary-loss row)")
     p.add_argument("--seeds", type=int, default=2, help="training seeds 0..N-1 per variant (default 2)")
     p.add_argument("--data", type=Path, default=DEFAULT_DATA, help="dataset folder with train/ and test/ (fimp data sim --preset bench)")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="results folder (ablations.json and ablations/)")
     p.add_argument("--docs", type=Path, default=DEFAULT_DOCS, help="markdown report to (re)write")
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="training recipe shared by every variant")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--budget-steps", type=int, default=200, help="optimiser steps per variant (default 200, about 7 min for full FIMP on an idle 2-core machine)")
+    g.add_argument("--budget-steps", type=int, default=600, help="optimiser steps per variant (default 600, about 10 min for full FIMP with 2 jobs on an idle 2-core machine)")
     g.add_argument("--budget-minutes", type=float, default=None, help="wall-clock minutes per variant instead")
     p.add_argument("--workers", type=int, default=2, help="training processes side by side (1 thread each)")
     p.add_argument("--only", type=lambda t: [x.strip() for x in t.split(",") if x.strip()], default=None,

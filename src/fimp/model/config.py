@@ -65,6 +65,12 @@ class FIMPConfig:
     #: add the (scaled) affinity as a bias to the attention logits of the selected pairs so
     #: the AV-frame projection MLPs are trained by the forecasting loss
     affinity_bias: bool = True
+    #: weight of the optional auxiliary affinity loss (0 = off, the paper's training): a listwise
+    #: cross-entropy that teaches the affinity of i's winning mode to rank the other agents by their
+    #: ground-truth distance to i at the end of each zone (see fimp.model.loss.affinity_aux_loss)
+    affinity_aux_weight: float = 0.0
+    #: metres: the target distribution over partners j is softmax(-distance_ij / temperature)
+    affinity_aux_temperature: float = 5.0
     # inputs
     #: add a learned embedding of the agent's object type to its motion token (paper: no)
     agent_type_embedding: bool = False
@@ -94,6 +100,17 @@ class FIMPConfig:
             raise ValueError(f"top_k must be >= 1, got {self.top_k}")
         if self.loc_parametrization not in ("position", "delta"):
             raise ValueError(f"loc_parametrization must be 'position' or 'delta', got {self.loc_parametrization!r}")
+        if self.affinity_aux_weight < 0 or self.affinity_aux_temperature <= 0:
+            raise ValueError(
+                f"need affinity_aux_weight >= 0 and affinity_aux_temperature > 0, got "
+                f"{self.affinity_aux_weight}, {self.affinity_aux_temperature}"
+            )
+        if self.affinity_aux_weight > 0 and not (self.future_agent_agent and self.matching == "affinity"):
+            raise ValueError(
+                "affinity_aux_weight > 0 trains the learned affinity, which exists only with "
+                f"future_agent_agent=True and matching='affinity' (got future_agent_agent={self.future_agent_agent}, "
+                f"matching={self.matching!r}); set affinity_aux_weight=0"
+            )
         if self.num_modes < 1:
             raise ValueError(f"num_modes must be >= 1, got {self.num_modes}")
         if not 0.0 <= self.dropout < 1.0:

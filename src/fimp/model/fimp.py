@@ -424,7 +424,17 @@ class FIMP(nn.Module):
         )
 
     def loss(self, out: FIMPOutput, batch: Batch) -> dict[str, torch.Tensor]:
-        """WTA Laplace NLL + smooth-L1 endpoint-error loss; see :func:`fimp.model.loss.fimp_loss`."""
+        """WTA Laplace NLL + smooth-L1 endpoint-error loss (+ the optional auxiliary affinity loss);
+        see :func:`fimp.model.loss.fimp_loss`."""
         from fimp.model.loss import fimp_loss
 
-        return fimp_loss(out, batch, reg_weight=self.cfg.reg_weight, cls_weight=self.cfg.cls_weight)
+        cfg = self.cfg
+        return fimp_loss(
+            out,
+            batch,
+            reg_weight=cfg.reg_weight,
+            cls_weight=cfg.cls_weight,
+            aux_weight=cfg.affinity_aux_weight,
+            aux_temperature=cfg.affinity_aux_temperature,
+            affinity_scale=1.0 / math.sqrt(cfg.hidden),
+        )

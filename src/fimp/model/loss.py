@@ -8,6 +8,8 @@
 * ``cls``: smooth-L1 between the predicted endpoint error d^m and the actual endpoint error of
   mode m (detached), at the agent's last valid future step, averaged over (agent, mode).
 * ``loss = reg_weight * reg + cls_weight * cls``.
+* Optional (``aux_weight > 0``, not in the paper): ``aff``, the auxiliary affinity loss of
+  :func:`affinity_aux_loss`, added as ``aux_weight * aff``.
 
 Agents whose future is entirely missing carry no loss; a batch with no such agent at all
 returns zeros that still depend on the outputs (so ``backward`` works).
@@ -20,7 +22,7 @@ import torch.nn.functional as F
 
 from fimp.data.features import Batch
 
-__all__ = ["laplace_nll", "wta_best_mode", "endpoint_error", "fimp_loss"]
+__all__ = ["laplace_nll", "wta_best_mode", "endpoint_error", "affinity_aux_loss", "fimp_loss"]
 
 
 def laplace_nll(loc: torch.Tensor, scale: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -53,10 +55,80 @@ def endpoint_error(loc: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) 
     return torch.linalg.vector_norm(end_pred - end_gt[..., None, :], dim=-1)
 
 
-def fimp_loss(out, batch: Batch, reg_weight: float = 1.0, cls_weight: float = 1.0) -> dict[str, torch.Tensor]:
+def future_positions_scene(batch: Batch) -> torch.Tensor:
+    """Ground-truth future positions in the scene frame, float32 [B, N, T, 2]."""
+    c, s = torch.cos(batch.heading)[..., None], torch.sin(batch.heading)[..., None]
+    fx, fy = batch.fut[..., 0].float(), batch.fut[..., 1].float()
+    x = batch.pos[..., 0:1].float() + c * fx - s * fy
+    y = batch.pos[..., 1:2].float() + s * fx + c * fy
+    return torch.stack([x, y], -1)
+
+
+def affinity_aux_loss(
+    affinity: torch.Tensor, batch: Batch, best: torch.Tensor, rows: torch.Tensor, temperature: float = 5.0
+) -> torch.Tensor:
+    """Auxiliary affinity loss: the affinity should rank partners by their true future distance.
+
+    For every agent i of ``rows`` and every zone z, with t_z the zone's last step and J the other
+    agents of the scene whose ground truth is valid at t_z (i's too): the target over J is
+    ``q_j = softmax_j(-|p_i(t_z) - p_j(t_z)| / temperature)`` and the prediction
+    ``p_j = softmax_j(A_ij / sqrt(C))`` from the affinity of i's winning mode ``best[i]``. The loss
+    is KL(q || p), averaged over the (i, z) with a non-empty J, so 0 means the affinity orders
+    partners exactly as the future does (softly). The hard top-k of the forward pass still
+    passes no gradient; this loss reaches the AV-frame projection MLPs directly.
+
+    Args:
+        affinity: [B, M, Z, N, N] ``FIMPOutput.affinity``.
+        best: long [B, N] winning mode per agent (ignored outside ``rows``).
+        rows: bool [B, N] agents that carry the loss.
+        temperature: metres.
+    Returns:
+        scalar tensor (0, still attached to ``affinity``, when no (i, z) qualifies).
+    """
+    b, m, z, n, _ = affinity.shape
+    t = batch.fut.shape[2]
+    if t % z != 0:
+        raise ValueError(f"affinity has {z} zones, which do not divide the {t} future steps")
+    gt = future_positions_scene(batch)  # [B, N, T, 2]
+    eye = torch.eye(n, dtype=torch.bool, device=affinity.device)
+    both = batch.agent_mask[:, :, None] & batch.agent_mask[:, None, :] & ~eye
+    sel = best.clamp(0, m - 1)[:, None, :, None].expand(b, 1, n, n)
+    total = affinity.sum() * 0.0
+    count = 0
+    for zi in range(z):
+        tz = (zi + 1) * (t // z) - 1
+        valid = batch.fut_mask[:, :, tz] & batch.agent_mask
+        cand = both & valid[:, None, :]
+        r = rows & valid & cand.any(-1)
+        if not r.any():
+            continue
+        d = torch.cdist(gt[:, :, tz], gt[:, :, tz])  # [B, N, N]
+        neg = torch.finfo(d.dtype).min
+        logq = torch.log_softmax((-d / temperature).masked_fill(~cand, neg), -1)
+        logit = torch.gather(affinity[:, :, zi], 1, sel).squeeze(1)  # [B, N, N]
+        logp = torch.log_softmax(logit.masked_fill(~cand, neg), -1)
+        kl = torch.where(cand, logq.exp() * (logq - logp), torch.zeros_like(logp)).sum(-1)  # [B, N]
+        total = total + kl[r].sum()
+        count += int(r.sum())
+    return total / max(count, 1)
+
+
+def fimp_loss(
+    out,
+    batch: Batch,
+    reg_weight: float = 1.0,
+    cls_weight: float = 1.0,
+    aux_weight: float = 0.0,
+    aux_temperature: float = 5.0,
+    affinity_scale: float = 1.0,
+) -> dict[str, torch.Tensor]:
     """Loss of a :class:`~fimp.model.FIMPOutput` against ``batch.fut``; see the module docstring.
 
-    Returns a dict of scalar tensors: ``loss``, ``reg``, ``cls``.
+    ``affinity_scale`` multiplies ``out.affinity`` into the logits of the auxiliary loss (the
+    model passes 1 / sqrt(C)).
+
+    Returns a dict of scalar tensors: ``loss``, ``reg``, ``cls`` (and ``aff`` when
+    ``aux_weight > 0``).
     """
     mask = batch.fut_mask & batch.predict_mask[..., None]  # [B, N, T]
     agents = mask.any(-1)  # [B, N]
@@ -74,4 +146,13 @@ def fimp_loss(out, batch: Batch, reg_weight: float = 1.0, cls_weight: float = 1.
     reg = (nll * w).sum() / w.sum()
     fde = endpoint_error(loc.detach(), gt, valid)  # [A, M]
     cls = F.smooth_l1_loss(out.pred_error[agents], fde)
-    return {"loss": reg_weight * reg + cls_weight * cls, "reg": reg, "cls": cls}
+    result = {"loss": reg_weight * reg + cls_weight * cls, "reg": reg, "cls": cls}
+    if aux_weight > 0:
+        if out.affinity is None:
+            raise ValueError("aux_weight > 0 needs the model's affinity (matching='affinity')")
+        best_dense = torch.zeros(agents.shape, dtype=torch.long, device=loc.device)
+        best_dense[agents] = best
+        aff = affinity_aux_loss(out.affinity * affinity_scale, batch, best_dense, agents, aux_temperature)
+        result["loss"] = result["loss"] + aux_weight * aff
+        result["aff"] = aff.detach()
+    return result
