@@ -705,10 +705,12 @@ def paired_stats(per_scene: list[dict], k: int) -> dict:
     return {"all": block(per_scene), "by_agents": {name: block(rows) for name, rows in bins.items()}}
 
 
-def extra_hit_rates(paths: Paths, test: Path, seeds: list[int], limit: int = 1000) -> dict:
-    """Top-k hit rates (same definitions as :func:`analyse`) of every trained full-FIMP seed and of
-    an untrained FIMP of the same config (torch seed 0): does training make the affinity pick the
-    agents that are near in the future more often than at initialisation?"""
+def extra_hit_rates(paths: Paths, test: Path, seeds: list[int], limit: int = 1000,
+                    names: tuple[str, ...] = ("fimp", "fimp_aux")) -> dict:
+    """Top-k hit rates (same definitions as :func:`analyse`) of every trained seed of the affinity
+    variants ``names`` and of an untrained FIMP of the same config (torch seed 0): does training
+    (with or without the auxiliary affinity loss) make the affinity pick the agents that are near
+    in the future more often than at initialisation?"""
     import torch
 
     from fimp.model import FIMP, FIMPConfig
@@ -718,11 +720,13 @@ def extra_hit_rates(paths: Paths, test: Path, seeds: list[int], limit: int = 100
     torch.set_num_threads(1)
     models: dict[str, Any] = {}
     cfg = None
-    for s in seeds:
-        if paths.checkpoint("fimp", s).is_file():
-            p = Predictor.from_checkpoint(paths.checkpoint("fimp", s))
-            models[f"fimp_seed{s}_trained"] = p.model
-            cfg = p.meta["model_config"]
+    for name in names:
+        for s in seeds:
+            if paths.checkpoint(name, s).is_file():
+                p = Predictor.from_checkpoint(paths.checkpoint(name, s))
+                models[f"{name}_seed{s}_trained"] = p.model
+                if name == "fimp" or cfg is None:
+                    cfg = {**p.meta["model_config"], "affinity_aux_weight": 0.0}
     if cfg is None:
         return {}
     torch.manual_seed(0)
@@ -858,22 +862,24 @@ def _range_keys(found: dict) -> list[str]:
     return [k for k in _RANGE_KEYS if all(isinstance(r["metrics"].get(k), (int, float)) for r in found.values())]
 
 
-def headline(summary: dict) -> dict | None:
-    """Full FIMP vs no future interaction: relative changes and whether they beat the seed spread.
+def headline(summary: dict, name: str = "fimp") -> dict | None:
+    """A FIMP variant (``fimp`` or ``fimp_aux``) vs no future interaction: relative changes and
+    whether they beat the seed spread.
 
-    "Beyond the seed spread": every seed of FIMP is better than every seed of the other variant
-    (the per-seed ranges do not overlap), checked separately for minFDE_6 and overlap_rate.
+    "Beyond the seed spread": every seed of the FIMP variant is better than every seed of the other
+    variant (the per-seed ranges do not overlap), checked separately for minFDE_6 and overlap_rate.
+    The result uses the variant's name as key (``fimp``, ``fimp_range``, ...).
     """
     v = summary["variants"]
-    if "fimp" not in v or "no_future_interaction" not in v:
+    if name not in v or "no_future_interaction" not in v:
         return None
-    f, b = v["fimp"], v["no_future_interaction"]
-    out: dict[str, Any] = {"seeds": [f["num_seeds"], b["num_seeds"]]}
+    f, b = v[name], v["no_future_interaction"]
+    out: dict[str, Any] = {"variant": name, "seeds": [f["num_seeds"], b["num_seeds"]]}
     for key, target in (("minFDE_6", 0.05), ("overlap_rate", 0.30)):
         rel = (b[key] - f[key]) / b[key] if b[key] else float("nan")
         separated = f["max"][key] < b["min"][key]
-        out[key] = {"fimp": f[key], "no_future_interaction": b[key], "reduction": rel, "target": target,
-                    "fimp_range": [f["min"][key], f["max"][key]],
+        out[key] = {name: f[key], "no_future_interaction": b[key], "reduction": rel, "target": target,
+                    f"{name}_range": [f["min"][key], f["max"][key]],
                     "no_future_interaction_range": [b["min"][key], b["max"][key]],
                     "beyond_seed_spread": bool(separated and min(f["num_seeds"], b["num_seeds"]) >= 2),
                     "met": bool(rel >= target and separated and min(f["num_seeds"], b["num_seeds"]) >= 2)}
@@ -932,6 +938,27 @@ def _header() -> str:
     return "| row | variant (seeds) | " + " | ".join(names) + " |\n|---|---|" + "---|" * len(names)
 
 
+_HIT_LABELS = (("affinity_topk_best_mode", "FIMP affinity top-k, most probable mode of i"),
+               ("affinity_topk_all_modes", "FIMP affinity top-k, mean over the 6 modes"),
+               ("nearest_k_current_distance", "nearest k by current distance (`nearest_10`)"),
+               ("random_k", "k random candidates (expected)"),
+               ("focal_affinity_topk_best_mode", "focal agents only: affinity top-k"),
+               ("focal_nearest_k_current_distance", "focal agents only: nearest k"),
+               ("recall3_affinity_topk_best_mode", "recall of the 3 GT-nearest: affinity top-k"),
+               ("recall3_nearest_k_current_distance", "recall of the 3 GT-nearest: nearest k"),
+               ("recall3_random_k", "recall of the 3 GT-nearest: k random (expected)"))
+
+
+def _hit_rows(hr: dict, only: tuple[str, ...] | None = None, prefix: str = "") -> list[str]:
+    """Rows of the top-k hit-rate table for one analysed checkpoint."""
+    rows = []
+    for key, label in _HIT_LABELS:
+        if (only is None or key in only) and key in hr:
+            e = hr[key]
+            rows.append(f"| {prefix}{label} | {_f(e['mean'])} | {' / '.join(_f(x) for x in e['per_zone'])} |")
+    return rows
+
+
 def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) -> str:  # noqa: C901
     """The generated part of docs/results.md."""
     v, b, d = summary["variants"], summary["budget"], summary.get("data", {})
@@ -972,28 +999,32 @@ def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) ->
         if tl:
             lines += ["Training loss at the end of the budget (mean of the last 4 logged single-batch values, all "
                       "seeds; noisy): " + "; ".join(tl) + ".", ""]
-    h = headline(summary)
-    lines += ["## Headline: full FIMP vs no future interaction", ""]
-    if h is None:
-        lines += ["Not available yet (one of the two variants has no finished seed).", ""]
-    else:
+    for name, title in (("fimp", "full FIMP"), ("fimp_aux", "full FIMP + auxiliary affinity loss")):
+        h = headline(summary, name)
+        if h is None and name != "fimp":
+            continue
+        lines += [f"## Headline: {title} vs no future interaction", ""]
+        if h is None:
+            lines += ["Not available yet (one of the two variants has no finished seed).", ""]
+            continue
         for key, label in (("minFDE_6", "focal minFDE₆"), ("overlap_rate", "overlap rate")):
             e = h[key]
             lines.append(
-                f"- {label}: FIMP {_f(e['fimp'])} (seeds {_f(e['fimp_range'][0])}–{_f(e['fimp_range'][1])}) vs "
+                f"- {label}: `{name}` {_f(e[name])} (seeds {_f(e[name + '_range'][0])}–{_f(e[name + '_range'][1])}) vs "
                 f"{_f(e['no_future_interaction'])} ({_f(e['no_future_interaction_range'][0])}–"
-                f"{_f(e['no_future_interaction_range'][1])}): FIMP **{_change(e['reduction'])}** "
+                f"{_f(e['no_future_interaction_range'][1])}): **{_change(e['reduction'])}** "
                 f"(goal ≥ {100 * e['target']:.0f}% lower); beyond the seed spread: {'yes' if e['beyond_seed_spread'] else 'no'}; "
                 f"**{'met' if e['met'] else 'not met'}**."
             )
-        f, nb = summary["variants"]["fimp"], summary["variants"]["no_future_interaction"]
+        f, nb = summary["variants"][name], summary["variants"]["no_future_interaction"]
         if "overlap_rate_all_worlds" in f.get("min", {}) and "overlap_rate_all_worlds" in nb.get("min", {}):
             fa, na = f["overlap_rate_all_worlds"], nb["overlap_rate_all_worlds"]
             lines.append(
-                f"- for reference (not part of the goal): overlap averaged over all 6 joint worlds, FIMP {_f(fa)} "
+                f"- for reference (not part of the goal): overlap averaged over all 6 joint worlds, `{name}` {_f(fa)} "
                 f"({_f(f['min']['overlap_rate_all_worlds'])}–{_f(f['max']['overlap_rate_all_worlds'])}) vs {_f(na)} "
                 f"({_f(nb['min']['overlap_rate_all_worlds'])}–{_f(nb['max']['overlap_rate_all_worlds'])}): "
-                f"FIMP {_change((na - fa) / na)}; world minFDE₆ FIMP {_f(f['world_minFDE_6'])} vs {_f(nb['world_minFDE_6'])}.")
+                f"{_change((na - fa) / na)}; minFDE₁ {_f(f['minFDE_1'])} vs {_f(nb['minFDE_1'])}; "
+                f"world minFDE₆ {_f(f['world_minFDE_6'])} vs {_f(nb['world_minFDE_6'])}.")
         lines += ["", f"**Goal (≥ 5% lower minFDE and ≥ 30% lower overlap rate, beyond the seed spread): "
                       f"{'MET' if h['goal_met'] else 'NOT MET'}** with {min(h['seeds'])} seed(s).", ""]
     lines += ["## Core comparison", "", _header()]
@@ -1027,17 +1058,12 @@ def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) ->
                 "| selection | hit rate (mean) | zone 1 … zone Z |",
                 "|---|---|---|",
             ]
-            for key, label in (("affinity_topk_best_mode", "FIMP affinity top-k, most probable mode of i"),
-                               ("affinity_topk_all_modes", "FIMP affinity top-k, mean over the 6 modes"),
-                               ("nearest_k_current_distance", "nearest k by current distance (`nearest_10`)"),
-                               ("random_k", "k random candidates (expected)"),
-                               ("focal_affinity_topk_best_mode", "focal agents only: affinity top-k"),
-                               ("focal_nearest_k_current_distance", "focal agents only: nearest k"),
-                               ("recall3_affinity_topk_best_mode", "recall of the 3 GT-nearest: affinity top-k"),
-                               ("recall3_nearest_k_current_distance", "recall of the 3 GT-nearest: nearest k"),
-                               ("recall3_random_k", "recall of the 3 GT-nearest: k random (expected)")):
-                e = hr[key]
-                lines.append(f"| {label} | {_f(e['mean'])} | {' / '.join(_f(x) for x in e['per_zone'])} |")
+            lines += _hit_rows(hr)
+            hra = (summary.get("analysis_aux") or {}).get("hit_rate", {})
+            if "affinity_topk_best_mode" in hra:
+                lines += _hit_rows(hra, only=("affinity_topk_best_mode", "affinity_topk_all_modes",
+                                              "focal_affinity_topk_best_mode", "recall3_affinity_topk_best_mode"),
+                                   prefix="`fimp_aux` (auxiliary affinity loss): ")
             ex = summary.get("analysis_extra") or {}
             if ex:
                 lines += ["", f"Trained seeds vs an untrained FIMP ({ex.get('note', '')}):", "",
@@ -1080,6 +1106,14 @@ def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) ->
                     lines.append(f"| {label} | {e['scenes']} | {_f(e['before_minFDE_6'])} | {_f(e['fimp_minFDE_6'])} | "
                                  f"{_f(e['diff_mean'])} ± {_f(e['diff_se'])} | {100 * e['share_fimp_better']:.0f}% | "
                                  f"{_f(e['before_overlap_rate'])} | {_f(e['fimp_overlap_rate'])} |")
+                pa = (summary.get("analysis_aux") or {}).get("paired")
+                if pa:
+                    for label, e in [("all", pa["all"]), *pa["by_agents"].items()]:
+                        if e["scenes"]:
+                            lines.append(f"| {label}, `fimp_aux` instead of FIMP | {e['scenes']} | {_f(e['before_minFDE_6'])} | "
+                                         f"{_f(e['fimp_minFDE_6'])} | {_f(e['diff_mean'])} ± {_f(e['diff_se'])} | "
+                                         f"{100 * e['share_fimp_better']:.0f}% | {_f(e['before_overlap_rate'])} | "
+                                         f"{_f(e['fimp_overlap_rate'])} |")
                 lines.append("")
             tv = analysis.get("travel_3s_m")
             if tv:
@@ -1196,12 +1230,19 @@ def finish(names: list[str], seeds: list[int], args: argparse.Namespace, analysi
             fig_dir = Path(args.docs).parent / "figures"
             figures = draw_figures(paths.checkpoint("fimp", s0), before, test, analysis["most_changed"], fig_dir)
         summary["analysis"] = analysis
+        if "fimp_aux" in summary["variants"]:
+            sa = next(s for s in seeds if paths.checkpoint("fimp_aux", s).is_file())
+            summary["analysis_aux"] = _cached(
+                paths.jobs / "analysis-aux.json",
+                {"budget": budget_key(budget), "seed": sa, "before": str(before) if before else None},
+                lambda: analyse(paths.checkpoint("fimp_aux", sa), before, test, limit=args.test_limit))
         if args.extra_hit_rates:
-            found = [s for s in seeds if paths.checkpoint("fimp", s).is_file()]
-            extra = _cached(paths.jobs / "analysis-extra.json", {"budget": budget_key(budget)},
+            found = sorted({s for s in seeds for n in ("fimp", "fimp_aux") if paths.checkpoint(n, s).is_file()})
+            extra = _cached(paths.jobs / "analysis-extra.json", {"budget": budget_key(budget), "seeds": found},
                             lambda: extra_hit_rates(paths, test, found))
             summary["analysis_extra"] = extra
     summary["headline"] = headline(summary)
+    summary["headline_aux"] = headline(summary, "fimp_aux")
     _atomic_json(paths.summary, _clean(summary))
     write_docs(Path(args.docs), render_markdown(summary, analysis, figures))
     return summary
@@ -1301,9 +1342,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{len(jobs)} job(s) to run: {', '.join(f'{n}/s{s}' for n, s in jobs) or 'none'}; budget {budget}", flush=True)
         failed = _run_pool(jobs, args, paths.jobs / "logs") if jobs else []
         summary = finish(names, seeds, args, analysis_on=not args.no_analysis)
-        h = summary.get("headline")
-        if h:
-            print(f"headline: minFDE_6 {100 * h['minFDE_6']['reduction']:+.1f}%, overlap {100 * h['overlap_rate']['reduction']:+.1f}%, goal {'met' if h['goal_met'] else 'not met'}")
+        for key in ("headline", "headline_aux"):
+            h = summary.get(key)
+            if h:
+                print(f"{key} ({h['variant']} vs no_future_interaction): minFDE_6 {100 * h['minFDE_6']['reduction']:+.1f}% lower, "
+                      f"overlap {100 * h['overlap_rate']['reduction']:+.1f}% lower, goal {'met' if h['goal_met'] else 'not met'}")
         print(f"wrote {paths.summary} and {args.docs}")
         for f in failed:
             print(f"failed: {f}", file=sys.stderr)

@@ -31,7 +31,7 @@ MODEL = {"preset": "small", "dropout": 0.1}
 
 
 def test_core_names_and_table_rows(abl):
-    assert abl.variant_names("core") == ["constant_velocity", "no_future_interaction", "nearest_10", "fimp"]
+    assert abl.variant_names("core") == ["constant_velocity", "no_future_interaction", "nearest_10", "fimp", "fimp_aux"]
     names = abl.variant_names("all")
     # every row of Tables I-III has a variant, and full FIMP is the reference row of each table
     for rows in abl.TABLES.values():
@@ -45,6 +45,7 @@ def test_core_names_and_table_rows(abl):
 # the intended switch of every variant, relative to full FIMP (small preset)
 EXPECTED_DIFF = {
     "fimp": set(),
+    "fimp_aux": {"affinity_aux_weight"},
     "no_future_interaction": {"future_agent_agent", "future_agent_lane"},
     "al_only": {"history_agent_agent", "future_agent_agent", "future_agent_lane"},
     "al_future_aa": {"history_agent_agent", "future_agent_lane"},
@@ -120,12 +121,13 @@ def test_finished_jobs_are_skipped_and_foreign_budgets_refused(abl, tmp_path):
     assert budget["mode"] == "steps" and budget["steps"] == 100 and budget["batch_size"] == 16
     names = abl.variant_names("core")
     jobs = abl.pending_jobs(names, [0, 1], paths, budget)
-    # constant velocity is never trained; the headline pair comes first, seed-major
-    assert jobs == [("fimp", 0), ("no_future_interaction", 0), ("fimp", 1), ("no_future_interaction", 1),
+    # constant velocity is never trained; the headline variants come first, seed-major
+    assert jobs == [("fimp", 0), ("no_future_interaction", 0), ("fimp_aux", 0),
+                    ("fimp", 1), ("no_future_interaction", 1), ("fimp_aux", 1),
                     ("nearest_10", 0), ("nearest_10", 1)]
     _write_result(abl, paths, "fimp", 0, budget, 1.0, 0.1)
     assert ("fimp", 0) not in abl.pending_jobs(names, [0, 1], paths, budget)
-    assert len(abl.pending_jobs(names, [0, 1], paths, budget)) == 5
+    assert len(abl.pending_jobs(names, [0, 1], paths, budget)) == 7
     other = abl.make_budget(_args(tmp_path, budget_steps=200), abl.base_config(args.config, args.data))
     with pytest.raises(abl.AblationError, match="budget"):
         abl.pending_jobs(names, [0], paths, other)
@@ -161,6 +163,18 @@ def test_aggregate_layout_mean_std_and_headline(abl, tmp_path):
     _write_result(abl, paths, "no_future_interaction", 1, budget, 1.15, 0.28)
     h = abl.headline(abl.aggregate(abl.variant_names("core"), [0, 1], paths, budget, cv, {}))
     assert not h["minFDE_6"]["beyond_seed_spread"] and not h["goal_met"]
+    # the auxiliary-loss variant gets its own headline, keyed by its name, once it has results
+    assert abl.headline(s, "fimp_aux") is None
+    for seed, (f, o) in enumerate([(1.3, 0.2), (1.35, 0.25)]):
+        _write_result(abl, paths, "fimp_aux", seed, budget, f, o)
+    s = abl.aggregate(abl.variant_names("core"), [0, 1], paths, budget, cv, {})
+    ha = abl.headline(s, "fimp_aux")
+    assert ha["variant"] == "fimp_aux" and ha["minFDE_6"]["fimp_aux"] == pytest.approx(1.325)
+    assert ha["minFDE_6"]["fimp_aux_range"] == [1.3, 1.35] and not ha["minFDE_6"]["beyond_seed_spread"]
+    md = abl.render_markdown(s, None, [])
+    assert "## Headline: full FIMP vs no future interaction" in md
+    assert "## Headline: full FIMP + auxiliary affinity loss vs no future interaction" in md
+    assert "`fimp_aux` 1.325" in md
 
 
 def test_write_docs_keeps_hand_written_text(abl, tmp_path):
