@@ -218,7 +218,7 @@ class Paths:
 
 def budget_key(budget: dict) -> dict:
     """The part of the budget that must agree for results to be comparable."""
-    return {k: budget.get(k) for k in ("mode", "steps", "minutes", "batch_size", "config_sha", "data", "test_limit")}
+    return {k: budget.get(k) for k in ("mode", "steps", "minutes", "batch_size", "config_sha", "data", "data_sha", "test_limit")}
 
 
 def load_result(path: Path, budget: dict) -> dict | None:
@@ -395,6 +395,20 @@ def _sha(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
 
 
+def data_fingerprint(data: Path) -> str:
+    """A short hash of the benchmark data's identity: the generator settings (sim-config.json, with
+    the generator version) and the train/test manifests. Two folders of the same name made by
+    different generator versions or settings get different fingerprints, so their results are
+    never mixed."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for rel in ("sim-config.json", "train/manifest.json", "test/manifest.json"):
+        f = Path(data) / rel
+        h.update(rel.encode() + b"\0" + (f.read_bytes() if f.is_file() else b"-") + b"\0")
+    return h.hexdigest()[:12]
+
+
 def make_budget(args: argparse.Namespace, base: dict) -> dict:
     """The shared training budget (recorded in every result file and in ablations.json)."""
     if args.budget_minutes is not None:
@@ -409,6 +423,7 @@ def make_budget(args: argparse.Namespace, base: dict) -> dict:
         "config": str(Path(args.config).resolve().relative_to(ROOT)) if Path(args.config).resolve().is_relative_to(ROOT) else str(args.config),
         "config_sha": _sha(Path(args.config)),
         "data": Path(args.data).resolve().name,
+        "data_sha": data_fingerprint(Path(args.data)),
         "test_limit": args.test_limit,
     }
 
