@@ -1,6 +1,6 @@
 """Reproduce the paper's ablations (Tables I-III) on the embedded SUMO benchmark.
 
-    python benchmarks/ablations.py --tables core --seeds 2            # ~75 min on 2 CPU cores
+    python benchmarks/ablations.py --tables core --seeds 5            # ~90 min on 2 CPU cores (600 steps)
     python benchmarks/ablations.py --tables all --seeds 3 --workers 4 # every row of Tables I-III
 
 Every trained variant gets the same recipe (``configs/fimp-sim-bench.yaml``), the same data and
@@ -1360,8 +1360,8 @@ def main(argv: list[str] | None = None) -> int:
         for key in ("headline", "headline_aux"):
             h = summary.get(key)
             if h:
-                print(f"{key} ({h['variant']} vs no_future_interaction): minFDE_6 {100 * h['minFDE_6']['reduction']:+.1f}% lower, "
-                      f"overlap {100 * h['overlap_rate']['reduction']:+.1f}% lower, goal {'met' if h['goal_met'] else 'not met'}")
+                print(f"{key} ({h['variant']} vs no_future_interaction): minFDE_6 {_change(h['minFDE_6']['reduction'])}, "
+                      f"overlap rate {_change(h['overlap_rate']['reduction'])}, goal {'met' if h['goal_met'] else 'not met'}")
         print(f"wrote {paths.summary} and {args.docs}")
         for f in failed:
             print(f"failed: {f}", file=sys.stderr)
