@@ -2,6 +2,7 @@
 
     python benchmarks/ablations.py --tables core --seeds 5            # ~90 min on 2 CPU cores (600 steps)
     python benchmarks/ablations.py --tables all --seeds 3 --workers 4 # every row of Tables I-III
+    python benchmarks/ablations.py --tables all --seeds 5 --budget-steps 20000 --accelerator gpu --workers 4 --gpus 2
 
 Every trained variant gets the same recipe (``configs/fimp-sim-bench.yaml``), the same data and
 the same **number of optimiser steps** (``--budget-steps``; the cosine schedule anneals over
@@ -330,8 +331,9 @@ def train_job(cfg: dict, budget: dict, run_dir: Path) -> dict:
                            every_n_train_steps=int(tr.get("checkpoint_every_n_steps") or 100),
                            enable_version_counter=False)
     clip = cfg["optim"].get("grad_clip")
+    gpu = budget.get("accelerator", "cpu") == "gpu"
     trainer = L.Trainer(
-        accelerator="cpu", devices=1, max_steps=steps, max_epochs=-1, limit_val_batches=0, num_sanity_val_steps=0,
+        accelerator="gpu" if gpu else "cpu", devices=1, max_steps=steps, max_epochs=-1, limit_val_batches=0, num_sanity_val_steps=0,
         gradient_clip_val=float(clip) if clip else None, callbacks=[ckpt],
         logger=CSVLogger(save_dir=str(run_dir), name="logs"), log_every_n_steps=int(tr.get("log_every_n_steps", 25)),
         enable_progress_bar=False, enable_model_summary=False, use_distributed_sampler=False, deterministic=False,
@@ -369,7 +371,7 @@ def run_job(name: str, seed: int, args: argparse.Namespace) -> dict:
     cfg = job_config(base, name, seed, run_dir, budget.get("steps") or 0)
     info = train_job(cfg, budget, run_dir)
     t0 = time.time()
-    predictor = Predictor.from_checkpoint(info["checkpoint"])
+    predictor = Predictor.from_checkpoint(info["checkpoint"], device="cuda" if budget.get("accelerator") == "gpu" else "cpu")
     ev = evaluate(predictor, cfg["data"]["test"], limit=args.test_limit, batch_size=32, progress=False,
                   checkpoint=info["checkpoint"])
     info["eval_s"] = round(time.time() - t0, 1)
@@ -425,6 +427,8 @@ def make_budget(args: argparse.Namespace, base: dict) -> dict:
         "data": Path(args.data).resolve().name,
         "data_sha": data_fingerprint(Path(args.data)),
         "test_limit": args.test_limit,
+        # where the jobs train; not part of budget_key (the same budget on a GPU is the same experiment)
+        "accelerator": getattr(args, "accelerator", "cpu"),
     }
 
 
@@ -1180,12 +1184,18 @@ def _run_pool(jobs: list[tuple[str, int]], args: argparse.Namespace, log_dir: Pa
     if args.test_limit is not None:
         base_cmd += ["--test-limit", str(args.test_limit)]
     base_cmd += ["--budget-minutes", str(args.budget_minutes)] if args.budget_minutes is not None else ["--budget-steps", str(args.budget_steps)]
+    base_cmd += ["--accelerator", args.accelerator]
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    started = 0
     while todo or running:
         while todo and len(running) < args.workers:
             name, seed = todo.pop(0)
             log = open(log_dir / f"{name}-s{seed}.log", "a")  # noqa: SIM115 - closed when the job ends
-            proc = subprocess.Popen(base_cmd + ["--job", name, str(seed)], stdout=log, stderr=subprocess.STDOUT, env=env)
+            job_env = env
+            if args.accelerator == "gpu":  # spread the jobs over the GPUs, one visible GPU per job
+                job_env = dict(env, CUDA_VISIBLE_DEVICES=str(started % args.gpus))
+            started += 1
+            proc = subprocess.Popen(base_cmd + ["--job", name, str(seed)], stdout=log, stderr=subprocess.STDOUT, env=job_env)
             running[proc] = (name, seed, log, time.time())
             print(f"[{time.strftime('%H:%M:%S')}] started {name} seed {seed} (pid {proc.pid})", flush=True)
         time.sleep(2.0)
@@ -1275,6 +1285,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     g.add_argument("--budget-steps", type=int, default=600, help="optimiser steps per variant (default 600, about 10 min for full FIMP with 2 jobs on an idle 2-core machine)")
     g.add_argument("--budget-minutes", type=float, default=None, help="wall-clock minutes per variant instead")
     p.add_argument("--workers", type=int, default=2, help="training processes side by side (1 thread each)")
+    p.add_argument("--accelerator", default="cpu", choices=("cpu", "gpu"),
+                   help="where each job trains and evaluates (gpu: one CUDA device per job, see --gpus)")
+    p.add_argument("--gpus", type=int, default=1, help="with --accelerator gpu: jobs are spread round-robin over this many GPUs")
     p.add_argument("--only", type=lambda t: [x.strip() for x in t.split(",") if x.strip()], default=None,
                    metavar="V1,V2", help="train only these variants (e.g. an extra seed of the headline pair); "
                    "the report still covers every finished variant of --tables")
@@ -1291,8 +1304,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error("--budget-minutes must be > 0")
     if args.budget_steps is not None and args.budget_steps < 1:
         p.error("--budget-steps must be >= 1")
-    if args.seeds < 1 or args.workers < 1:
-        p.error("--seeds and --workers must be >= 1")
+    if args.seeds < 1 or args.workers < 1 or args.gpus < 1:
+        p.error("--seeds, --workers and --gpus must be >= 1")
+    if args.accelerator == "gpu":
+        import torch
+
+        if not torch.cuda.is_available():
+            p.error("--accelerator gpu: torch sees no CUDA device on this machine (install a CUDA build of torch, or use --accelerator cpu)")
     return args
 
 

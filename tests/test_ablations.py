@@ -119,6 +119,7 @@ def test_finished_jobs_are_skipped_and_foreign_budgets_refused(abl, tmp_path):
     paths = abl.Paths(args.out)
     budget = abl.make_budget(args, abl.base_config(args.config, args.data))
     assert budget["mode"] == "steps" and budget["steps"] == 100 and budget["batch_size"] == 16
+    assert budget["accelerator"] == "cpu" and "accelerator" not in abl.budget_key(budget)
     names = abl.variant_names("core")
     jobs = abl.pending_jobs(names, [0, 1], paths, budget)
     # constant velocity is never trained; the headline variants come first, seed-major
@@ -250,3 +251,13 @@ def test_pin_code_snapshots_src_and_refuses_after_fimp_import(abl, tmp_path):
     snap = abl.Paths(tmp_path).runs / "_code"
     assert (snap / "src" / "fimp" / "model" / "fimp.py").is_file() and (snap / "COMMIT").read_text().strip()
     assert sys.path == before
+
+
+def test_gpu_accelerator_without_cuda_is_a_clear_error(abl, capsys):
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA; the error path is for machines without it")
+    with pytest.raises(SystemExit):
+        abl.parse_args(["--accelerator", "gpu"])
+    assert "no CUDA device" in capsys.readouterr().err
+    args = abl.parse_args(["--accelerator", "cpu", "--gpus", "2"])
+    assert args.accelerator == "cpu" and args.gpus == 2
