@@ -18,14 +18,6 @@ TINY = FIMPConfig(
 )
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _batch(*seeds: int, agents: int = 7):
     return collate([scene_to_features(make_synthetic_scene(num_agents=agents, num_lanes=30, seed=s)) for s in seeds])
 

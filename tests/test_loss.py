@@ -4,21 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 
-import pytest
 import torch
 import torch.nn.functional as F
 
 from fimp.data.features import collate, scene_to_features
 from fimp.data.synthetic import make_synthetic_scene
 from fimp.model import FIMPOutput, endpoint_error, fimp_loss, laplace_nll, wta_best_mode
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def test_laplace_nll_equals_torch_distribution():

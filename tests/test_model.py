@@ -15,16 +15,6 @@ from fimp.model import FIMP, FIMPConfig
 from fimp.model.fimp import candidate_mask, pairwise_affinity, select_topk
 from fimp.model.layers import CrossAttentionBlock, PairAttentionBlock
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny tensors: one thread is fastest, and spinning OpenMP threads suffer on a shared machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 #: a tiny but complete network (every module present, every layer kind at least once)
 TINY = FIMPConfig(
     hidden=32,

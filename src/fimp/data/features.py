@@ -298,6 +298,11 @@ class Batch:
         Returns:
             float64 world coordinates of the same shape.
         """
+        return self.scene_to_world(self.agent_to_scene(local))
+
+    def agent_to_scene(self, local: torch.Tensor) -> torch.Tensor:
+        """Map agent-frame points [B, N, ..., 2] relative to each agent's pose into the scene frame
+        (float64, the frame of ``pos``/``heading``)."""
         b, n = local.shape[:2]
         extra = local.dim() - 3
         x = local.double()
@@ -306,7 +311,7 @@ class Batch:
         p = self.pos.double().view(b, n, *([1] * extra), 2)
         sx = c * x[..., 0] - s * x[..., 1] + p[..., 0]
         sy = s * x[..., 0] + c * x[..., 1] + p[..., 1]
-        return self.scene_to_world(torch.stack([sx, sy], -1))
+        return torch.stack([sx, sy], -1)
 
     def scene_to_world(self, xy: torch.Tensor) -> torch.Tensor:
         """Map scene-frame points [B, ..., 2] into world coordinates (float64)."""

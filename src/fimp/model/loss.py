@@ -57,11 +57,7 @@ def endpoint_error(loc: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) 
 
 def future_positions_scene(batch: Batch) -> torch.Tensor:
     """Ground-truth future positions in the scene frame, float32 [B, N, T, 2]."""
-    c, s = torch.cos(batch.heading)[..., None], torch.sin(batch.heading)[..., None]
-    fx, fy = batch.fut[..., 0].float(), batch.fut[..., 1].float()
-    x = batch.pos[..., 0:1].float() + c * fx - s * fy
-    y = batch.pos[..., 1:2].float() + s * fx + c * fy
-    return torch.stack([x, y], -1)
+    return batch.agent_to_scene(batch.fut).float()
 
 
 def affinity_aux_loss(
@@ -85,32 +81,25 @@ def affinity_aux_loss(
     Returns:
         scalar tensor (0, still attached to ``affinity``, when no (i, z) qualifies).
     """
+    from fimp.model.fimp import candidate_mask
+
     b, m, z, n, _ = affinity.shape
     t = batch.fut.shape[2]
     if t % z != 0:
         raise ValueError(f"affinity has {z} zones, which do not divide the {t} future steps")
-    gt = future_positions_scene(batch)  # [B, N, T, 2]
-    eye = torch.eye(n, dtype=torch.bool, device=affinity.device)
-    both = batch.agent_mask[:, :, None] & batch.agent_mask[:, None, :] & ~eye
-    sel = best.clamp(0, m - 1)[:, None, :, None].expand(b, 1, n, n)
-    total = affinity.sum() * 0.0
-    count = 0
-    for zi in range(z):
-        tz = (zi + 1) * (t // z) - 1
-        valid = batch.fut_mask[:, :, tz] & batch.agent_mask
-        cand = both & valid[:, None, :]
-        r = rows & valid & cand.any(-1)
-        if not r.any():
-            continue
-        d = torch.cdist(gt[:, :, tz], gt[:, :, tz])  # [B, N, N]
-        neg = torch.finfo(d.dtype).min
-        logq = torch.log_softmax((-d / temperature).masked_fill(~cand, neg), -1)
-        logit = torch.gather(affinity[:, :, zi], 1, sel).squeeze(1)  # [B, N, N]
-        logp = torch.log_softmax(logit.masked_fill(~cand, neg), -1)
-        kl = torch.where(cand, logq.exp() * (logq - logp), torch.zeros_like(logp)).sum(-1)  # [B, N]
-        total = total + kl[r].sum()
-        count += int(r.sum())
-    return total / max(count, 1)
+    ends = torch.arange(1, z + 1, device=affinity.device) * (t // z) - 1  # last step of every zone
+    pos = future_positions_scene(batch)[:, :, ends].transpose(1, 2)  # [B, Z, N, 2]
+    valid = batch.fut_mask[:, :, ends].transpose(1, 2) & batch.agent_mask[:, None]  # [B, Z, N]
+    cand = candidate_mask(batch.agent_mask)[:, None] & valid[:, :, None, :]  # [B, Z, N, N]
+    r = rows[:, None] & valid & cand.any(-1)  # [B, Z, N]
+    d = torch.cdist(pos, pos)
+    neg = torch.finfo(d.dtype).min
+    logq = torch.log_softmax((-d / temperature).masked_fill(~cand, neg), -1)
+    sel = best.clamp(0, m - 1)[:, None, None, :, None].expand(b, 1, z, n, n)
+    logit = torch.gather(affinity, 1, sel).squeeze(1)  # [B, Z, N, N], i's winning mode
+    logp = torch.log_softmax(logit.masked_fill(~cand, neg), -1)
+    kl = torch.where(cand, logq.exp() * (logq - logp), torch.zeros_like(logp)).sum(-1)  # [B, Z, N]
+    return (affinity.sum() * 0.0 + kl[r].sum()) / r.sum().clamp_min(1)
 
 
 def fimp_loss(
