@@ -46,7 +46,7 @@ _SPLIT_CODE = {"train": 0, "val": 1, "test": 2}
 _WORK = ".sim-work"
 #: bump whenever a change makes the generator write other scenes for the same settings, so that
 #: a folder written by an older version is never resumed (mixed) by a newer one
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3  # 3: agents selected from the history steps only (issue 12 item 9)
 
 
 @dataclass(frozen=True)

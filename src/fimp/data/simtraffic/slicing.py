@@ -10,10 +10,15 @@ the neighbour within 30 m). Reacting to others (queue, braking) scores 1, the ma
 turning) 0.5, plus a random term of up to 0.3; the best-scoring candidates at least
 ``focal_spacing`` metres apart become focal agents.
 
-A scene holds every agent with a valid history step that comes within ``radius`` of the
-focal's current position during the window, and every lane segment whose midpoint lies
-within ``radius`` of it. Scenes where a kept agent teleports (a gap inside its track or a
-step longer than physically possible) are dropped.
+A scene holds every agent that comes within ``radius`` of the focal's current position at
+an observed (history) step, and every lane segment whose midpoint lies within ``radius`` of
+it. Which agents a scene holds, their order (focal, AV, then by their nearest history
+distance to the focal) and the choice of the AV (the nearest other vehicle observed over the
+whole history, within ``av_radius`` at the current step) use the history steps only: an
+agent's presence or position in the list must not tell the model that it will come near
+(generator version 3; versions <= 2 kept agents that came within the radius in the future).
+Scenes where a kept agent teleports (a gap inside its track or a step longer than physically
+possible) are dropped.
 """
 
 from __future__ import annotations
@@ -209,17 +214,20 @@ def _make_scene(tracks: Tracks, lanes: NetLanes, lane_tree: cKDTree | None, cfg:
                 present: np.ndarray, f: int, s: int, e: int, cur: int, full: np.ndarray, affected: np.ndarray,
                 scene_id: str, city: str) -> Scene | None:
     fpos = tracks.position[f, cur]
-    valid = tracks.valid[present, s:e]
-    d = np.hypot(*(tracks.position[present, s:e] - fpos).transpose(2, 0, 1))
-    d = np.where(valid, d, np.inf)
-    near = (d <= cfg.radius).any(axis=1) & valid[:, : cfg.num_history].any(axis=1)
+    th = cfg.num_history
+    # selection, order and AV choice see the history steps only (no future leak, see the docstring)
+    hvalid = tracks.valid[present, s:s + th]
+    d = np.hypot(*(tracks.position[present, s:s + th] - fpos).transpose(2, 0, 1))
+    d = np.where(hvalid, d, np.inf)
+    near = (d <= cfg.radius).any(axis=1)
     rows = present[near]
     if affected[rows].any():
         return None
     dmin = d[near].min(axis=1)
-    # the AV: the nearest other fully observed vehicle within av_radius at the current step
-    dcur = d[near][:, cfg.num_history - 1]
-    av_ok = full[rows] & (tracks.object_type[rows] == int(ObjectType.VEHICLE)) & (rows != f) & (dcur <= cfg.av_radius)
+    # the AV: the nearest other vehicle observed over the whole history, within av_radius now
+    dcur = d[near][:, th - 1]
+    av_ok = (hvalid[near].all(axis=1) & (tracks.object_type[rows] == int(ObjectType.VEHICLE)) & (rows != f)
+             & (dcur <= cfg.av_radius))
     av = int(rows[np.argmin(np.where(av_ok, dcur, np.inf))]) if av_ok.any() else -1
     rank = np.where(rows == f, -2.0, np.where(rows == av, -1.0, dmin))
     rows = rows[np.lexsort((rows, rank))]
