@@ -261,3 +261,50 @@ def test_nan_loss_stops_with_scene_ids(tmp_path, caches):
     assert ckpt["global_step"] == 2  # the state after the NaN step was never saved
     assert all(torch.isfinite(v).all() for v in ckpt["state_dict"].values() if v.is_floating_point())
     assert np.isfinite(float(ckpt["state_dict"][next(iter(ckpt["state_dict"]))].sum()))
+
+
+def test_ema_weights_are_validated_saved_and_resumed(tmp_path, caches):
+    """trainer.ema_decay: the checkpoint's state_dict holds the averaged weights (what eval and the
+    Predictor load), the raw ones travel beside them, and a run killed mid-way then resumed ends
+    with the same averaged weights as an uninterrupted one."""
+    from fimp.model import FIMP, FIMPConfig
+    from fimp.predict import Predictor, load_checkpoint
+    from fimp.train.runner import TrainError, fit
+
+    decay = ["trainer.ema_decay=0.5"]  # a low decay: after a few steps the average differs clearly
+
+    class DiesAtStepFour(FIMP):
+        calls = 0
+
+        def forward(self, batch):
+            if self.training:
+                type(self).calls += 1
+                if type(self).calls == 4:
+                    raise RuntimeError("simulated crash")
+            return super().forward(batch)
+
+    run = tmp_path / "ema"
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        fit(tiny_config(*caches, run, *decay), model_factory=lambda d: DiesAtStepFour(FIMPConfig.from_dict(d)))
+    ckpt = load_checkpoint(run / "checkpoints" / "last.ckpt")
+    assert ckpt["global_step"] == 3  # the epoch-end checkpoint before the crash
+    avg, raw = ckpt["state_dict"], ckpt["current_model_state"]
+    assert avg.keys() == raw.keys()
+    floats = [k for k in avg if avg[k].is_floating_point()]
+    diff = [k for k in floats if not torch.equal(avg[k], raw[k])]
+    assert diff  # averaged != raw weights
+    pred = Predictor.from_checkpoint(run / "checkpoints" / "last.ckpt")
+    assert torch.equal(pred.model.state_dict()[diff[0][len("model."):]], avg[diff[0]])  # loads the average
+    fit(tiny_config(*caches, run, *decay), resume=True)
+    resumed = load_checkpoint(run / "checkpoints" / "last.ckpt")
+    assert resumed["global_step"] == 6
+    fit(tiny_config(*caches, tmp_path / "ema-full", *decay))
+    full = load_checkpoint(tmp_path / "ema-full" / "checkpoints" / "last.ckpt")
+    for key in floats:
+        torch.testing.assert_close(resumed["state_dict"][key], full["state_dict"][key], atol=1e-6, rtol=0)
+    # bad values are refused before anything is written
+    for bad in ("1.5", "abc", "true"):
+        out = tmp_path / f"bad-{bad}"
+        with pytest.raises(TrainError, match="ema_decay"):
+            fit(tiny_config(*caches, out, f"trainer.ema_decay={bad}"))
+        assert not out.exists()

@@ -91,6 +91,9 @@ DEFAULTS: dict[str, Any] = {
         "deterministic": False,
         "progress_bar": True,
         "threads": None,  # torch.set_num_threads on CPU (None: torch's default)
+        # exponential moving average of the weights (Lightning's EMAWeightAveraging), e.g. 0.999;
+        # validation and the saved state_dict use the averaged weights, resume restores both
+        "ema_decay": None,
     },
 }
 

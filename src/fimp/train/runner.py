@@ -85,6 +85,11 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
         raise TrainError(f"--resume: {last} does not exist (nothing to resume in {out})")
     if not resume and last.exists():
         raise TrainError(f"{out} already holds a run ({last}); pass --resume to continue it or choose another --out")
+    ema = tr.get("ema_decay")
+    if ema in (0, 0.0):
+        ema = None
+    if ema is not None and (isinstance(ema, bool) or not isinstance(ema, int | float) or not 0.0 < float(ema) < 1.0):
+        raise TrainError(f"trainer.ema_decay must be a number in (0, 1) (e.g. 0.999) or null, got {ema!r}")
     if tr.get("threads"):
         torch.set_num_threads(int(tr["threads"]))
     L.seed_everything(int(cfg["seed"]), workers=True, verbose=False)
@@ -131,6 +136,13 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
         )
     else:
         callbacks.append(ModelCheckpoint(dirpath=ckpt_dir, filename="last", monitor=None, save_top_k=1, enable_version_counter=False))
+    if ema is not None:
+        from lightning.pytorch.callbacks import EMAWeightAveraging
+
+        # validation and every checkpoint's state_dict use the averaged weights; the raw weights
+        # travel in the checkpoint's current_model_state so that --resume restores both
+        # first in the list: each step's average is updated before a checkpoint of that step is written
+        callbacks.insert(0, EMAWeightAveraging(decay=float(ema)))
     loggers = [
         TensorBoardLogger(save_dir=str(out), name="logs", default_hp_metric=False),
         CSVLogger(save_dir=str(out), name="logs"),
