@@ -6,6 +6,7 @@ Example::
     from fimp.data.cache import SceneCache
 
     predictor = Predictor.from_checkpoint("outputs/demo/run/checkpoints/best.ckpt")
+    # or a shipped model: Predictor.from_pretrained("ethucy-eth")
     scene = SceneCache("data/sim-demo/test")[0]
     pred = predictor.predict(scene)
     pred.trajectories   # [N, 6, T, 2] world frame, float64
@@ -74,12 +75,22 @@ class Prediction:
 
 
 def load_checkpoint(path: str | Path) -> dict:
-    """``torch.load(weights_only=True)`` of a fimp checkpoint, with checks and clear errors."""
+    """``torch.load(weights_only=True)`` of a fimp checkpoint, with checks and clear errors.
+
+    ``path`` is a checkpoint file, or the name of a shipped model (``sim-av1``, ``ethucy-eth``, ...;
+    see :mod:`fimp.pretrained`) when no file of that name exists.
+    """
+    from fimp import pretrained
     from fimp.train.module import CHECKPOINT_FORMAT, CHECKPOINT_FORMAT_VERSION
 
     path = Path(path)
     if not path.is_file():
-        raise CheckpointError(f"checkpoint {path} does not exist")
+        if not pretrained.looks_like_name(path):
+            raise CheckpointError(f"checkpoint {path} does not exist")
+        try:  # not a file but a name: a shipped checkpoint (fimp.pretrained)
+            path = pretrained.path(str(path))
+        except pretrained.PretrainedError as e:
+            raise CheckpointError(str(e)) from None
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # unpickling errors, truncated files
@@ -118,7 +129,7 @@ class Predictor:
         device: str | torch.device = "cpu",
         model_factory: Callable[[dict], torch.nn.Module] | None = None,
     ) -> Predictor:
-        """Load a ``fimp train`` checkpoint (``best.ckpt`` / ``last.ckpt``)."""
+        """Load a ``fimp train`` checkpoint (``best.ckpt`` / ``last.ckpt``) or a shipped model by name."""
         from fimp.train.module import build_model
 
         ckpt = load_checkpoint(path)
@@ -143,6 +154,17 @@ class Predictor:
                 "the checkpoint comes from another model version"
             )
         return cls(model, meta, device)
+
+    @classmethod
+    def from_pretrained(cls, name: str, device: str | torch.device = "cpu") -> Predictor:
+        """Load a shipped model by name (``fimp.pretrained.available()`` lists them)."""
+        from fimp import pretrained
+
+        try:
+            p = pretrained.path(name)
+        except pretrained.PretrainedError as e:
+            raise CheckpointError(str(e)) from None
+        return cls.from_checkpoint(p, device=device)
 
     # ---- batches ---------------------------------------------------------------------------
     def check_scene(self, scene: Scene) -> None:

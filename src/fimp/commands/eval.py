@@ -16,7 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "overlap rate. Prints a table; --json / --markdown write it."
         ),
     )
-    p.add_argument("--ckpt", required=True, type=Path, help="checkpoint (OUT/checkpoints/best.ckpt)")
+    p.add_argument("--ckpt", required=True, type=Path, help="checkpoint file (OUT/checkpoints/best.ckpt) or shipped model name (fimp pretrained list)")
     p.add_argument("--data", required=True, type=Path, help="cache folder with ground truth (a val or test split)")
     p.add_argument("--json", type=Path, metavar="PATH", help='write {"models": {...}, "num_scenes": n} here')
     p.add_argument("--markdown", type=Path, metavar="PATH", help="write the markdown table here")

@@ -16,7 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "scene_id, track_id, mode, step (1..T after the current step), x, y (world frame), probability."
         ),
     )
-    p.add_argument("--ckpt", required=True, type=Path, help="checkpoint")
+    p.add_argument("--ckpt", required=True, type=Path, help="checkpoint file or shipped model name (fimp pretrained list)")
     p.add_argument("--data", required=True, type=Path, help="cache folder")
     p.add_argument("--out", required=True, type=Path, help="output .parquet file")
     p.add_argument("--limit", type=int, help="only the first N scenes")

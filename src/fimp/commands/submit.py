@@ -17,7 +17,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "(av2 ChallengeSubmission)."
         ),
     )
-    p.add_argument("--ckpt", required=True, type=Path, help="checkpoint")
+    p.add_argument("--ckpt", required=True, type=Path, help="checkpoint file or shipped model name (fimp pretrained list)")
     p.add_argument("--data", required=True, type=Path, help="cache folder (prepared with `fimp data prepare`)")
     p.add_argument("--format", required=True, choices=["av1-h5", "av2-parquet"], help="submission format")
     p.add_argument("--out", required=True, type=Path, help="output file (.h5 or .parquet)")

@@ -16,7 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "probabilities, and optionally FIMP's top-k future interaction partners of one mode and zone."
         ),
     )
-    p.add_argument("--ckpt", type=Path, help="checkpoint (without it only the scene is drawn)")
+    p.add_argument("--ckpt", type=Path, help="checkpoint file or shipped model name (fimp pretrained list); without it only the scene is drawn")
     p.add_argument("--data", required=True, type=Path, help="cache folder")
     p.add_argument("--scene", help="scene id (default: the first scene of the cache)")
     p.add_argument("--out", type=Path, help="PNG file to write (default: <scene>.png)")
