@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from fimp.data.prepare import DataFileError
+from fimp.data.errors import DataFileError
 from fimp.data.scene import AgentTracks, LaneSegments, LaneType, ObjectType, Scene, SceneError, TurnDirection
 
 __all__ = [

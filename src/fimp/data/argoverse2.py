@@ -51,8 +51,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from fimp.data.prepare import DataFileError
-from fimp.data.scene import AgentTracks, LaneSegments, LaneType, ObjectType, Scene, SceneError
+from fimp.data.errors import DataFileError
+from fimp.data.scene import MIN_HISTORY_STEPS, AgentTracks, LaneSegments, LaneType, ObjectType, Scene, SceneError
 
 __all__ = [
     "NUM_HISTORY",
@@ -359,7 +359,7 @@ def load_scenario(scenario: str | Path, centerline: str = "json", reader: str = 
     is_focal = np.zeros(n_all, bool)
     is_focal[focal] = True
     hv = valid[:, :NUM_HISTORY]
-    predictable = hv[:, NUM_HISTORY - 1] & (hv.sum(1) >= 2)
+    predictable = hv[:, NUM_HISTORY - 1] & (hv.sum(1) >= MIN_HISTORY_STEPS)
     is_scored = (is_focal | (cat_t == SCORED)) & (predictable | is_focal)
     otype = np.asarray([OBJECT_TYPES.get(str(t), ObjectType.UNKNOWN) for t in type_names], np.int8)
     agents = AgentTracks(

@@ -32,7 +32,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
-from fimp.data.scene import LaneType, Scene, TurnDirection
+from fimp.data.scene import MIN_HISTORY_STEPS, LaneType, Scene, TurnDirection
 
 __all__ = [
     "FeatureConfig",
@@ -84,11 +84,6 @@ class SceneFeatures:
     lane_attr: np.ndarray  # int64 [L, 4], see LANE_ATTR_CARDINALITY
     origin: np.ndarray  # float64 [2], world position of the scene frame origin
     rotation: float  # world yaw of the scene frame x-axis
-
-
-def _rot(theta: np.ndarray) -> np.ndarray:
-    c, s = np.cos(theta), np.sin(theta)
-    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
 
 
 def _to_frame(xy: np.ndarray, origin: np.ndarray, theta: np.ndarray | float) -> np.ndarray:
@@ -165,7 +160,7 @@ def scene_to_features(scene: Scene, cfg: FeatureConfig = FeatureConfig()) -> Sce
             pos_w[need], valid[need], pose_step[need], lanes.start, lanes.end, cfg
         )
         head_w[need] = est
-    predict = hv[:, cur] & (hv.sum(1) >= 2)
+    predict = hv[:, cur] & (hv.sum(1) >= MIN_HISTORY_STEPS)
     focal = int(np.flatnonzero(a.is_focal[keep])[0])
     av_rows = np.flatnonzero(a.is_av[keep] & hv[:, cur])
     av_index = int(av_rows[0]) if len(av_rows) else -1

@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fimp.data.errors import SceneError
+
 __all__ = [
     "ObjectType",
     "TurnDirection",
@@ -29,10 +31,6 @@ __all__ = [
 
 #: an agent needs this many valid history steps (including the current one) to be predicted
 MIN_HISTORY_STEPS = 2
-
-
-class SceneError(ValueError):
-    """A scene is malformed. The message always names the scene and the problem."""
 
 
 class ObjectType(enum.IntEnum):
