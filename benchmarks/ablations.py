@@ -277,6 +277,8 @@ def _probe_step_time(module: Any, dm: Any, steps: int = 10) -> float:
     """Seconds per optimiser step (forward + backward + AdamW) over ``steps`` training batches."""
     import torch
 
+    from fimp.train.loss import model_loss
+
     model = module.model
     model.train()
     opt = torch.optim.AdamW(model.parameters(), lr=0.0)
@@ -287,7 +289,7 @@ def _probe_step_time(module: Any, dm: Any, steps: int = 10) -> float:
     for _ in range(steps + 2):
         batch = next(it)
         t0 = time.perf_counter()
-        loss = model.loss(model(batch), batch)["loss"]
+        loss = model_loss(model(batch), batch, model.cfg)["loss"]
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -521,7 +523,7 @@ def topk_hit_stats(batch: Any, out: Any, k: int) -> dict[str, Any]:
     """
     import torch
 
-    from fimp.model.fimp import candidate_mask, select_topk
+    from fimp.model.matching import candidate_mask, select_topk
 
     topk = out.topk_index  # [B, M, Z, N, kk]
     b, m, z, n, _ = topk.shape

@@ -1,4 +1,4 @@
-"""The optional auxiliary affinity loss (fimp.model.loss.affinity_aux_loss, FIMPConfig.affinity_aux_weight)."""
+"""The optional auxiliary affinity loss (fimp.train.loss.affinity_aux_loss, FIMPConfig.affinity_aux_weight)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import torch
 from fimp.data.features import collate, scene_to_features
 from fimp.data.synthetic import make_synthetic_scene
 from fimp.model import FIMP, FIMPConfig
-from fimp.model.loss import affinity_aux_loss, future_positions_scene
+from fimp.train.loss import affinity_aux_loss, future_positions_scene, model_loss
 
 TINY = FIMPConfig(
     hidden=32, heads=4, ffn_ratio=2, dropout=0.0, num_modes=3, num_zones=5, encoder_layers=1,
@@ -92,16 +92,16 @@ def test_aux_loss_trains_the_affinity_projection_and_ranks_partners():
     torch.manual_seed(0)
     model = FIMP(cfg).train()
     batch = _batch(0, 1, 2, agents=8)
-    losses = model.loss(model(batch), batch)
+    losses = model_loss(model(batch), batch, model.cfg)
     assert set(losses) == {"loss", "reg", "cls", "aff"}
     losses["loss"].backward()
-    for mod in (model.affinity_feat, model.affinity_pose):
+    for mod in (model.future.matching.feat, model.future.matching.pose):
         assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in mod.parameters())
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     first = float(losses["aff"])
     for _ in range(40):
         opt.zero_grad()
-        out = model.loss(model(batch), batch)
+        out = model_loss(model(batch), batch, model.cfg)
         out["loss"].backward()
         opt.step()
     assert float(out["aff"]) < 0.5 * first
@@ -111,7 +111,7 @@ def test_default_is_off_and_config_errors_are_clear():
     batch = _batch(0)
     torch.manual_seed(0)
     model = FIMP(TINY).eval()
-    assert "aff" not in model.loss(model(batch), batch)
+    assert "aff" not in model_loss(model(batch), batch, model.cfg)
     with pytest.raises(ValueError, match="affinity_aux_weight"):
         dataclasses.replace(TINY, affinity_aux_weight=1.0, matching="nearest")
     with pytest.raises(ValueError, match="affinity_aux_weight"):

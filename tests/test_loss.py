@@ -9,7 +9,8 @@ import torch.nn.functional as F
 
 from fimp.data.features import collate, scene_to_features
 from fimp.data.synthetic import make_synthetic_scene
-from fimp.model import FIMPOutput, endpoint_error, fimp_loss, laplace_nll, wta_best_mode
+from fimp.model import FIMPOutput
+from fimp.train.loss import endpoint_error, fimp_loss, laplace_nll, wta_best_mode
 
 
 def test_laplace_nll_equals_torch_distribution():

@@ -12,8 +12,9 @@ import torch
 from fimp.data.features import Batch, collate, scene_to_features
 from fimp.data.synthetic import make_synthetic_scene
 from fimp.model import FIMP, FIMPConfig
-from fimp.model.fimp import candidate_mask, pairwise_affinity, select_topk
 from fimp.model.layers import CrossAttentionBlock, PairAttentionBlock
+from fimp.model.matching import candidate_mask, pairwise_affinity, select_topk
+from fimp.train.loss import model_loss
 
 #: a tiny but complete network (every module present, every layer kind at least once)
 TINY = FIMPConfig(
@@ -215,9 +216,11 @@ def test_isolated_agent_and_empty_lane_set_give_finite_outputs():
     assert torch.isfinite(out.loc).all()
 
 
-def test_attention_blocks_leave_queries_without_keys_unchanged():
+@pytest.mark.parametrize("fast", [False, True])
+def test_attention_blocks_leave_queries_without_keys_unchanged(fast):
     torch.manual_seed(0)
     blk = CrossAttentionBlock(16, 4, 2, 0.0).eval()
+    blk.fast = fast
     x, keys = torch.randn(3, 2, 16), torch.randn(3, 5, 16)
     mask = torch.tensor([[1, 0, 1, 0, 0], [0, 0, 0, 0, 0], [1, 1, 1, 1, 1]], dtype=torch.bool)
     y = blk(x, keys, mask)
@@ -228,16 +231,20 @@ def test_attention_blocks_leave_queries_without_keys_unchanged():
     _close(blk(x, keys2, mask), y)
 
     pair = PairAttentionBlock(16, 4, 2, 0.0).eval()
+    pair.fast = fast
     xp, rel = torch.randn(1, 2, 3, 16), torch.randn(1, 3, 3, 4)
     pm = torch.tensor([[[0, 1, 1], [0, 0, 0], [1, 0, 0]]], dtype=torch.bool)[:, None]
     yp = pair(xp, rel, pm)
     assert torch.equal(yp[:, :, 1], xp[:, :, 1]) and torch.isfinite(yp).all()
 
 
-def test_pair_attention_equals_naive_pairwise_keys():
-    """The decomposed keys W(MLP(x_j) + MLP(rel_ij)) equal an explicit per-pair computation."""
+@pytest.mark.parametrize("fast", [False, True])
+def test_pair_attention_equals_naive_pairwise_keys(fast):
+    """Both paths (plain Eq. 13 and the decomposed keys W(MLP(x_j) + MLP(rel_ij))) equal an
+    explicit per-pair computation."""
     torch.manual_seed(1)
     blk = PairAttentionBlock(16, 4, 2, 0.0).eval()
+    blk.fast = fast
     x, rel = torch.randn(2, 3, 5, 16), torch.randn(2, 5, 5, 4)
     mask = torch.rand(2, 3, 5, 5) > 0.3
     bias = torch.randn(2, 3, 5, 5)
@@ -332,12 +339,13 @@ def test_gradients_reach_affinity_projection():
     batch = _batch(_scene(0), _scene(1, agents=5))
     model = _model()
     model.train()
-    losses = model.loss(model(batch), batch)
+    losses = model_loss(model(batch), batch, model.cfg)
     losses["loss"].backward()
-    for mod in (model.affinity_feat, model.affinity_pose):
+    matching = model.future.matching
+    for mod in (matching.feat, matching.pose):
         for name, p in mod.named_parameters():
             assert p.grad is not None and p.grad.abs().sum() > 0, name
-    assert model.affinity_log_scale.grad is not None and model.affinity_log_scale.grad != 0
+    assert matching.log_scale.grad is not None and matching.log_scale.grad != 0
 
 
 # --------------------------------------------------------------------------- training
@@ -350,7 +358,7 @@ def test_loss_decreases_when_overfitting_one_batch():
     opt = torch.optim.AdamW(model.parameters(), lr=1e-2)
     history = []
     for _ in range(30):
-        losses = model.loss(model(batch), batch)
+        losses = model_loss(model(batch), batch, model.cfg)
         opt.zero_grad()
         losses["loss"].backward()
         opt.step()
@@ -370,13 +378,13 @@ def _count(model: torch.nn.Module) -> int:
 @pytest.mark.parametrize(
     "field,value,attrs",
     [
-        ("history_agent_lane", False, ["history_lane"]),
-        ("history_agent_agent", False, ["history_agent"]),
-        ("future_agent_lane", False, ["future_lane"]),
-        ("future_agent_agent", False, ["future_agent", "affinity_feat", "affinity_pose"]),
-        ("matching", "none", ["future_agent", "affinity_feat"]),
-        ("matching", "nearest", ["affinity_feat", "affinity_pose"]),
-        ("matching", "radius", ["affinity_feat", "affinity_pose"]),
+        ("history_agent_lane", False, ["history.lane"]),
+        ("history_agent_agent", False, ["history.agent"]),
+        ("future_agent_lane", False, ["future.lane"]),
+        ("future_agent_agent", False, ["future.agent", "future.matching.feat", "future.matching.pose"]),
+        ("matching", "none", ["future.agent", "future.matching"]),
+        ("matching", "nearest", ["future.matching.feat", "future.matching.pose"]),
+        ("matching", "radius", ["future.matching.feat", "future.matching.pose"]),
         ("agent_type_embedding", True, []),
     ],
 )
@@ -385,8 +393,10 @@ def test_each_switch_changes_modules_and_output(field, value, attrs):
     full = _model(TINY)
     cfg = dataclasses.replace(TINY, **{field: value})
     other = _model(cfg)
+    modules = dict(full.named_modules())
+    others = dict(other.named_modules())
     for a in attrs:
-        assert hasattr(full, a) and not hasattr(other, a), a
+        assert a in modules and a not in others, a
     if field == "agent_type_embedding":
         assert _count(other) > _count(full)
     else:
@@ -399,7 +409,7 @@ def test_each_switch_changes_modules_and_output(field, value, attrs):
 def test_lane_switches_off_removes_lane_encoder():
     cfg = dataclasses.replace(TINY, history_agent_lane=False, future_agent_lane=False)
     model = _model(cfg)
-    assert not hasattr(model, "lane_encoder")
+    assert not hasattr(model, "lanes")
     out = _run(model, _batch(_scene(0)))
     assert torch.isfinite(out.loc).all()
 
@@ -435,10 +445,12 @@ def test_wrong_horizon_batch_is_refused():
         model(_batch(_scene(0, agents=3)))
 
 
-def test_cross_attention_equals_standard_multihead_attention():
+@pytest.mark.parametrize("fast", [False, True])
+def test_cross_attention_equals_standard_multihead_attention(fast):
     """The query-side absorption of the K/V projections is exact standard MHA."""
     torch.manual_seed(2)
     blk = CrossAttentionBlock(16, 4, 2, 0.0).eval()
+    blk.fast = fast
     proj = torch.nn.Linear(16, 16)
     x, hidden = torch.randn(3, 2, 16), torch.randn(3, 6, 16)
     mask = torch.rand(3, 6) > 0.3
@@ -458,16 +470,17 @@ def test_cross_attention_equals_standard_multihead_attention():
 
 
 def test_zone_gru_equals_nn_gru_on_repeated_inputs():
-    from fimp.model.fimp import zone_gru
+    from fimp.model.future import zone_gru
 
     torch.manual_seed(3)
     gru = torch.nn.GRU(8, 8, batch_first=True)
     x, h0 = torch.randn(4, 3, 8), torch.randn(4, 8)
     want = gru(x.repeat_interleave(2, 1), h0[None])[0]
     with torch.no_grad():
-        got = zone_gru(gru, x, h0, 2)  # the loop path
+        got = zone_gru(gru, x, h0, 2, fast=True)  # the loop path
     _close(got, want, atol=1e-6)
-    _close(zone_gru(gru, x, h0, 2), want, atol=1e-6)  # the autograd path
+    _close(zone_gru(gru, x, h0, 2, fast=True), want, atol=1e-6)  # the autograd path
+    _close(zone_gru(gru, x, h0, 2), want, atol=1e-6)  # the plain path
 
 
 def test_self_attention_paths_agree():
@@ -478,22 +491,73 @@ def test_self_attention_paths_agree():
     blk = SelfAttentionBlock(16, 4, 2, 0.0).eval()
     x, pos = torch.randn(6, 5, 16), torch.randn(5, 16)
     with torch.no_grad():
+        plain = blk(x, None, pos)
+    blk.fast = True
+    with torch.no_grad():
         fused = blk(x, None, pos)
-    _close(blk(x, None, pos), fused, atol=1e-5)
+    _close(fused, plain, atol=1e-5)
+    _close(blk(x, None, pos), plain, atol=1e-5)  # matmul path under autograd
 
 
-def test_fast_dropout_statistics():
+def test_fast_dropout_uses_exact_probability():
+    """The fast CPU dropout drops with probability p itself (it used p rounded to 1/256: 0.1016)."""
     from fimp.model.layers import Dropout
 
     torch.manual_seed(5)
     d = Dropout(0.1)
-    x = torch.ones(200_000)
+    d.fast = True
+    x = torch.ones(4_000_000)
     assert torch.equal(d.eval()(x), x)
     y = d.train()(x)
     dropped = float((y == 0).float().mean())
-    assert abs(dropped - 26 / 256) < 0.005
-    assert abs(float(y.mean()) - 1.0) < 0.01  # unbiased
-    assert torch.equal(Dropout(0.0).train()(x), x)
+    assert abs(dropped - 0.1) < 5e-4  # 3.3 sigma; 0.1016 is 10 sigma away
+    assert abs(float(y.mean()) - 1.0) < 2e-3  # unbiased
+    assert torch.equal(y[y != 0], torch.full_like(y[y != 0], 1 / 0.9))
+    for p in (0.3, 0.05):
+        dp = Dropout(p)
+        dp.fast = True
+        assert abs(float((dp.train()(x) == 0).float().mean()) - p) < 1e-3
+    z = Dropout(0.0).train()
+    z.fast = True
+    assert torch.equal(z(x), x)
+
+
+def _all_grads(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [{}, {"matching": "nearest"}, {"matching": "radius", "match_radius": 20.0}, {"history_agent_lane": False}],
+)
+def test_fast_path_equals_plain_paper_maths(overrides):
+    """One switch, same function: outputs and every parameter gradient of the plain path and the
+    fast path agree (training mode with dropout 0, and eval mode under no_grad)."""
+    cfg = dataclasses.replace(TINY, **overrides)
+    batch = _pad(_batch(_scene(0, agents=7), _scene(1, agents=4)))
+    plain, fast = _model(cfg), _model(cfg)
+    fast.set_fast_path(True)
+    assert not plain.fast_path and fast.fast_path
+    assert all(getattr(mod, "fast", True) for mod in fast.modules())
+    for model in (plain, fast):
+        model.train()
+        model_loss(model(batch), batch, model.cfg)["loss"].backward()
+    outs = [m(batch) for m in (plain, fast)]
+    am = batch.agent_mask
+    _close(outs[1].loc[am], outs[0].loc[am], atol=1e-4)
+    _close(outs[1].scale[am], outs[0].scale[am], atol=1e-4)
+    _close(outs[1].pred_error[am], outs[0].pred_error[am], atol=1e-4)
+    g_plain, g_fast = _all_grads(plain), _all_grads(fast)
+    assert g_plain.keys() == g_fast.keys() and len(g_plain) == len(list(plain.parameters()))
+    for name in g_plain:
+        scale = float(g_plain[name].abs().max()) + 1e-6
+        assert float((g_fast[name] - g_plain[name]).abs().max()) <= 1e-3 * scale + 1e-6, name
+    for model in (plain, fast):
+        model.eval()
+    with torch.no_grad():
+        a, b = plain(batch), fast(batch)
+    _close(b.loc[am], a.loc[am], atol=1e-4)
+    _close(b.prob[am], a.prob[am], atol=1e-5)
 
 
 def test_delta_location_parametrization_is_a_cumulative_sum():
@@ -504,3 +568,41 @@ def test_delta_location_parametrization_is_a_cumulative_sum():
     _close(delta.loc[m], pos.loc[m].cumsum(dim=2), atol=1e-4)  # same weights, summed steps
     with pytest.raises(ValueError, match="loc_parametrization"):
         FIMPConfig(loc_parametrization="velocity")
+
+
+# --------------------------------------------------------------------------- maps-free, 20-mode data
+
+
+@pytest.mark.parametrize("zones", [1, 2, 3, 4, 6, 12])
+@pytest.mark.parametrize("lanes_on", [True, False])
+def test_twenty_modes_twelve_steps_without_lanes(zones, lanes_on):
+    """ETH/UCY shape: M = 20, T = 12, Z any divisor of 12, scenes with zero lane segments, lane
+    modules on (nothing to attend to) or switched off; finite outputs and a finite loss."""
+    cfg = dataclasses.replace(
+        TINY, num_modes=20, num_history=8, num_future=12, num_zones=zones,
+        history_agent_lane=lanes_on, future_agent_lane=lanes_on,
+    )
+    scenes = [_scene(s, agents=n, lanes=0, num_history=8, num_future=12) for s, n in ((0, 5), (1, 3))]
+    padded = _batch(*scenes)  # collate keeps one (masked) lane slot
+    assert not padded.lane_mask.any()
+    empty = {f.name: getattr(padded, f.name)[:, :0] for f in dataclasses.fields(padded) if f.name.startswith("lane_")}
+    batch = _replace(padded, **empty)  # and a batch with no lane slot at all
+    assert batch.lane_mask.shape[1] == 0
+    _close(_run(_model(cfg), batch).loc, _run(_model(cfg), padded).loc, atol=1e-6)
+    for fast in (False, True):
+        model = _model(cfg).set_fast_path(fast)
+        out = _run(model, batch)
+        am = batch.agent_mask
+        assert out.loc.shape == (2, batch.agent_mask.shape[1], 20, 12, 2)
+        assert torch.isfinite(out.loc[am]).all() and torch.isfinite(out.scale[am]).all()
+        assert torch.allclose(out.prob[am].sum(-1), torch.ones(int(am.sum())))
+        assert out.topk_index.shape[:3] == (2, 20, zones)
+        model.train()
+        loss = model_loss(model(batch), batch, cfg)["loss"]
+        loss.backward()
+        assert torch.isfinite(loss)
+    if lanes_on:  # lanes present or not: with no lane at all the lane modules change nothing
+        model = _model(cfg)
+        off = _model(dataclasses.replace(cfg, history_agent_lane=False, future_agent_lane=False))
+        off.load_state_dict({k: v for k, v in model.state_dict().items() if k in off.state_dict()})
+        _close(_run(off, batch).loc[batch.agent_mask], _run(model, batch).loc[batch.agent_mask], atol=1e-5)

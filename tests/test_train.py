@@ -242,14 +242,14 @@ def test_nan_loss_stops_with_scene_ids(tmp_path, caches):
     class NaNOnThirdStep(FIMP):
         calls = 0
 
-        def loss(self, out, batch):
-            losses = super().loss(out, batch)
+        def forward(self, batch):
+            out = super().forward(batch)
             if self.training:
                 type(self).calls += 1
                 seen.append(list(batch.scene_id))
                 if type(self).calls == 3:
-                    losses["loss"] = losses["loss"] * float("nan")
-            return losses
+                    out.loc = out.loc * float("nan")
+            return out
 
     cfg = tiny_config(caches[0], None, tmp_path / "nan", "trainer.checkpoint_every_n_steps=1", "trainer.max_epochs=3")
     with pytest.raises(NonFiniteLossError) as err:

@@ -101,10 +101,18 @@ def load_checkpoint(path: str | Path) -> dict:
     meta = ckpt.get("fimp") if isinstance(ckpt, dict) else None
     if not isinstance(meta, dict) or meta.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path} is not a fimp checkpoint (no 'fimp' header; was it written by `fimp train`?)")
+    if meta.get("format_version") == 1 and isinstance(ckpt.get("state_dict"), dict):
+        from fimp.model.checkpoint import upgrade_state_dict
+
+        try:  # the same weights under the names of the old module layout
+            ckpt["state_dict"] = upgrade_state_dict(ckpt["state_dict"], 1, prefix="model.")
+        except ValueError as e:
+            raise CheckpointError(f"{path}: {e}") from None
+        meta["format_version"] = CHECKPOINT_FORMAT_VERSION
     if meta.get("format_version") != CHECKPOINT_FORMAT_VERSION:
         raise CheckpointError(
             f"{path} has checkpoint format {meta.get('format_version')} (written by fimp {meta.get('fimp_version')}); "
-            f"this fimp {__version__} reads format {CHECKPOINT_FORMAT_VERSION}: retrain or use the matching fimp version"
+            f"this fimp {__version__} reads formats 1 and {CHECKPOINT_FORMAT_VERSION}: retrain or use the matching fimp version"
         )
     if "state_dict" not in ckpt:
         raise CheckpointError(f"{path} holds no weights (state_dict missing)")

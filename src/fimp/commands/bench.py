@@ -90,6 +90,7 @@ def run_benchmark(
     from fimp.data.features import collate, scene_to_features
     from fimp.data.synthetic import make_synthetic_scene
     from fimp.model import FIMP, FIMPConfig
+    from fimp.train.loss import model_loss
 
     cfg = FIMPConfig.preset(preset, **(overrides or {}))  # validate before any process-wide setting
     tuned = tune_glibc_malloc() if malloc_tune and not device.startswith("cuda") else False
@@ -113,7 +114,7 @@ def run_benchmark(
         ]
         return collate(feats).to(dev)
 
-    model = FIMP(cfg).to(dev).eval()
+    model = FIMP(cfg, fast_path=True).to(dev).eval()
     params = sum(p.numel() for p in model.parameters())
     data = scenes(batch)
     times: list[float] = []
@@ -156,7 +157,7 @@ def run_benchmark(
         for k in range(1 + train_runs):
             sync()
             t0, c0 = time.perf_counter(), time.process_time()
-            losses = model.loss(model(tdata), tdata)
+            losses = model_loss(model(tdata), tdata, cfg)
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
             opt.step()

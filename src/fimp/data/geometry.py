@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["relative_poses", "agent_neighbours", "lanes_in_agent_frames", "lane_neighbours"]
+__all__ = ["relative_poses", "agent_pairs", "agent_neighbours", "lanes_in_agent_frames", "lane_neighbours"]
 
 
 def relative_poses(pos: torch.Tensor, heading: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -29,13 +29,22 @@ def relative_poses(pos: torch.Tensor, heading: torch.Tensor) -> tuple[torch.Tens
     return p, th
 
 
-def agent_neighbours(pos: torch.Tensor, agent_mask: torch.Tensor, radius: float) -> torch.Tensor:
-    """bool [B, N, N]: j is a neighbour of i (both real, j != i, distance <= radius)."""
-    dist = torch.cdist(pos.float(), pos.float())
-    n = pos.shape[1]
-    eye = torch.eye(n, dtype=torch.bool, device=pos.device)
-    m = agent_mask[:, :, None] & agent_mask[:, None, :] & ~eye & (dist <= radius)
-    return m
+def agent_pairs(agent_mask: torch.Tensor) -> torch.Tensor:
+    """bool [B, N, N]: (i, j) is a pair of distinct real agents of the same scene (j != i)."""
+    n = agent_mask.shape[1]
+    eye = torch.eye(n, dtype=torch.bool, device=agent_mask.device)
+    return agent_mask[:, :, None] & agent_mask[:, None, :] & ~eye
+
+
+def agent_neighbours(pos: torch.Tensor, agent_mask: torch.Tensor, radius: float | None) -> torch.Tensor:
+    """bool [B, N, N]: j is a neighbour of i (:func:`agent_pairs` and distance <= radius).
+
+    ``radius=None`` drops the distance condition (every other real agent of the scene).
+    """
+    pairs = agent_pairs(agent_mask)
+    if radius is None:
+        return pairs
+    return pairs & (torch.cdist(pos.float(), pos.float()) <= radius)
 
 
 def lanes_in_agent_frames(

@@ -26,32 +26,35 @@ __all__ = [
 
 
 class Dropout(nn.Module):
-    """Dropout whose CPU random mask is drawn 7 bytes per 64-bit random number.
+    """Dropout with probability ``p``; on CPU in the fast path the mask comes from random words.
 
     ``torch.nn.Dropout`` draws one Bernoulli sample per element, which on CPU costs several
-    times the matmul it follows. Here the keep-mask is ``byte >= round(256 p)`` over random
-    bytes, so the drop probability is ``p`` rounded to a multiple of 1/256 (0.1 -> 0.1016) and
-    kept values are scaled by 1 / (1 - that). On other devices ``F.dropout`` is used.
+    times the matmul it follows. With ``fast`` set (see :meth:`fimp.model.FIMP.set_fast_path`)
+    the keep-mask on CPU is ``r >= round(p * 2**31)`` over uniform 31-bit integers (two per
+    64-bit random number), so the drop probability equals ``p`` to within 2**-32 (float32 cannot
+    tell the difference) and kept values are scaled by 1 / (1 - p). Elsewhere ``F.dropout``.
     """
 
     def __init__(self, p: float) -> None:
         super().__init__()
         self.p = float(p)
-        self.threshold = int(round(self.p * 256))
+        self.fast = False
+        self.threshold = int(round(self.p * 2**31))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.training or self.p == 0.0:
             return x
-        if x.device.type != "cpu" or self.threshold == 0:
+        if not self.fast or x.device.type != "cpu":
             return F.dropout(x, self.p, True)
         n = x.numel()
-        words = torch.empty((n + 6) // 7, dtype=torch.int64).random_()  # 63 random bits each
-        rnd = words.view(torch.uint8).view(-1, 8)[:, :7].reshape(-1)[:n].view(x.shape)
-        scale = 256.0 / (256 - self.threshold)
-        return torch.where(rnd >= self.threshold, x * scale, x.new_zeros(()))
+        words = torch.empty((n + 1) // 2, dtype=torch.int64).random_()  # 63 random bits each
+        # low 32 bits and high 31 bits; clearing bit 31 of both leaves two uniform 31-bit integers
+        rnd = words.view(torch.int32)[:n].view(x.shape).bitwise_and_(0x7FFFFFFF)
+        scale = 2.0**31 / (2**31 - self.threshold)
+        return x * (rnd >= self.threshold).to(x.dtype).mul_(scale)
 
     def extra_repr(self) -> str:
-        return f"p={self.p} (effective {self.threshold / 256:.4f} on CPU)"
+        return f"p={self.p}"
 
 
 class MLP(nn.Module):
@@ -123,17 +126,26 @@ def _merge_heads(x: torch.Tensor) -> torch.Tensor:
     return x.transpose(-3, -2).reshape(*lead, s, h * d)
 
 
+def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """Scaled dot-product attention, heads in dim -3 (Eq. 1). ``mask`` True = key attendable."""
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+
+
 class SelfAttentionBlock(nn.Module):
     """Pre-norm transformer layer over sequences [R, S, C] with an optional key mask [R, S].
 
-    ``pos`` (broadcastable to [R, S, C]) is added to the layer input, as in the paper's Eq. 5
-    (``A^l + p`` inside every layer). Every sequence must keep at least one attendable key
-    (the motion encoder's token always is).
+    Eqs. 5-6: ``A' = MHSA(LN(A + p)) + (A + p)``, ``A'' = MLP(LN(A')) + A'``; ``pos``
+    (broadcastable to [R, S, C]) is added to the layer input, in every layer. Every sequence
+    must keep at least one attendable key (the motion encoder's token always is).
+
+    Fast path (``fast``): unmasked attention under autograd uses plain matmuls on one contiguous
+    q/k/v copy (their backward is faster on CPU than the fused kernel's); same function.
     """
 
     def __init__(self, dim: int, heads: int, ffn_ratio: int, dropout: float) -> None:
         super().__init__()
         self.heads = heads
+        self.fast = False
         self.norm1 = nn.LayerNorm(dim)
         self.qkv = nn.Linear(dim, 3 * dim)
         self.out = nn.Linear(dim, dim)
@@ -145,15 +157,17 @@ class SelfAttentionBlock(nn.Module):
         if pos is not None:
             x = x + pos
         r, n, c = x.shape
-        # one contiguous [3, R, heads, S, d] copy: the fused kernel is much slower on strided views
-        qkv = self.qkv(self.norm1(x)).reshape(r, n, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4).contiguous()
-        q, k, v = qkv[0], qkv[1], qkv[2]
-        if key_mask is None and torch.is_grad_enabled():
-            # unmasked short sequences (the Z zones): plain matmuls have the faster backward on CPU
-            a = torch.softmax((q @ k.transpose(-1, -2)) * (1.0 / math.sqrt(q.shape[-1])), dim=-1) @ v
+        qkv = self.qkv(self.norm1(x)).reshape(r, n, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)
+        mask = None if key_mask is None else key_mask[:, None, None, :]
+        if self.fast:
+            qkv = qkv.contiguous()  # the fused kernel is much slower on strided views
+            q, k, v = qkv[0], qkv[1], qkv[2]
+            if key_mask is None and torch.is_grad_enabled():
+                a = torch.softmax((q @ k.transpose(-1, -2)) * (1.0 / math.sqrt(q.shape[-1])), dim=-1) @ v
+            else:
+                a = _attend(q, k, v, mask)
         else:
-            mask = None if key_mask is None else key_mask[:, None, None, :]
-            a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+            a = _attend(qkv[0], qkv[1], qkv[2], mask)
         x = x + self.drop(self.out(_merge_heads(a)))
         return x + self.drop(self.ffn(self.norm2(x)))
 
@@ -164,11 +178,13 @@ class CrossAttentionBlock(nn.Module):
     Used for agent-lane interaction (Eq. 8): R agents, Q = 1 (history) or M modes (future, all
     modes of an agent share its lane set), K the agent's gathered lane embeddings. The keys
     are embeddings produced by an MLP and enter the K/V projections directly (no extra norm).
+    A query without any key keeps its input unchanged.
     """
 
     def __init__(self, dim: int, heads: int, ffn_ratio: int, dropout: float) -> None:
         super().__init__()
         self.heads = heads
+        self.fast = False
         self.norm_q = nn.LayerNorm(dim)
         self.q = nn.Linear(dim, dim)
         self.kv = nn.Linear(dim, 2 * dim)
@@ -183,53 +199,67 @@ class CrossAttentionBlock(nn.Module):
         """Args: x [R, Q, C] queries, keys [R, K, C_k] key inputs, key_mask [R, K].
 
         ``key_proj``: when given, ``keys`` are the hidden layer of the key MLP and ``key_proj``
-        its last Linear; it is folded into the K/V projection (``W_kv (W x + b) = (W_kv W) x +
-        W_kv b``).
-
-        The K/V projections are *absorbed* into the queries instead of being applied to the
-        keys: per head, ``q.(W_k l + b_k) = (W_k^T q).l + const`` (the constant cancels in the
-        softmax) and ``sum_j a_j (W_v l_j + b_v) = W_v (sum_j a_j l_j) + b_v``. The result is
-        exactly standard multi-head attention, but no [R, K, 2C] key/value tensor is built:
-        with Q = 1..6 queries and hundreds of lanes per agent this is several times cheaper
-        in time and memory.
+        its last Linear (the key embedding is ``key_proj(keys)``).
         """
         r, nq, c = x.shape
-        h, d = self.heads, c // self.heads
+        h = self.heads
         has = key_mask.any(-1)  # [R]
         # rows without keys attend to everything (finite result) and are then discarded
-        mask = key_mask | ~has[:, None]
+        mask = (key_mask | ~has[:, None])[:, None, None, :]
+        q = self.q(self.norm_q(x))
+        if self.fast:
+            o = self._absorbed(q, keys, mask, key_proj)
+        else:
+            emb = keys if key_proj is None else key_proj(keys)  # Eq. 7 lane embedding L
+            k, v = self.kv(emb).chunk(2, dim=-1)
+            o = _merge_heads(_attend(_split_heads(q, h), _split_heads(k, h), _split_heads(v, h), mask))
+        y = x + self.drop(self.out(o))
+        y = y + self.drop(self.ffn(self.norm2(y)))
+        return torch.where(has[:, None, None], y, x)
+
+    def _absorbed(self, q: torch.Tensor, keys: torch.Tensor, mask: torch.Tensor, key_proj: nn.Linear | None) -> torch.Tensor:
+        """Fast path: the same attention with the K/V projections absorbed into the queries.
+
+        The key MLP's last Linear is folded into the K/V projection (``W_kv (W x + b) =
+        (W_kv W) x + W_kv b``), then per head ``q.(W_k l + b_k) = (W_k^T q).l + const`` (the
+        constant cancels in the softmax) and ``sum_j a_j (W_v l_j + b_v) = W_v (sum_j a_j l_j) +
+        b_v``. No [R, K, 2C] key/value tensor is built: with Q = 1..6 queries and hundreds of
+        lanes per agent this is several times cheaper in time and memory.
+        """
+        r, nq, c = q.shape
+        h, d = self.heads, c // self.heads
         w, bias = self.kv.weight, self.kv.bias
         if key_proj is not None:
             w, bias = w @ key_proj.weight, w @ key_proj.bias + bias
         ck = w.shape[1]
         wk, wv = w[:c].reshape(h, d, ck), w[c:].reshape(h, d, ck)
-        q = self.q(self.norm_q(x)).reshape(r, nq, h, d)
-        qt = torch.einsum("rqhd,hdk->rhqk", q, wk).reshape(r, 1, h * nq, ck)
+        qt = torch.einsum("rqhd,hdk->rhqk", q.reshape(r, nq, h, d), wk).reshape(r, 1, h * nq, ck)
         kk = keys[:, None]
-        ctx = F.scaled_dot_product_attention(qt, kk, kk, attn_mask=mask[:, None, None, :], scale=1.0 / math.sqrt(d))
-        o = torch.einsum("rhqk,hdk->rqhd", ctx.reshape(r, h, nq, ck), wv).reshape(r, nq, c) + bias[c:]
-        y = x + self.drop(self.out(o))
-        y = y + self.drop(self.ffn(self.norm2(y)))
-        return torch.where(has[:, None, None], y, x)
+        ctx = F.scaled_dot_product_attention(qt, kk, kk, attn_mask=mask, scale=1.0 / math.sqrt(d))
+        return torch.einsum("rhqk,hdk->rqhd", ctx.reshape(r, h, nq, ck), wv).reshape(r, nq, c) + bias[c:]
 
 
 class PairAttentionBlock(nn.Module):
     """Agent-agent message passing with pair-dependent keys (Eqs. 9-10 and 13).
 
-    Agent i attends to neighbours j with key/value features
-    ``X_ij = MLP_src(X_j) + MLP_rel([p_ij, cos th_ij, sin th_ij])``.
-    Because the K/V projection is linear, ``W X_ij = W MLP_src(X_j) + W MLP_rel(...)``: the first
-    term is computed once per agent j, the second once per pair (and shared by every mode and
-    zone), so no [pairs x groups x C] tensor is ever built. Attention runs densely over the N
-    agents of a scene with a boolean mask (N is tens, so [N, N] logits are cheap).
+    Agent i attends to partners j with key/value inputs
+    ``X_ij = MLP_src(X_j) + MLP_rel([p_ij, cos th_ij, sin th_ij])``, i.e. ``K_ij = W_k X_ij``,
+    ``V_ij = W_v X_ij``, then the pre-norm residual shape of Eqs. 5-6. Attention runs densely over
+    the N agents of a scene with a boolean mask. A query without partners keeps its input.
 
     Shapes: x [B, G, N, C] (G groups: 1 for history, M*Z for the future), rel [B, N, N, 4],
     mask [B, G or 1, N, N] (i attends to j), bias [B, G, N, N] additive logit bias or None.
+
+    Fast path (``fast``): since the K/V projection is linear, ``W X_ij = W MLP_src(X_j) +
+    W MLP_rel(...)``: the first term is computed once per agent j, the second once per pair and
+    shared by every mode and zone, so no [pairs x groups x C] tensor is built; the last Linear
+    of both MLPs is folded into W. Same function.
     """
 
     def __init__(self, dim: int, heads: int, ffn_ratio: int, dropout: float) -> None:
         super().__init__()
         self.heads = heads
+        self.fast = False
         self.norm_q = nn.LayerNorm(dim)
         self.q = nn.Linear(dim, dim)
         self.src = MLP(dim, dim)
@@ -245,24 +275,41 @@ class PairAttentionBlock(nn.Module):
     ) -> torch.Tensor:
         b, g, n, c = x.shape
         h, d = self.heads, c // self.heads
-        q = _split_heads(self.q(self.norm_q(x)), h)  # [B, G, h, N, d]
-        # the last Linear of both key MLPs is folded into the K/V projection (exact)
+        q = self.q(self.norm_q(x))  # [B, G, N, C]
+        has = mask.any(-1)  # [B, G|1, N]
+        # rows without partners attend to everything (finite result) and are then discarded
+        allowed = mask | ~has[..., None]  # [B, G|1, N, N]
+        if self.fast:
+            msg = self._decomposed(q, x, rel, allowed, bias)
+        else:
+            x_ij = self.src(x)[:, :, None, :, :] + self.rel(rel)[:, None]  # [B, G, N(i), N(j), C]
+            k, v = self.kv(x_ij).chunk(2, dim=-1)
+            logits = torch.einsum("bgihd,bgijhd->bghij", q.reshape(b, g, n, h, d), k.reshape(b, g, n, n, h, d))
+            logits = logits / math.sqrt(d)
+            if bias is not None:
+                logits = logits + bias[:, :, None]
+            att = torch.softmax(logits.masked_fill(~allowed[:, :, None], float("-inf")), dim=-1)
+            msg = torch.einsum("bghij,bgijhd->bgihd", att, v.reshape(b, g, n, n, h, d)).reshape(b, g, n, c)
+        y = x + self.drop(self.out(msg))
+        y = y + self.drop(self.ffn(self.norm2(y)))
+        return torch.where(has[..., None], y, x)
+
+    def _decomposed(
+        self, q: torch.Tensor, x: torch.Tensor, rel: torch.Tensor, allowed: torch.Tensor, bias: torch.Tensor | None
+    ) -> torch.Tensor:
+        """Fast path of the attention: per-agent and per-pair key terms, MLP last layers folded."""
+        b, g, n, c = x.shape
+        h, d = self.heads, c // self.heads
+        qh = _split_heads(q, h)  # [B, G, h, N, d]
         w, src_out, rel_out = self.kv.weight, self.src.net[-1], self.rel.net[-1]
         kv_src = F.linear(self.src.net[:-1](x), w @ src_out.weight, w @ src_out.bias + self.kv.bias)
         ks, vs = (_split_heads(t, h) for t in kv_src.chunk(2, dim=-1))  # [B, G, h, N, d]
         kv_rel = F.linear(self.rel.net[:-1](rel), w @ rel_out.weight, w @ rel_out.bias)
-        kr, vr = kv_rel.chunk(2, dim=-1)  # [B, N, N, C] each
-        kr = kr.reshape(b, n, n, h, d)
-        vr = vr.reshape(b, n, n, h, d)
-        logits = q @ ks.transpose(-1, -2) + torch.einsum("bghid,bijhd->bghij", q, kr)
+        kr, vr = (t.reshape(b, n, n, h, d) for t in kv_rel.chunk(2, dim=-1))  # [B, N, N, h, d]
+        logits = qh @ ks.transpose(-1, -2) + torch.einsum("bghid,bijhd->bghij", qh, kr)
         logits = logits * (1.0 / math.sqrt(d))
         if bias is not None:
             logits = logits + bias[:, :, None]
-        m = mask[:, :, None]  # [B, G|1, 1, N, N]
-        has = mask.any(-1)  # [B, G|1, N]
-        logits = logits.masked_fill(~(m | ~has[:, :, None, :, None]), float("-inf"))
-        att = torch.softmax(logits, dim=-1)
+        att = torch.softmax(logits.masked_fill(~allowed[:, :, None], float("-inf")), dim=-1)
         msg = att @ vs + torch.einsum("bghij,bijhd->bghid", att, vr)  # [B, G, h, N, d]
-        y = x + self.drop(self.out(_merge_heads(msg)))
-        y = y + self.drop(self.ffn(self.norm2(y)))
-        return torch.where(has[..., None], y, x)
+        return _merge_heads(msg)

@@ -25,6 +25,7 @@ from torch import nn
 
 from fimp import __version__
 from fimp.data.features import Batch
+from fimp.train.loss import model_loss
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -38,7 +39,9 @@ __all__ = [
 
 CHECKPOINT_FORMAT = "fimp-checkpoint"
 #: bump when the checkpoint layout or the meaning of stored weights changes
-CHECKPOINT_FORMAT_VERSION = 1
+#: (2: the network's modules grouped as the paper's figure; format 1 loads with renamed keys,
+#: see fimp.model.checkpoint)
+CHECKPOINT_FORMAT_VERSION = 2
 
 
 class NonFiniteLossError(RuntimeError):
@@ -46,10 +49,11 @@ class NonFiniteLossError(RuntimeError):
 
 
 def build_model(model_config: dict) -> nn.Module:
-    """Build the FIMP network from a plain config dict (``FIMPConfig.to_dict()`` layout)."""
+    """Build the FIMP network from a plain config dict (``FIMPConfig.to_dict()`` layout), with
+    the fast path on (the same function as the plain paper maths, faster)."""
     from fimp.model import FIMP, FIMPConfig
 
-    return FIMP(FIMPConfig.from_dict(model_config))
+    return FIMP(FIMPConfig.from_dict(model_config), fast_path=True)
 
 
 def resolve_model_config(section: dict, num_history: int | None = None, num_future: int | None = None) -> dict:
@@ -194,7 +198,7 @@ class FimpLightningModule(L.LightningModule):
 
     def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
         out = self.model(batch)
-        losses = self.model.loss(out, batch)
+        losses = model_loss(out, batch, self.model.cfg)
         loss = losses["loss"]
         if not torch.isfinite(loss).all():
             self._stop(f"non-finite loss ({loss.detach().float().item()})", batch)
@@ -227,7 +231,7 @@ class FimpLightningModule(L.LightningModule):
 
     def validation_step(self, batch: Batch, batch_idx: int) -> None:
         out = self.model(batch)
-        losses = self.model.loss(out, batch)
+        losses = model_loss(out, batch, self.model.cfg)
         self.log("val/loss", losses["loss"].detach(), on_epoch=True, batch_size=batch.num_scenes, sync_dist=True)
         update_metrics(self._val_acc, batch, out.loc, out.prob)
 
@@ -284,9 +288,11 @@ class FimpLightningModule(L.LightningModule):
         if not meta or meta.get("format") != CHECKPOINT_FORMAT:
             raise ValueError("this checkpoint was not written by `fimp train`")
         if meta.get("format_version") != CHECKPOINT_FORMAT_VERSION:
+            # format 1 has the same weights under other names, but its optimizer state follows the
+            # old parameter order: it can be evaluated / used for prediction, not resumed
             raise ValueError(
                 f"checkpoint format {meta.get('format_version')} (fimp {meta.get('fimp_version')}) cannot be resumed "
-                f"by fimp {__version__} (format {CHECKPOINT_FORMAT_VERSION})"
+                f"by fimp {__version__} (format {CHECKPOINT_FORMAT_VERSION}); `fimp eval` / `fimp predict` still read it"
             )
         if meta.get("model_config") != self.model_config:
             diff = sorted(

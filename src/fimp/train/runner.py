@@ -156,8 +156,7 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
         per_epoch = math.ceil(len(dm.datasets["train"]) / (dm.batch_size * world))
         if vci >= per_epoch:  # Lightning refuses an interval longer than an epoch: validate at epoch ends
             vci = None
-    clip = tr.get("grad_clip", None)
-    clip = cfg["optim"].get("grad_clip") if clip is None else clip
+    clip = cfg["optim"].get("grad_clip")  # the only place it can be set (trainer.grad_clip is refused)
     trainer = L.Trainer(
         accelerator=tr.get("accelerator", "auto"),
         devices=devices,

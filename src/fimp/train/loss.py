@@ -1,4 +1,7 @@
-"""FIMP training loss (paper Eq. 14 and the smooth-L1 confidence loss).
+"""FIMP training loss (paper Eq. 14 and the smooth-L1 confidence loss), owned by training.
+
+The network (:mod:`fimp.model`) only predicts; :func:`model_loss` reads the loss weights from
+the model's :class:`~fimp.model.FIMPConfig`.
 
 * Winner-takes-all: for every agent to predict (``predict_mask``) with at least one valid
   future step, the best mode is the one with the lowest average displacement error over its
@@ -17,12 +20,17 @@ returns zeros that still depend on the outputs (so ``backward`` works).
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 
 from fimp.data.features import Batch
+from fimp.model.config import FIMPConfig
+from fimp.model.fimp import FIMPOutput
+from fimp.model.matching import candidate_mask
 
-__all__ = ["laplace_nll", "wta_best_mode", "endpoint_error", "affinity_aux_loss", "fimp_loss"]
+__all__ = ["laplace_nll", "wta_best_mode", "endpoint_error", "affinity_aux_loss", "fimp_loss", "model_loss"]
 
 
 def laplace_nll(loc: torch.Tensor, scale: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -81,8 +89,6 @@ def affinity_aux_loss(
     Returns:
         scalar tensor (0, still attached to ``affinity``, when no (i, z) qualifies).
     """
-    from fimp.model.fimp import candidate_mask
-
     b, m, z, n, _ = affinity.shape
     t = batch.fut.shape[2]
     if t % z != 0:
@@ -103,7 +109,7 @@ def affinity_aux_loss(
 
 
 def fimp_loss(
-    out,
+    out: FIMPOutput,
     batch: Batch,
     reg_weight: float = 1.0,
     cls_weight: float = 1.0,
@@ -113,8 +119,8 @@ def fimp_loss(
 ) -> dict[str, torch.Tensor]:
     """Loss of a :class:`~fimp.model.FIMPOutput` against ``batch.fut``; see the module docstring.
 
-    ``affinity_scale`` multiplies ``out.affinity`` into the logits of the auxiliary loss (the
-    model passes 1 / sqrt(C)).
+    ``affinity_scale`` multiplies ``out.affinity`` into the logits of the auxiliary loss (:func:`model_loss`
+    passes 1 / sqrt(C)).
 
     Returns a dict of scalar tensors: ``loss``, ``reg``, ``cls`` (and ``aff`` when
     ``aux_weight > 0``).
@@ -145,3 +151,17 @@ def fimp_loss(
         result["loss"] = result["loss"] + aux_weight * aff
         result["aff"] = aff.detach()
     return result
+
+
+def model_loss(out: FIMPOutput, batch: Batch, cfg: FIMPConfig) -> dict[str, torch.Tensor]:
+    """:func:`fimp_loss` with the weights of a model's config (``reg_weight``, ``cls_weight``,
+    ``affinity_aux_weight`` / ``_temperature``; affinity logits scaled by 1 / sqrt(C))."""
+    return fimp_loss(
+        out,
+        batch,
+        reg_weight=cfg.reg_weight,
+        cls_weight=cfg.cls_weight,
+        aux_weight=cfg.affinity_aux_weight,
+        aux_temperature=cfg.affinity_aux_temperature,
+        affinity_scale=1.0 / math.sqrt(cfg.hidden),
+    )

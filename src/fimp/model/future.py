@@ -1,0 +1,120 @@
+"""The future decoder (paper Fig. 2, right): from H~ to the step features F~^{m,t}.
+
+    multi-head projection (Eq. 11, one MLP per mode)                      -> F^m
+    future agent-lane (lanes in the future region)                        -> F^m
+    GRU_1 (h0 = H, input F^m repeated Z times)                            -> F^{m,z}
+    future agent-agent: matching (Eq. 12, affinity + top-k), Eq. 13       -> F~^{m,z}
+    temporal attention over the Z zones                                   -> F~^{m,z}
+    GRU_2 (h0 = F^m, input F~^{m,z} repeated T/Z times)                   -> F~^{m,t}
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from fimp.data.features import Batch
+from fimp.model.config import FIMPConfig
+from fimp.model.history import to_dense
+from fimp.model.lanes import LaneSet
+from fimp.model.layers import CrossAttentionBlock, MultiMLP, PairAttentionBlock, SelfAttentionBlock
+from fimp.model.matching import FutureMatching, Matches
+
+__all__ = ["FutureDecoder", "TemporalAttention", "zone_gru"]
+
+
+def zone_gru(gru: nn.GRU, inputs: torch.Tensor, h0: torch.Tensor, repeat: int, fast: bool = False) -> torch.Tensor:
+    """Run a 1-layer GRU over ``inputs`` [R, S, C], each step repeated ``repeat`` times.
+
+    Equals ``gru(inputs.repeat_interleave(repeat, 1), h0[None])[0]`` ([R, S * repeat, C]), which
+    is what runs by default. ``fast`` without autograd: the input projection is computed once
+    per distinct input (S instead of S * repeat times) in a plain loop, which is faster on CPU
+    (under autograd ``nn.GRU``'s fused backward is the faster one, so it runs there).
+    """
+    if not fast or torch.is_grad_enabled() or gru.num_layers != 1 or gru.bidirectional or not gru.batch_first:
+        seq = inputs.repeat_interleave(repeat, dim=1) if repeat > 1 else inputs
+        return gru(seq, h0[None].contiguous())[0]
+    gi = F.linear(inputs, gru.weight_ih_l0, gru.bias_ih_l0)  # [R, S, 3C]
+    w_hh, b_hh = gru.weight_hh_l0, gru.bias_hh_l0
+    h = h0
+    out = []
+    for s in range(inputs.shape[1]):
+        i_r, i_z, i_n = gi[:, s].chunk(3, -1)
+        for _ in range(repeat):
+            h_r, h_z, h_n = F.linear(h, w_hh, b_hh).chunk(3, -1)
+            r = torch.sigmoid(i_r + h_r)
+            z = torch.sigmoid(i_z + h_z)
+            n = torch.tanh(i_n + r * h_n)
+            h = n + z * (h - n)
+            out.append(h)
+    return torch.stack(out, 1)
+
+
+class TemporalAttention(nn.Module):
+    """Temporal attention over the Z zone features (motion-encoder shape, no token)."""
+
+    def __init__(self, cfg: FIMPConfig) -> None:
+        super().__init__()
+        c = cfg.hidden
+        self.pos = nn.Parameter(torch.randn(cfg.num_zones, c) * 0.02)
+        self.layers = nn.ModuleList(
+            SelfAttentionBlock(c, cfg.heads, cfg.ffn_ratio, cfg.dropout) for _ in range(cfg.temporal_layers)
+        )
+        self.norm = nn.LayerNorm(c)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Args: x [R, Z, C]. Returns [R, Z, C]."""
+        for layer in self.layers:
+            x = layer(x, None, self.pos)
+        return self.norm(x)
+
+
+class FutureDecoder(nn.Module):
+    """Multi-head projection, future agent-lane, GRU_1, future agent-agent with matching,
+    temporal attention and GRU_2 (module docstring). Switched-off modules do not exist."""
+
+    def __init__(self, cfg: FIMPConfig) -> None:
+        super().__init__()
+        c, blk = cfg.hidden, (cfg.heads, cfg.ffn_ratio, cfg.dropout)
+        self.fast = False
+        self.num_modes, self.num_zones, self.steps_per_zone = cfg.num_modes, cfg.num_zones, cfg.steps_per_zone
+        self.projection = MultiMLP(cfg.num_modes, c)
+        if cfg.future_agent_lane:
+            self.lane = nn.ModuleList(CrossAttentionBlock(c, *blk) for _ in range(cfg.future_lane_layers))
+        self.gru1 = nn.GRU(c, c, batch_first=True)
+        if cfg.uses_future_agent_agent:
+            self.matching = FutureMatching(cfg)
+            self.agent = nn.ModuleList(PairAttentionBlock(c, *blk) for _ in range(cfg.future_agent_layers))
+        self.temporal = TemporalAttention(cfg)
+        self.gru2 = nn.GRU(c, c, batch_first=True)
+
+    def forward(
+        self, h: torch.Tensor, x: torch.Tensor, batch: Batch, lanes: LaneSet | None, pair_pose: torch.Tensor
+    ) -> tuple[torch.Tensor, Matches | None]:
+        """Args: H and H~ [A, C] of the real agents, their lanes, pair_pose [B, N, N, 4].
+
+        Returns the step features F~^{m,t} [A, M, T, C] and the future partners (None when
+        future agent-agent interaction is off).
+        """
+        am = batch.agent_mask
+        a, c = x.shape
+        m, z = self.num_modes, self.num_zones
+        fm = self.projection(x)  # F^m [A, M, C]
+        if hasattr(self, "lane") and lanes is not None:
+            for layer in self.lane:
+                fm = layer(fm, lanes.keys, lanes.future, lanes.proj)
+        fm_rows = fm.reshape(a * m, c)
+        h0 = h[:, None].expand(a, m, c).reshape(a * m, c)
+        fz = zone_gru(self.gru1, fm_rows[:, None], h0, z, self.fast)  # F^{m,z} [A*M, Z, C]
+        matches = None
+        if hasattr(self, "agent"):
+            # every (m, z) group interacts separately: dense scenes [B, M*Z, N, C]
+            fd = to_dense(fz.reshape(a, m * z, c), am).transpose(1, 2).contiguous()
+            matches = self.matching(fd, batch)
+            for layer in self.agent:
+                fd = layer(fd, pair_pose, matches.mask, matches.bias)
+            fz = fd.transpose(1, 2)[am].reshape(a * m, z, c)
+        fz = self.temporal(fz)
+        ft = zone_gru(self.gru2, fz, fm_rows, self.steps_per_zone, self.fast)  # F~^{m,t} [A*M, T, C]
+        return ft.reshape(a, m, -1, c), matches

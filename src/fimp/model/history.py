@@ -1,0 +1,91 @@
+"""The history encoder (paper Fig. 2, left): motion encoder, history agent-lane, history agent-agent."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from fimp.data.features import Batch
+from fimp.data.geometry import agent_neighbours
+from fimp.model.config import FIMPConfig
+from fimp.model.lanes import LaneSet
+from fimp.model.layers import MLP, CrossAttentionBlock, PairAttentionBlock, SelfAttentionBlock
+
+__all__ = ["MotionEncoder", "HistoryEncoder", "to_dense"]
+
+
+def to_dense(flat: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Scatter rows of real agents [A, ...] into padded slots [B, N, ...] (zeros elsewhere)."""
+    out = flat.new_zeros(*mask.shape, *flat.shape[1:])
+    out[mask] = flat
+    return out
+
+
+class MotionEncoder(nn.Module):
+    """Eqs. 4-6: per-step MLP(Δp), learnable token at the END, positional embeddings in every
+    layer, ``encoder_layers`` pre-norm layers; H is the token's output (after a LayerNorm)."""
+
+    def __init__(self, cfg: FIMPConfig) -> None:
+        super().__init__()
+        c = cfg.hidden
+        self.embed = MLP(2, c)
+        self.token = nn.Parameter(torch.randn(c) * 0.02)
+        self.pos = nn.Parameter(torch.randn(cfg.num_history + 1, c) * 0.02)
+        self.type_embed = nn.Embedding(cfg.num_agent_types, c) if cfg.agent_type_embedding else None
+        self.layers = nn.ModuleList(
+            SelfAttentionBlock(c, cfg.heads, cfg.ffn_ratio, cfg.dropout) for _ in range(cfg.encoder_layers)
+        )
+        self.norm = nn.LayerNorm(c)
+
+    def forward(self, disp: torch.Tensor, mask: torch.Tensor, agent_type: torch.Tensor) -> torch.Tensor:
+        """Args: disp [A, T_h, 2] motion vectors, mask [A, T_h], agent_type [A]. Returns H [A, C]."""
+        a = disp.shape[0]
+        x = self.embed(disp)  # [A, T_h, C]
+        tok = self.token.expand(a, 1, -1)
+        if self.type_embed is not None:
+            tok = tok + self.type_embed(agent_type)[:, None]
+        x = torch.cat([x, tok], 1)
+        key_mask = torch.cat([mask, mask.new_ones(a, 1)], 1)  # the token is always attendable
+        for layer in self.layers:
+            x = layer(x, key_mask, self.pos)
+        return self.norm(x[:, -1])
+
+
+class HistoryEncoder(nn.Module):
+    """H = motion encoder; H^L = history agent-lane (Eq. 8); H~ = history agent-agent (Eqs. 9-10).
+
+    Per-agent work runs on the real agents only, flattened to rows [A, C]; agent-agent
+    interaction runs on dense padded scenes [B, N, C] with the neighbour mask (agents within
+    ``agent_radius``, j != i).
+    """
+
+    def __init__(self, cfg: FIMPConfig) -> None:
+        super().__init__()
+        c, blk = cfg.hidden, (cfg.heads, cfg.ffn_ratio, cfg.dropout)
+        self.agent_radius = cfg.agent_radius
+        self.motion = MotionEncoder(cfg)
+        if cfg.history_agent_lane:
+            self.lane = nn.ModuleList(CrossAttentionBlock(c, *blk) for _ in range(cfg.history_lane_layers))
+        if cfg.history_agent_agent:
+            self.agent = nn.ModuleList(PairAttentionBlock(c, *blk) for _ in range(cfg.history_agent_layers))
+
+    def forward(self, batch: Batch, lanes: LaneSet | None, pair_pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Args: lanes of the real agents, pair_pose [B, N, N, 4] ([p_ij, cos, sin] of j in frame i).
+
+        Returns H (motion-encoder output, GRU_1's initial state) and H~, both [A, C].
+        """
+        am = batch.agent_mask
+        h = self.motion(batch.hist_disp[am], batch.hist_mask[am], batch.agent_type[am])
+        x = h
+        if hasattr(self, "lane") and lanes is not None:
+            xq = x[:, None]  # one query per agent
+            for layer in self.lane:
+                xq = layer(xq, lanes.keys, lanes.history, lanes.proj)
+            x = xq[:, 0]
+        if hasattr(self, "agent"):
+            neighbours = agent_neighbours(batch.pos, am, self.agent_radius)[:, None]  # [B, 1, N, N]
+            xd = to_dense(x, am)[:, None]
+            for layer in self.agent:
+                xd = layer(xd, pair_pose, neighbours)
+            x = xd[:, 0][am]
+        return h, x
