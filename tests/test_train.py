@@ -285,7 +285,7 @@ def test_ema_weights_are_validated_saved_and_resumed(tmp_path, caches):
 
     run = tmp_path / "ema"
     with pytest.raises(RuntimeError, match="simulated crash"):
-        fit(tiny_config(*caches, run, *decay), model_factory=lambda d: DiesAtStepFour(FIMPConfig.from_dict(d)))
+        fit(tiny_config(*caches, run, *decay), model_factory=lambda d: DiesAtStepFour(FIMPConfig.from_dict(d), fast_path=True))
     ckpt = load_checkpoint(run / "checkpoints" / "last.ckpt")
     assert ckpt["global_step"] == 3  # the epoch-end checkpoint before the crash
     avg, raw = ckpt["state_dict"], ckpt["current_model_state"]

@@ -62,7 +62,6 @@ def evaluate(predictor: Any, data: str | Path, limit: int | None = None, batch_s
     """Run FIMP and the constant-velocity baseline over a cache; returns the JSON object above."""
     from fimp.baselines import constant_velocity
     from fimp.metrics import MetricAccumulator
-    from fimp.train.module import update_metrics
 
     accs = {"fimp": MetricAccumulator(), "constant_velocity": MetricAccumulator()}
     n = 0
@@ -70,9 +69,9 @@ def evaluate(predictor: Any, data: str | Path, limit: int | None = None, batch_s
                                               progress=progress, desc="eval"):
         if not bool(batch.fut_mask.any()):
             raise ValueError(f"{data} has no ground-truth future (a test split?): it cannot be evaluated")
-        update_metrics(accs["fimp"], batch, out.loc, out.prob)
+        accs["fimp"].update_batch(batch, out.loc, out.prob)
         cv, cv_prob = constant_velocity(batch)
-        update_metrics(accs["constant_velocity"], batch, cv, cv_prob)
+        accs["constant_velocity"].update_batch(batch, cv, cv_prob)
         n += batch.num_scenes
     if n == 0:
         raise ValueError(f"{data} holds no scenes")

@@ -55,6 +55,7 @@ skipped and counted in ``num_skipped_scenes``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -70,6 +71,7 @@ __all__ = [
     "WorldMetrics",
     "MetricAccumulator",
     "to_numpy",
+    "renormalise",
     "topk_by_probability",
     "displacement_errors",
     "agent_metrics",
@@ -83,11 +85,27 @@ ArrayLike = Any  # numpy array or torch tensor
 
 
 def to_numpy(x: ArrayLike, dtype: Any = None) -> np.ndarray:
-    """A numpy copy/view of a numpy array or (any-device, grad-carrying) torch tensor."""
+    """A numpy copy/view of a numpy array or (any-device, grad-carrying) torch tensor.
+
+    Half-precision tensors (bf16 / fp16 under mixed precision) are widened to float32 first,
+    since numpy has no bfloat16.
+    """
     if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
+        x = x.detach()
+        if x.is_floating_point() and x.element_size() < 4:
+            x = x.float()
+        x = x.cpu().numpy()
     x = np.asarray(x)
     return x.astype(dtype, copy=False) if dtype is not None else x
+
+
+def renormalise(p: np.ndarray) -> np.ndarray:
+    """Scores ``p`` [..., k] (>= 0; negatives count as 0) -> probabilities summing to 1 over the
+    last axis; all-zero rows become uniform instead of dividing by zero. The one renormalisation
+    of the top-K forecasts (single agent) and the top-K worlds (multi-agent)."""
+    p = np.clip(np.asarray(p, np.float64), 0.0, None)
+    tot = p.sum(-1, keepdims=True)
+    return np.where(tot > 0, p / np.where(tot > 0, tot, 1.0), 1.0 / p.shape[-1])
 
 
 def topk_by_probability(
@@ -116,10 +134,7 @@ def topk_by_probability(
     if prob.shape != pred.shape[:-2]:
         raise ValueError(f"probabilities have shape {prob.shape}, expected {pred.shape[:-2]} (one per forecast)")
     idx = np.argsort(-prob, axis=-1, kind="stable")[..., :kk]
-    p = np.clip(np.take_along_axis(prob, idx, -1), 0.0, None)
-    tot = p.sum(-1, keepdims=True)
-    # all-zero scores: fall back to uniform instead of dividing by zero
-    p = np.where(tot > 0, p / np.where(tot > 0, tot, 1.0), 1.0 / kk)
+    p = renormalise(np.take_along_axis(prob, idx, -1))
     pk = np.take_along_axis(pred, idx[..., None, None], -3)
     return pk, p, idx
 
@@ -249,9 +264,7 @@ def world_metrics(
     wp = world_probability(prob, w)  # [B, K]
     kk = min(int(k), kk_all)
     idx = np.argsort(-wp, axis=-1, kind="stable")[:, :kk]
-    p = np.take_along_axis(wp, idx, -1)
-    tot = p.sum(-1, keepdims=True)
-    p = np.where(tot > 0, p / np.where(tot > 0, tot, 1.0), 1.0 / kk)
+    p = renormalise(np.take_along_axis(wp, idx, -1))
     denom = np.maximum(cnt, 1)[:, None]
     wade = np.where(w[..., None], np.nan_to_num(ade), 0.0).sum(1) / denom  # [B, K]
     wfde = np.where(w[..., None], np.nan_to_num(fde), 0.0).sum(1) / denom
@@ -338,6 +351,9 @@ class MetricAccumulator:
             # or: acc.update(pred, prob, gt, gt_mask, focal_index, scored_mask, predict_mask)
         metrics = acc.compute()    # {"minADE_6": ..., "world_minFDE_6": ..., "overlap_rate": ...}
 
+    In a distributed run every process accumulates its own scenes (each scene on exactly one
+    process) and :meth:`all_reduce` sums the states before ``compute()``.
+
     Keys of ``compute()`` (for every k in ``ks``; NaN where nothing was scored):
     ``minADE_k, minFDE_k, MR_k, brierFDE_k`` (focal agent, mean over scenes),
     ``all_minADE_k, all_minFDE_k, all_MR_k, all_brierFDE_k`` (all scored agents, pooled),
@@ -358,17 +374,58 @@ class MetricAccumulator:
         self.overlap_threshold = float(overlap_threshold)
         self.reset()
 
+    def keys(self) -> tuple[str, ...]:
+        """The averaged metrics, in a fixed order (the layout of :meth:`state`)."""
+        names = ("minADE", "minFDE", "MR", "brierFDE")
+        per_k = tuple(f"{p}{n}_{k}" for k in self.ks for p in ("", "all_", "all_predicted_", "world_") for n in names)
+        return per_k + ("overlap_rate", "overlap_rate_all_worlds", "gt_overlap_rate", "overlap_rate_scored")
+
     def reset(self) -> None:
         """Forget everything accumulated so far."""
-        self._sum: dict[str, float] = {}
-        self._cnt: dict[str, int] = {}
+        self._sum: dict[str, float] = dict.fromkeys(self.keys(), 0.0)
+        self._cnt: dict[str, int] = dict.fromkeys(self.keys(), 0)
         self._num_scenes = 0
         self._num_skipped = 0
 
     def _add(self, key: str, values: np.ndarray, where: np.ndarray) -> None:
         v = np.asarray(values, np.float64)[where]
-        self._sum[key] = self._sum.get(key, 0.0) + float(v.sum())
-        self._cnt[key] = self._cnt.get(key, 0) + int(v.size)
+        self._sum[key] += float(v.sum())
+        self._cnt[key] += int(v.size)
+
+    def state(self) -> np.ndarray:
+        """Everything accumulated as one float64 vector of sums and counts (fixed layout for these
+        ``ks``). States of disjoint sets of scenes add up: the sum of two states is the state of
+        their union, which is how :meth:`all_reduce` combines the ranks of a distributed run."""
+        keys = self.keys()
+        return np.asarray([self._sum[k] for k in keys] + [self._cnt[k] for k in keys]
+                          + [self._num_scenes, self._num_skipped], np.float64)
+
+    def load_state(self, state: ArrayLike) -> None:
+        """Replace everything accumulated by ``state`` (a :meth:`state` vector, or a sum of them)."""
+        v = to_numpy(state, np.float64).reshape(-1)
+        keys = self.keys()
+        if v.shape != (2 * len(keys) + 2,):
+            raise ValueError(f"metric state has {v.size} values, expected {2 * len(keys) + 2} for ks={self.ks}")
+        self._sum = {k: float(x) for k, x in zip(keys, v[: len(keys)], strict=True)}
+        self._cnt = {k: int(round(x)) for k, x in zip(keys, v[len(keys): 2 * len(keys)], strict=True)}
+        self._num_scenes, self._num_skipped = int(round(v[-2])), int(round(v[-1]))
+
+    def merge(self, other: MetricAccumulator) -> None:
+        """Add what ``other`` accumulated (same ``ks``) to this accumulator."""
+        self.load_state(self.state() + other.state())
+
+    def all_reduce(self, reduce_sum: Callable[[torch.Tensor], torch.Tensor]) -> None:
+        """Sum the states of every process of a distributed run into each of them.
+
+        ``reduce_sum`` takes a float64 tensor and returns its elementwise sum over all processes
+        (``trainer.strategy.reduce(t, reduce_op="sum")``, or ``torch.distributed.all_reduce``).
+        Sums and counts are reduced, never per-process means, so :meth:`compute` afterwards gives
+        exactly the metrics of the union of all processes' scenes.
+        """
+        import torch
+
+        out = reduce_sum(torch.from_numpy(self.state()))
+        self.load_state(out)
 
     def update(
         self,
@@ -449,11 +506,14 @@ class MetricAccumulator:
         self._add("overlap_rate_scored", world_overlaps(ptop[:, :, :1], sm, self.overlap_threshold)[:, 0], ones)
 
     def update_batch(self, batch: Batch, loc: torch.Tensor, prob: torch.Tensor | None) -> None:
-        """Add a model output for a :class:`~fimp.data.features.Batch`.
+        """Add a model output for a :class:`~fimp.data.features.Batch`: the one path from model
+        outputs to metrics (training validation, ``fimp eval``, the benchmarks all use it).
 
         ``loc`` [B, N, K, T, 2] is in each agent's frame relative to its current position (the
         model's output); it and ``batch.fut`` are mapped to world coordinates first, so the
-        overlap rate is measured in one common frame.
+        overlap rate is measured in one common frame. The masks: predicted agents are
+        ``predict_mask & agent_mask`` (padding rows never count), scored agents the predicted
+        ones that are also ``scored_mask``.
         """
         pred_w = batch.agent_to_world(loc.detach())
         gt_w = batch.agent_to_world(batch.fut)
@@ -468,10 +528,10 @@ class MetricAccumulator:
             for prefix in prefixes:
                 for name in ("minADE", "minFDE", "MR", "brierFDE"):
                     key = f"{prefix}{name}_{k}"
-                    c = self._cnt.get(key, 0)
+                    c = self._cnt[key]
                     out[key] = self._sum[key] / c if c else float("nan")
         for key in ("overlap_rate", "overlap_rate_all_worlds", "gt_overlap_rate", "overlap_rate_scored"):
-            c = self._cnt.get(key, 0)
+            c = self._cnt[key]
             out[key] = self._sum[key] / c if c else float("nan")
         out["num_scenes"] = self._num_scenes
         out["num_skipped_scenes"] = self._num_skipped

@@ -81,7 +81,7 @@ def load_checkpoint(path: str | Path) -> dict:
     see :mod:`fimp.pretrained`) when no file of that name exists.
     """
     from fimp import pretrained
-    from fimp.train.module import CHECKPOINT_FORMAT, CHECKPOINT_FORMAT_VERSION
+    from fimp.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_FORMAT_VERSION
 
     path = Path(path)
     if not path.is_file():
@@ -138,7 +138,7 @@ class Predictor:
         model_factory: Callable[[dict], torch.nn.Module] | None = None,
     ) -> Predictor:
         """Load a ``fimp train`` checkpoint (``best.ckpt`` / ``last.ckpt``) or a shipped model by name."""
-        from fimp.train.module import build_model
+        from fimp.checkpoint import build_model
 
         ckpt = load_checkpoint(path)
         meta = ckpt["fimp"]
@@ -220,7 +220,7 @@ class Predictor:
         """(batch, raw output, predictions) over a cache folder, in cache order."""
         from tqdm import tqdm
 
-        from fimp.train.datamodule import SceneDataset, make_loader
+        from fimp.data.loader import SceneDataset, make_loader
 
         ds = SceneDataset(root, limit=limit)
         if self.num_history is not None and (ds.num_history, ds.num_future) != (self.num_history, self.num_future):

@@ -129,8 +129,15 @@ def fimp_loss(
     agents = mask.any(-1)  # [B, N]
     loc = out.loc[agents]  # [A, M, T, 2]
     if loc.shape[0] == 0:
+        # no agent with ground truth: a zero loss still attached to the graph, with the same keys
         zero = out.loc.sum() * 0.0 + out.scale.sum() * 0.0 + out.pred_error.sum() * 0.0
-        return {"loss": zero, "reg": zero.detach(), "cls": zero.detach()}
+        result = {"loss": zero, "reg": zero.detach(), "cls": zero.detach()}
+        if aux_weight > 0:
+            if out.affinity is None:
+                raise ValueError("aux_weight > 0 needs the model's affinity (matching='affinity')")
+            result["loss"] = zero + out.affinity.sum() * 0.0
+            result["aff"] = zero.detach()
+        return result
     scale = out.scale[agents]
     gt = batch.fut[agents].to(loc.dtype)
     valid = mask[agents]  # [A, T]

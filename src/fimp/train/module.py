@@ -8,7 +8,10 @@
 * A non-finite loss or gradient stops training with :class:`NonFiniteLossError` naming the
   batch's scene ids, before any checkpoint of the broken state can be written.
 * Validation metrics (fimp.metrics.MetricAccumulator) are logged as ``val/<metric>`` and shown
-  in the progress bar (minADE, minFDE, MR at K = 6) next to a running mean of the loss.
+  in the progress bar (minADE, minFDE, MR at K = 6) next to a running mean of the loss. Under
+  DDP every scene counts exactly once: the scenes a rank's sampler repeats only to pad its last
+  batch are dropped before the forward pass, and the ranks' sums and counts (metrics and the
+  scene-weighted ``val/loss``) are summed across ranks before any mean is taken.
 * Reproducible resume: the RNG is reseeded from (seed, global step, rank) before every training
   step, so dropout does not depend on where a run was interrupted.
 """
@@ -24,6 +27,7 @@ import torch
 from torch import nn
 
 from fimp import __version__
+from fimp.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_FORMAT_VERSION, build_model
 from fimp.data.features import Batch
 from fimp.train.loss import model_loss
 
@@ -37,23 +41,8 @@ __all__ = [
     "predictions_world",
 ]
 
-CHECKPOINT_FORMAT = "fimp-checkpoint"
-#: bump when the checkpoint layout or the meaning of stored weights changes
-#: (2: the network's modules grouped as the paper's figure; format 1 loads with renamed keys,
-#: see fimp.model.checkpoint)
-CHECKPOINT_FORMAT_VERSION = 2
-
-
 class NonFiniteLossError(RuntimeError):
     """Training produced a NaN / inf loss or gradient; the message names the scenes."""
-
-
-def build_model(model_config: dict) -> nn.Module:
-    """Build the FIMP network from a plain config dict (``FIMPConfig.to_dict()`` layout), with
-    the fast path on (the same function as the plain paper maths, faster)."""
-    from fimp.model import FIMP, FIMPConfig
-
-    return FIMP(FIMPConfig.from_dict(model_config), fast_path=True)
 
 
 def resolve_model_config(section: dict, num_history: int | None = None, num_future: int | None = None) -> dict:
@@ -120,18 +109,17 @@ def predictions_world(batch: Batch, loc: torch.Tensor) -> torch.Tensor:
 
 
 def update_metrics(acc: Any, batch: Batch, pred_local: torch.Tensor, prob: torch.Tensor) -> None:
-    """Feed one batch of agent-frame predictions into a MetricAccumulator (world frame)."""
-    pred_w = batch.agent_to_world(pred_local.float())
-    gt_w = batch.agent_to_world(batch.fut)
-    acc.update(
-        pred=pred_w,
-        prob=prob.double(),
-        gt=gt_w,
-        gt_mask=batch.fut_mask,
-        focal_index=batch.focal_index,
-        scored_mask=batch.scored_mask,
-        predict_mask=batch.predict_mask,
-    )
+    """Kept for callers of older fimp: the same as ``acc.update_batch(batch, pred_local, prob)``,
+    the one path from model outputs to metrics."""
+    acc.update_batch(batch, pred_local, prob)
+
+
+def head_of_batch(batch: Batch, n: int) -> Batch:
+    """The first ``n`` scenes of ``batch`` (every per-scene field sliced; padding sizes kept)."""
+    import dataclasses
+
+    kw = {f.name: getattr(batch, f.name)[:n] for f in dataclasses.fields(batch)}
+    return Batch(**kw)
 
 
 class FimpLightningModule(L.LightningModule):
@@ -166,6 +154,7 @@ class FimpLightningModule(L.LightningModule):
         self.data_info = data_info or {}
         self._running_loss: float | None = None
         self._val_acc: Any = None
+        self._val_loss = [0.0, 0.0]
         self._last_batch_ids: list[str] = []
         #: (epoch, global_step) of the checkpoint being resumed; read by the data module so the
         #: resumed epoch continues with the same data order, after the batches already consumed
@@ -228,25 +217,58 @@ class FimpLightningModule(L.LightningModule):
         from fimp.metrics import MetricAccumulator
 
         self._val_acc = MetricAccumulator()
+        self._val_loss = [0.0, 0.0]  # scene-weighted loss sum, scenes
+
+    def _world_size(self) -> int:
+        return int(self.trainer.world_size) if self._trainer is not None else 1
+
+    def _unique_scenes(self, batch: Batch, batch_idx: int) -> int:
+        """How many leading scenes of this validation batch this rank owns (the rest pad it)."""
+        if self._world_size() <= 1:
+            return batch.num_scenes
+        sampler = getattr(self.trainer.val_dataloaders, "batch_sampler", None)
+        if not hasattr(sampler, "num_unique"):
+            return batch.num_scenes
+        return min(batch.num_scenes, sampler.num_unique(batch_idx))
 
     def validation_step(self, batch: Batch, batch_idx: int) -> None:
+        if self._val_acc is None:  # validation_step called outside a Lightning epoch
+            self.on_validation_epoch_start()
+        n = self._unique_scenes(batch, batch_idx)
+        if n == 0:
+            return
+        if n < batch.num_scenes:
+            batch = head_of_batch(batch, n)
         out = self.model(batch)
         losses = model_loss(out, batch, self.model.cfg)
-        self.log("val/loss", losses["loss"].detach(), on_epoch=True, batch_size=batch.num_scenes, sync_dist=True)
-        update_metrics(self._val_acc, batch, out.loc, out.prob)
+        self._val_loss[0] += float(losses["loss"].detach()) * n
+        self._val_loss[1] += n
+        self._val_acc.update_batch(batch, out.loc, out.prob)
 
     def on_validation_epoch_end(self) -> None:
         if self._val_acc is None:
             return
-        metrics = self._val_acc.compute()
+        acc, loss = self._val_acc, self._val_loss
         self._val_acc = None
+        if self._world_size() > 1:
+            # sums and counts, never per-rank means: every scene weighs the same
+            def reduce_sum(t: torch.Tensor) -> torch.Tensor:
+                return self.trainer.strategy.reduce(t.to(self.device), reduce_op="sum").cpu()
+
+            acc.all_reduce(reduce_sum)
+            loss = reduce_sum(torch.tensor(loss, dtype=torch.float64)).tolist()
+        metrics = acc.compute()
+        if loss[1] > 0:
+            metrics["loss"] = loss[0] / loss[1]
+        # already reduced, so identical on every rank; "max" keeps them exact where Lightning syncs
+        log = {"sync_dist": True, "reduce_fx": "max"}
         for k, v in metrics.items():
             if isinstance(v, (int, float)) and math.isfinite(float(v)) and not k.startswith("num_"):
-                self.log(f"val/{k}", float(v), sync_dist=True)
+                self.log(f"val/{k}", float(v), **log)
         bar = {"minADE": "minADE_6", "minFDE": "minFDE_6", "MR": "MR_6"}
         for short, key in bar.items():
-            if key in metrics:
-                self.log(short, float(metrics[key]), prog_bar=True, logger=False, sync_dist=True)
+            if key in metrics and math.isfinite(float(metrics[key])):
+                self.log(short, float(metrics[key]), prog_bar=True, logger=False, **log)
 
     # ---- optimisation --------------------------------------------------------------------
     def configure_optimizers(self) -> dict:

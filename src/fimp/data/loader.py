@@ -1,0 +1,191 @@
+"""Scene datasets and the shard-grouped batch sampler, without Lightning.
+
+Shuffling is shard-grouped: shard order is shuffled, then indices are shuffled inside groups of
+``shards_per_group`` consecutive shards of that order. A worker therefore touches only a few
+shards at a time and the :class:`~fimp.data.cache.SceneCache` LRU is not thrashed, while every
+epoch still sees a different order. The order depends only on (seed, epoch), which is what makes
+``fimp train --resume`` reproduce an uninterrupted run: a resumed epoch skips the batches it had
+already consumed (see :attr:`ShardGroupedBatchSampler.skip_batches`).
+
+Evaluation and prediction (:mod:`fimp.evaluate`, :mod:`fimp.predict`) load data through this
+module, so they never import Lightning; :mod:`fimp.train.datamodule` wraps it for training.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import numpy as np
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from fimp.data.cache import SceneCache
+from fimp.data.features import SceneFeatures, collate, scene_to_features
+
+__all__ = ["SceneDataset", "ShardGroupedBatchSampler", "make_loader"]
+
+
+class SceneDataset(Dataset):
+    """``dataset[i] -> SceneFeatures`` of scene i of a cache folder.
+
+    The cache is opened lazily in each process (worker processes get their own LRU).
+    """
+
+    def __init__(self, root: str | Path, max_shards_in_memory: int = 8, limit: int | None = None) -> None:
+        self.root = Path(root)
+        self.max_shards_in_memory = max_shards_in_memory
+        self._cache: SceneCache | None = None
+        cache = self.cache  # fail early, in the main process, with the cache's own message
+        self.num_history, self.num_future, self.source = cache.num_history, cache.num_future, cache.source
+        self._len = len(cache) if limit is None else min(len(cache), int(limit))
+
+    @property
+    def cache(self) -> SceneCache:
+        if self._cache is None:
+            self._cache = SceneCache(self.root, max_shards_in_memory=self.max_shards_in_memory)
+        return self._cache
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state["_cache"] = None  # do not ship decoded shards to worker processes
+        return state
+
+    def __len__(self) -> int:
+        return self._len
+
+    def shard_ranges(self) -> list[range]:
+        out = []
+        for r in self.cache.shard_ranges():
+            r = range(r.start, min(r.stop, self._len))
+            if len(r):
+                out.append(r)
+        return out
+
+    def __getitem__(self, i: int) -> SceneFeatures:
+        if not 0 <= i < self._len:
+            raise IndexError(f"scene index {i} out of range ({self._len} scenes in {self.root})")
+        return scene_to_features(self.cache[i])
+
+
+class ShardGroupedBatchSampler(Sampler[list[int]]):
+    """Batches of scene indices, shuffled by (seed, epoch) in shard groups; DDP-aware.
+
+    Args:
+        shard_ranges: global index range of each shard.
+        batch_size: scenes per batch.
+        shuffle: False keeps cache order (validation / test / prediction).
+        seed: base seed of the order.
+        shards_per_group: shuffle inside groups of this many shards.
+        num_replicas, rank: DDP world size and this process's rank; each rank gets every
+            ``num_replicas``-th index of the global order (padded by wrapping so all ranks
+            see the same number of batches).
+        drop_last: drop a final incomplete batch.
+    """
+
+    def __init__(
+        self,
+        shard_ranges: Sequence[range],
+        batch_size: int,
+        shuffle: bool = True,
+        seed: int = 0,
+        shards_per_group: int = 4,
+        num_replicas: int = 1,
+        rank: int = 0,
+        drop_last: bool = False,
+    ) -> None:
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        self.shard_ranges = list(shard_ranges)
+        self.batch_size = int(batch_size)
+        self.shuffle = shuffle
+        self.seed = int(seed)
+        self.shards_per_group = max(1, int(shards_per_group))
+        self.num_replicas = max(1, int(num_replicas))
+        self.rank = int(rank)
+        self.drop_last = drop_last
+        self.epoch = 0
+        #: batches to skip at the start of the next iteration (set when resuming mid-epoch)
+        self.skip_batches = 0
+        self._num = sum(len(r) for r in self.shard_ranges)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Called by Lightning at every epoch start."""
+        self.epoch = int(epoch)
+
+    def order(self) -> np.ndarray:
+        """Global index order of the current epoch (before splitting over ranks)."""
+        if not self.shuffle:
+            return np.concatenate([np.arange(r.start, r.stop) for r in self.shard_ranges]) if self._num else np.zeros(0, int)
+        rng = np.random.default_rng([self.seed, self.epoch])
+        shards = rng.permutation(len(self.shard_ranges))
+        parts = []
+        for g in range(0, len(shards), self.shards_per_group):
+            idx = np.concatenate([np.arange(self.shard_ranges[s].start, self.shard_ranges[s].stop) for s in shards[g : g + self.shards_per_group]])
+            parts.append(rng.permutation(idx))
+        return np.concatenate(parts) if parts else np.zeros(0, int)
+
+    def _per_rank(self) -> int:
+        return math.ceil(self._num / self.num_replicas)
+
+    def _rank_indices(self) -> np.ndarray:
+        order = self.order()
+        if self.num_replicas == 1:
+            return order
+        total = self._per_rank() * self.num_replicas
+        if len(order) < total:  # wrap so that every rank has the same count
+            order = np.concatenate([order, order[: total - len(order)]])
+        return order[self.rank : total : self.num_replicas]
+
+    def num_unique(self, batch_index: int) -> int:
+        """How many leading scenes of batch ``batch_index`` (of an iteration without skipped
+        batches) are this rank's own; the rest repeat scenes of other ranks (the wrap-around
+        padding above) and must not be counted twice by a metric. Padding only ever ends a
+        rank's last batch."""
+        own = len(range(self.rank, self._num, self.num_replicas)) if self.num_replicas > 1 else self._num
+        start = int(batch_index) * self.batch_size
+        return max(0, min(self.batch_size, own - start, self._per_rank() - start))
+
+    def __len__(self) -> int:
+        n = self._per_rank()
+        return n // self.batch_size if self.drop_last else math.ceil(n / self.batch_size)
+
+    def __iter__(self) -> Iterator[list[int]]:
+        idx = self._rank_indices()
+        skip, self.skip_batches = self.skip_batches, 0
+        for b in range(skip, len(self)):
+            chunk = idx[b * self.batch_size : (b + 1) * self.batch_size]
+            if len(chunk) == 0:
+                break
+            yield [int(i) for i in chunk]
+
+
+def make_loader(
+    dataset: SceneDataset,
+    batch_size: int,
+    shuffle: bool = False,
+    seed: int = 0,
+    num_workers: int = 0,
+    shards_per_group: int = 4,
+    num_replicas: int = 1,
+    rank: int = 0,
+    pin_memory: bool = False,
+) -> DataLoader:
+    """A DataLoader over ``dataset`` with the shard-grouped batch sampler and :func:`collate`."""
+    sampler = ShardGroupedBatchSampler(
+        dataset.shard_ranges(),
+        batch_size,
+        shuffle=shuffle,
+        seed=seed,
+        shards_per_group=shards_per_group,
+        num_replicas=num_replicas,
+        rank=rank,
+    )
+    return DataLoader(
+        dataset,
+        batch_sampler=sampler,
+        collate_fn=collate,
+        num_workers=num_workers,
+        persistent_workers=num_workers > 0,
+        pin_memory=pin_memory,
+    )
