@@ -16,6 +16,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import json
 import os
@@ -25,13 +26,22 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
 from fimp.data.errors import OutputLockedError, PrepareError
 
-__all__ = ["LOCK_FILE", "OutputLock", "check_writable", "run_shards", "die_with_parent", "current_command"]
+__all__ = [
+    "LOCK_FILE",
+    "Interrupted",
+    "OutputLock",
+    "check_writable",
+    "run_shards",
+    "sigterm_as_interrupt",
+    "die_with_parent",
+    "current_command",
+]
 
 LOCK_FILE = ".fimp-lock"
 
@@ -167,26 +177,53 @@ def _worker_init() -> None:
     die_with_parent()
 
 
+def _ignore(signum, frame) -> None:
+    pass
+
+
 class Interrupted(KeyboardInterrupt):
     """SIGTERM or SIGINT arrived while shards were running (the CLI reports "interrupted")."""
 
 
-def _kill_pool(pool) -> None:
-    """Stop every worker of a multiprocessing pool and the process groups they lead."""
-    procs = list(getattr(pool, "_pool", []) or [])
+def _stop_workers(procs: list) -> None:
+    """Take every worker down with the process group it leads (its subprocesses): SIGTERM, a
+    grace period, then SIGKILL for whatever is left."""
+    procs = [p for p in procs if p.pid]
+    groups = [p.pid for p in procs]
     for sig in (signal.SIGTERM, signal.SIGKILL):
-        for p in procs:
-            if p.pid is None:
-                continue
-            try:
-                os.killpg(p.pid, sig)
-            except (ProcessLookupError, PermissionError):
-                pass
+        for g in groups:
+            for kill in (os.killpg, os.kill):  # os.kill: a worker that has not made its group yet
+                try:
+                    kill(g, sig)
+                except (ProcessLookupError, PermissionError):
+                    pass
         deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline and any(_group_alive(p.pid) for p in procs if p.pid):
+        while time.monotonic() < deadline and any(_group_alive(g) or p.is_alive() for g, p in zip(groups, procs, strict=True)):
             time.sleep(0.05)
-    pool.terminate()
-    pool.join()
+    for p in procs:
+        p.join(timeout=1.0)
+
+
+def _worker_main(conn, work: Callable[[Any], Any]) -> None:
+    """A worker: receive ``(index, task)``, send back ``("ok", index, result)`` or
+    ``("err", index, exception)``, until ``None`` or the parent goes away."""
+    _worker_init()
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        if msg is None:
+            return
+        idx, task = msg
+        try:
+            out = ("ok", idx, work(task))
+        except Exception as e:
+            out = ("err", idx, e)
+        try:
+            conn.send(out)
+        except Exception as e:  # an unpicklable result or exception
+            conn.send(("err", idx, RuntimeError(f"{type(e).__name__}: {e}")))
 
 
 def _group_alive(pgid: int) -> bool:
@@ -230,38 +267,96 @@ def run_shards(
     if not todo:
         return 0
     main = threading.current_thread() is threading.main_thread()
-    old_term = None
+    with sigterm_as_interrupt():
+        _run(work, todo, on_result, workers, main)
+    return len(todo)
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """While active (main thread only), SIGTERM raises :class:`Interrupted`, as Ctrl-C raises
+    KeyboardInterrupt, so ``finally`` blocks (pool teardown, lock release) run on ``kill PID``."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
 
     def on_term(signum, frame):
         raise Interrupted(f"signal {signum}")
 
-    if main:
-        old_term = signal.signal(signal.SIGTERM, on_term)
+    old = signal.signal(signal.SIGTERM, on_term)
     try:
-        if workers <= 1 or len(todo) <= 1:
-            for t in todo:
-                on_result(work(t))
-        else:
-            import multiprocessing as mp
-
-            pool = mp.get_context("spawn").Pool(min(workers, len(todo)), initializer=_worker_init)
-            try:
-                for res in pool.imap_unordered(work, todo, chunksize=1):
-                    on_result(res)
-            except BaseException:
-                if main:  # a second signal must not interrupt the teardown
-                    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-                    old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
-                try:
-                    _kill_pool(pool)
-                finally:
-                    if main:
-                        signal.signal(signal.SIGINT, old_int)
-                raise
-            else:
-                pool.close()
-                pool.join()
+        yield
     finally:
-        if main:
-            signal.signal(signal.SIGTERM, old_term if old_term is not None else signal.SIG_DFL)
-    return len(todo)
+        signal.signal(signal.SIGTERM, old if old is not None else signal.SIG_DFL)
+
+
+def _run(work: Callable[[Any], Any], todo: list, on_result: Callable[[Any], None], workers: int, main: bool) -> None:
+    if workers <= 1 or len(todo) <= 1:
+        for t in todo:
+            on_result(work(t))
+        return
+    import multiprocessing as mp
+    from multiprocessing.connection import wait
+
+    # a pipe per worker and one task at a time: no lock is shared with the workers, so killing one
+    # can never deadlock the parent (as it can with multiprocessing.Pool's shared queues)
+    ctx = mp.get_context("spawn")
+    procs, conns = [], []
+    try:
+        for _ in range(min(workers, len(todo))):
+            parent_end, child_end = ctx.Pipe()
+            p = ctx.Process(target=_worker_main, args=(child_end, work), daemon=True)
+            p.start()
+            child_end.close()
+            procs.append(p)
+            conns.append(parent_end)
+        pending = iter(enumerate(todo))
+        busy: dict[int, int] = {}  # worker -> task index
+        for w in range(len(procs)):
+            nxt = next(pending, None)
+            if nxt is not None:
+                conns[w].send(nxt)
+                busy[w] = nxt[0]
+        while busy:
+            ready = wait([conns[w] for w in busy] + [procs[w].sentinel for w in busy])
+            for w in list(busy):
+                if conns[w] in ready:
+                    try:
+                        status, _, value = conns[w].recv()
+                    except (EOFError, OSError):
+                        status, value = "died", None
+                elif procs[w].sentinel in ready and not conns[w].poll():
+                    status, value = "died", None
+                else:
+                    continue
+                if status == "died":
+                    procs[w].join(timeout=1.0)
+                    raise RuntimeError(f"a worker process died (exit code {procs[w].exitcode}) while running task "
+                                       f"{busy[w]}")
+                if status == "err":
+                    raise value
+                del busy[w]
+                on_result(value)
+                nxt = next(pending, None)
+                if nxt is not None:
+                    conns[w].send(nxt)
+                    busy[w] = nxt[0]
+        for c in conns:
+            c.send(None)
+        for p in procs:
+            p.join(timeout=10.0)
+    except BaseException:
+        if main:  # a second signal must not interrupt the teardown; a Python no-op handler, not
+            # SIG_IGN, which a process spawned meanwhile would inherit
+            old_term = signal.signal(signal.SIGTERM, _ignore)
+            old_int = signal.signal(signal.SIGINT, _ignore)
+        try:
+            _stop_workers(procs)
+        finally:
+            if main:
+                signal.signal(signal.SIGTERM, old_term)
+                signal.signal(signal.SIGINT, old_int)
+        raise
+    finally:
+        for c in conns:
+            c.close()

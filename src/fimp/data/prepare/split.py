@@ -37,7 +37,7 @@ from pathlib import Path
 from fimp.data import sources
 from fimp.data.cache import MANIFEST, CacheError, CacheWriter, atomic_write_text
 from fimp.data.errors import DataFileError, PrepareError
-from fimp.data.prepare.runner import OutputLock, run_shards
+from fimp.data.prepare.runner import OutputLock, run_shards, sigterm_as_interrupt
 from fimp.data.prepare.stats import SceneStats
 from fimp.data.scene import Scene
 
@@ -223,7 +223,7 @@ def prepare(opts: PrepareOptions, log: Callable[[str], None] | None = None) -> d
     # the chunking must not change between runs into the same folder
     ident = {"dataset": src.name, "split": opts.split, "root": str(root), "shard_size": opts.shard_size,
              "options": options}
-    with OutputLock(out) as lock:
+    with sigterm_as_interrupt(), OutputLock(out) as lock:
         if lock.took_over:
             log(f"{out}: taking over the lock of pid {lock.took_over.get('pid')} (no longer running)")
         _check_existing(out, ident, opts.overwrite)

@@ -22,14 +22,14 @@ import shutil
 import sys
 import time
 from collections import Counter
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
 
 from fimp.data.cache import CacheError, CacheWriter, atomic_write_text
+from fimp.data.errors import PrepareError
+from fimp.data.prepare.runner import OutputLock, check_writable, run_shards, sigterm_as_interrupt
 from fimp.data.scene import ObjectType, Scene
 from fimp.data.simtraffic.demand import build_demand
 from fimp.data.simtraffic.lanes import extract_lanes
@@ -169,13 +169,6 @@ def _config(preset: Preset, seed: int, horizon: str) -> dict:
 
 
 def _check_out(out: Path, config: dict) -> None:
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".fimp-write-test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as e:
-        raise SimError(f"cannot write to output folder {out}: {e.strerror or e}") from None
     cfg_file = out / "sim-config.json"
     if cfg_file.exists():
         try:
@@ -284,18 +277,38 @@ def generate(
         raise SimError(f"--scenes must be at least 1, got {pr.scenes}")
     if workers < 1:
         raise SimError(f"--workers must be at least 1, got {workers}")
-    th, tf = HORIZONS[horizon]
     out = Path(out)
     config = _config(pr, seed, horizon)
+    check_writable(out, SimError)
+    # one writer per folder: the dataset folder and each split (so that a `prepare` into a split waits too)
+    locks = [OutputLock(out)] + [OutputLock(out / s) for s in SPLITS]
+    with sigterm_as_interrupt():
+        try:
+            for lock in locks:
+                lock.acquire()
+            return _generate(out, pr, config, seed, horizon, workers, progress, t0)
+        except PrepareError as e:
+            raise SimError(str(e)) from None
+        finally:
+            for lock in reversed(locks):
+                lock.release()
+
+
+def _generate(out: Path, pr: Preset, config: dict, seed: int, horizon: str, workers: int, progress: bool,
+              t0: float) -> dict:
+    th, tf = HORIZONS[horizon]
     _check_out(out, config)
     version = sumo_version()
-    workroot = out / _WORK
-    shutil.rmtree(workroot, ignore_errors=True)  # leftovers of a killed run
+    work = out / _WORK
+    shutil.rmtree(work, ignore_errors=True)  # leftovers of a killed run (no live writer: we hold the lock)
+    # a folder of this run only, so that anything a killed earlier run left behind cannot collide with it
+    workroot = work / f"run-{os.getpid()}"
     jobs = plan_shards(pr, th, tf, seed, workroot.resolve())
     try:
         writers = {s: CacheWriter(out / s, "sumo", th, tf) for s in SPLITS}
     except CacheError as e:
         raise SimError(str(e)) from None
+    by_key = {j.key: j for j in jobs}
     todo = [j for j in jobs if not (writers[j.split].has_shard(j.key) and _stats_path(out, j).exists())
             and not _is_skipped(out, j)]
     bar = None
@@ -306,7 +319,7 @@ def generate(
                    file=sys.stderr, dynamic_ncols=True)
 
     def finish(res: ShardResult) -> None:
-        job = next(j for j in jobs if j.key == res.key)
+        job = by_key[res.key]
         # stats first: a shard without stats is redone, stats without a shard are overwritten
         atomic_write_text(_stats_path(out, job), json.dumps(res.stats))
         if res.scenes:
@@ -320,23 +333,11 @@ def generate(
     try:
         if todo:
             workroot.mkdir(parents=True, exist_ok=True)
-        if workers == 1 or len(todo) <= 1:
-            for job in todo:
-                finish(run_shard(job))
-        else:
-            with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=get_context("spawn")) as pool:
-                futures = [pool.submit(run_shard, j) for j in todo]
-                try:
-                    for fut in as_completed(futures):
-                        finish(fut.result())
-                except BaseException:
-                    for f in futures:
-                        f.cancel()
-                    raise
+        run_shards(run_shard, todo, finish, workers=workers)
     finally:
         if bar is not None:
             bar.close()
-        shutil.rmtree(workroot, ignore_errors=True)
+        shutil.rmtree(work, ignore_errors=True)
     for s in SPLITS:
         if not any(writers[s].has_shard(j.key) for j in jobs if j.split == s):
             raise SimError(f"split {s}: every network was skipped (gridlock or no valid scenario); see "

@@ -67,12 +67,35 @@ def _env() -> dict[str, str]:
     return env
 
 
+def _linux_prctl():
+    # looked up once here, so that the child-side hook below runs no import between fork and exec
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        import ctypes
+
+        return ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+
+
+_PRCTL = _linux_prctl()
+
+
+def _die_with_parent() -> None:
+    """Runs in the SUMO child before exec: SIGKILL it when the process that started it dies, so a
+    killed worker (or a ``kill -9`` of ``fimp data sim``) never leaves a simulation running."""
+    if _PRCTL is not None:
+        _PRCTL(1, 9)  # PR_SET_PDEATHSIG, SIGKILL
+
+
 def run(args: list[str | Path], what: str, cwd: Path | None = None, timeout: float = 900) -> str:
     """Run a SUMO program; on failure raise :class:`SimError` with its last output lines."""
     cmd = [str(a) for a in args]
     try:
         proc = subprocess.run(
-            cmd, cwd=cwd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=timeout
+            cmd, cwd=cwd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=timeout,
+            preexec_fn=_die_with_parent if _PRCTL is not None else None,
         )
     except FileNotFoundError:
         raise SimError(f"{what}: cannot execute {cmd[0]} (missing SUMO binary?)") from None
