@@ -1,29 +1,35 @@
-"""benchmarks/ablations.py: the variant table, resume logic, JSON layout and the top-k hit rate.
+"""benchmarks/ablation (the package behind benchmarks/ablations.py): the variant table, resume logic,
+JSON layout, the report rebuilt from result files, one training job through fimp.train.runner.fit.
 
-No training here: result files are written by hand, the hit rate runs on one synthetic batch.
+Result files are written by hand; the one training test runs a tiny FIMP for a few steps.
+The analysis functions themselves are tested in test_analysis.py.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import sys
 from pathlib import Path
-from types import SimpleNamespace
 
 import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from ablation import cli, common, evaluation, jobs, report, variants  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def abl():
-    spec = importlib.util.spec_from_file_location("ablations", ROOT / "benchmarks" / "ablations.py")
+    """The entry script loads (it only sets up the path and imports the package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("ablations_entry", ROOT / "benchmarks" / "ablations.py")
     mod = importlib.util.module_from_spec(spec)
-    sys.modules["ablations"] = mod
     spec.loader.exec_module(mod)
+    assert mod.main is cli.main
     return mod
 
 
@@ -31,15 +37,15 @@ MODEL = {"preset": "small", "dropout": 0.1}
 
 
 def test_core_names_and_table_rows(abl):
-    assert abl.variant_names("core") == ["constant_velocity", "no_future_interaction", "nearest_10", "fimp", "fimp_aux"]
-    names = abl.variant_names("all")
+    assert variants.variant_names("core") == ["constant_velocity", "no_future_interaction", "nearest_10", "fimp", "fimp_aux"]
+    names = variants.variant_names("all")
     # every row of Tables I-III has a variant, and full FIMP is the reference row of each table
-    for rows in abl.TABLES.values():
+    for rows in variants.TABLES.values():
         assert {n for _, n, _ in rows} <= set(names)
         assert "fimp" in {n for _, n, _ in rows}
-    assert sum(len(r) for r in abl.TABLES.values()) == 5 + 7 + 4
-    with pytest.raises(abl.AblationError):
-        abl.variant_names("some")
+    assert sum(len(r) for r in variants.TABLES.values()) == 5 + 7 + 4
+    with pytest.raises(common.AblationError):
+        variants.variant_names("some")
 
 
 # the intended switch of every variant, relative to full FIMP (small preset)
@@ -65,30 +71,54 @@ EXPECTED_DIFF = {
 def test_each_variant_differs_from_fimp_in_exactly_its_switch(abl):
     from fimp.model import FIMPConfig
 
-    ref = abl.variant_model_config("fimp", MODEL)
+    ref = variants.variant_model_config("fimp", MODEL)
     assert ref["hidden"] == 64 and ref["matching"] == "affinity" and ref["top_k"] == 10 and ref["num_zones"] == 5
     assert ref["future_agent_agent"] and ref["future_agent_lane"] and ref["history_agent_agent"]
-    trained = [n for n, v in abl.VARIANTS.items() if v.trained]
+    trained = [n for n, v in variants.VARIANTS.items() if v.trained]
     assert set(trained) == set(EXPECTED_DIFF)
     for name in trained:
-        cfg = abl.variant_model_config(name, MODEL)
+        cfg = variants.variant_model_config(name, MODEL)
         FIMPConfig.from_dict(cfg)  # valid (e.g. Z divides the 30 future steps)
-        assert set(abl.config_diff(cfg, ref)) == EXPECTED_DIFF[name], name
-    nf = abl.variant_model_config("no_future_interaction", MODEL)
+        assert set(variants.config_diff(cfg, ref)) == EXPECTED_DIFF[name], name
+    nf = variants.variant_model_config("no_future_interaction", MODEL)
     assert not FIMPConfig.from_dict(nf).uses_future_agent_agent and not nf["future_agent_lane"]
-    assert abl.variant_model_config("nearest_10", MODEL)["matching"] == "nearest"
-    with pytest.raises(abl.AblationError):
-        abl.variant_model_config("constant_velocity", MODEL)
+    assert variants.variant_model_config("nearest_10", MODEL)["matching"] == "nearest"
+    with pytest.raises(common.AblationError):
+        variants.variant_model_config("constant_velocity", MODEL)
 
 
 def test_job_config_changes_only_model_seed_out_and_steps(abl, tmp_path):
-    base = abl.base_config(abl.DEFAULT_CONFIG, tmp_path / "d")
+    base = jobs.base_config(common.DEFAULT_CONFIG, tmp_path / "d")
     assert base["data"]["train"] == str(tmp_path / "d" / "train") and base["data"]["val"] is None
-    cfg = abl.job_config(base, "nearest_10", 3, tmp_path / "run", 77)
+    cfg = jobs.job_config(base, "nearest_10", 3, tmp_path / "run", 77)
     assert cfg["seed"] == 3 and cfg["trainer"]["max_steps"] == 77 and cfg["out"] == str(tmp_path / "run")
     assert cfg["model"] == {**base["model"], "matching": "nearest", "top_k": 10}
     assert cfg["optim"] == base["optim"] and cfg["data"] == base["data"]
-    assert "max_steps" not in base["trainer"]  # the base is not mutated
+    assert cfg["trainer"]["max_epochs"] == -1  # the step budget alone ends a job
+    assert base["trainer"]["max_steps"] is None and base["trainer"]["max_epochs"] == 64  # the base is not mutated
+
+
+def test_recipe_overrides_reach_the_config_and_the_budget(abl, tmp_path):
+    base = jobs.base_config(common.DEFAULT_CONFIG, tmp_path / "d", ["optim.lr=1e-3", "trainer.log_every_n_steps=5"])
+    assert base["optim"]["lr"] == pytest.approx(1e-3) and base["trainer"]["log_every_n_steps"] == 5
+    ema = jobs.base_config(common.DEFAULT_CONFIG, tmp_path / "d", ["trainer.ema_decay=0.999"])  # EMA weights
+    assert ema["trainer"]["ema_decay"] == pytest.approx(0.999)
+    assert jobs.job_config(ema, "fimp", 0, tmp_path / "r", 10)["trainer"]["ema_decay"] == pytest.approx(0.999)
+    with pytest.raises(common.AblationError, match="optim.ema_decay"):  # an option the trainer lacks: one clear line
+        jobs.base_config(common.DEFAULT_CONFIG, tmp_path / "d", ["optim.ema_decay=0.999"])
+    plain = jobs.make_budget(_args(tmp_path), jobs.base_config(common.DEFAULT_CONFIG, tmp_path / "d"))
+    tuned = jobs.make_budget(_args(tmp_path, set=["optim.lr=1e-3"]), base)
+    assert plain["overrides"] is None and tuned["overrides"] == ["optim.lr=1e-3"] and tuned["lr"] == pytest.approx(1e-3)
+    assert jobs.budget_key(plain) != jobs.budget_key(tuned)  # results of another recipe are never mixed in
+    # results written before --set existed (no "overrides" key) still match a plain run
+    old = {k: v for k, v in plain.items() if k != "overrides"}
+    assert jobs.budget_key(old) == jobs.budget_key(plain)
+    args = cli.parse_args(["--set", "optim.lr=1e-3", "--set", "optim.warmup_steps=5"])
+    assert args.set == ["optim.lr=1e-3", "optim.warmup_steps=5"]
+    cmd = jobs.job_command(args, "fimp", 2)
+    assert cmd[-3:] == ["--job", "fimp", "2"] and cmd.count("--set") == 2 and "optim.warmup_steps=5" in cmd
+    with pytest.raises(SystemExit):
+        cli.parse_args(["--set", "optim.lr"])
 
 
 def _args(tmp_path, **kw):
@@ -116,44 +146,44 @@ def _write_result(abl, paths, name, seed, budget, fde, overlap):
 
 def test_finished_jobs_are_skipped_and_foreign_budgets_refused(abl, tmp_path):
     args = _args(tmp_path)
-    paths = abl.Paths(args.out)
-    budget = abl.make_budget(args, abl.base_config(args.config, args.data))
+    paths = common.Paths(args.out)
+    budget = jobs.make_budget(args, jobs.base_config(args.config, args.data))
     assert budget["mode"] == "steps" and budget["steps"] == 100 and budget["batch_size"] == 16
-    assert budget["accelerator"] == "cpu" and "accelerator" not in abl.budget_key(budget)
-    names = abl.variant_names("core")
-    jobs = abl.pending_jobs(names, [0, 1], paths, budget)
+    assert budget["accelerator"] == "cpu" and "accelerator" not in jobs.budget_key(budget)
+    names = variants.variant_names("core")
+    pending = jobs.pending_jobs(names, [0, 1], paths, budget)
     # constant velocity is never trained; the headline variants come first, seed-major
-    assert jobs == [("fimp", 0), ("no_future_interaction", 0), ("fimp_aux", 0),
+    assert pending == [("fimp", 0), ("no_future_interaction", 0), ("fimp_aux", 0),
                     ("fimp", 1), ("no_future_interaction", 1), ("fimp_aux", 1),
                     ("nearest_10", 0), ("nearest_10", 1)]
     _write_result(abl, paths, "fimp", 0, budget, 1.0, 0.1)
-    assert ("fimp", 0) not in abl.pending_jobs(names, [0, 1], paths, budget)
-    assert len(abl.pending_jobs(names, [0, 1], paths, budget)) == 7
-    other = abl.make_budget(_args(tmp_path, budget_steps=200), abl.base_config(args.config, args.data))
-    with pytest.raises(abl.AblationError, match="budget"):
-        abl.pending_jobs(names, [0], paths, other)
+    assert ("fimp", 0) not in jobs.pending_jobs(names, [0, 1], paths, budget)
+    assert len(jobs.pending_jobs(names, [0, 1], paths, budget)) == 7
+    other = jobs.make_budget(_args(tmp_path, budget_steps=200), jobs.base_config(args.config, args.data))
+    with pytest.raises(common.AblationError, match="budget"):
+        jobs.pending_jobs(names, [0], paths, other)
     # the same folder name regenerated by another generator version: refused, not mixed in
     (args.data).mkdir(parents=True, exist_ok=True)
     (args.data / "sim-config.json").write_text(json.dumps({"generator_version": 99}))
-    regenerated = abl.make_budget(args, abl.base_config(args.config, args.data))
+    regenerated = jobs.make_budget(args, jobs.base_config(args.config, args.data))
     assert regenerated["data"] == budget["data"] and regenerated["data_sha"] != budget["data_sha"]
-    with pytest.raises(abl.AblationError, match="budget"):
-        abl.pending_jobs(names, [0], paths, regenerated)
+    with pytest.raises(common.AblationError, match="budget"):
+        jobs.pending_jobs(names, [0], paths, regenerated)
     paths.result("nearest_10", 0).write_text("{truncated")
-    with pytest.raises(abl.AblationError, match="not valid JSON"):
-        abl.pending_jobs(names, [0], paths, budget)
+    with pytest.raises(common.AblationError, match="not valid JSON"):
+        jobs.pending_jobs(names, [0], paths, budget)
 
 
 def test_aggregate_layout_mean_std_and_headline(abl, tmp_path):
     args = _args(tmp_path)
-    paths = abl.Paths(args.out)
-    budget = abl.make_budget(args, abl.base_config(args.config, args.data))
+    paths = common.Paths(args.out)
+    budget = jobs.make_budget(args, jobs.base_config(args.config, args.data))
     for seed, (f, o) in enumerate([(1.0, 0.10), (1.2, 0.12)]):
         _write_result(abl, paths, "fimp", seed, budget, f, o)
     for seed, (f, o) in enumerate([(1.5, 0.30), (1.4, 0.28)]):
         _write_result(abl, paths, "no_future_interaction", seed, budget, f, o)
     cv = _metrics(3.0, 0.5)
-    s = abl.aggregate(abl.variant_names("core"), [0, 1], paths, budget, cv, {"fimp": 12.5})
+    s = report.aggregate(variants.variant_names("core"), [0, 1], paths, budget, cv, {"fimp": 12.5})
     assert set(s) >= {"variants", "seeds", "per_seed", "budget", "machine"}
     assert s["seeds"] == [0, 1]
     assert set(s["variants"]) == {"constant_velocity", "fimp", "no_future_interaction"}  # nearest_10 not run
@@ -163,23 +193,23 @@ def test_aggregate_layout_mean_std_and_headline(abl, tmp_path):
     assert s["per_seed"]["fimp"]["1"]["minFDE_6"] == 1.2
     assert s["variants"]["constant_velocity"]["minFDE_6"] == 3.0
     json.dumps(s, allow_nan=False)
-    h = abl.headline(s)
+    h = report.headline(s)
     assert h["minFDE_6"]["reduction"] == pytest.approx((1.45 - 1.1) / 1.45)
     assert h["minFDE_6"]["beyond_seed_spread"]  # 1.2 < 1.4
     assert h["overlap_rate"]["met"] and h["goal_met"]
     # overlapping seed ranges: not beyond the spread, the goal is not met
     _write_result(abl, paths, "no_future_interaction", 1, budget, 1.15, 0.28)
-    h = abl.headline(abl.aggregate(abl.variant_names("core"), [0, 1], paths, budget, cv, {}))
+    h = report.headline(report.aggregate(variants.variant_names("core"), [0, 1], paths, budget, cv, {}))
     assert not h["minFDE_6"]["beyond_seed_spread"] and not h["goal_met"]
     # the auxiliary-loss variant gets its own headline, keyed by its name, once it has results
-    assert abl.headline(s, "fimp_aux") is None
+    assert report.headline(s, "fimp_aux") is None
     for seed, (f, o) in enumerate([(1.3, 0.2), (1.35, 0.25)]):
         _write_result(abl, paths, "fimp_aux", seed, budget, f, o)
-    s = abl.aggregate(abl.variant_names("core"), [0, 1], paths, budget, cv, {})
-    ha = abl.headline(s, "fimp_aux")
+    s = report.aggregate(variants.variant_names("core"), [0, 1], paths, budget, cv, {})
+    ha = report.headline(s, "fimp_aux")
     assert ha["variant"] == "fimp_aux" and ha["minFDE_6"]["fimp_aux"] == pytest.approx(1.325)
     assert ha["minFDE_6"]["fimp_aux_range"] == [1.3, 1.35] and not ha["minFDE_6"]["beyond_seed_spread"]
-    md = abl.render_markdown(s, None, [])
+    md = report.render_markdown(s, None, [])
     assert "## Headline: full FIMP vs no future interaction" in md
     assert "## Headline: full FIMP + auxiliary affinity loss vs no future interaction" in md
     assert "`fimp_aux` 1.325" in md
@@ -187,68 +217,21 @@ def test_aggregate_layout_mean_std_and_headline(abl, tmp_path):
 
 def test_write_docs_keeps_hand_written_text(abl, tmp_path):
     p = tmp_path / "results.md"
-    abl.write_docs(p, f"{abl.BEGIN}\nfirst\n{abl.END}\n")
+    report.write_docs(p, f"{report.BEGIN}\nfirst\n{report.END}\n")
     p.write_text("# Title\n\nmy notes before\n\n" + p.read_text().split("\n", 2)[2] + "\nmy notes after\n")
-    abl.write_docs(p, f"{abl.BEGIN}\nsecond\n{abl.END}\n")
+    report.write_docs(p, f"{report.BEGIN}\nsecond\n{report.END}\n")
     text = p.read_text()
     assert "my notes before" in text and "my notes after" in text and "second" in text and "first" not in text
-
-
-def test_topk_hit_rate_on_a_synthetic_batch(abl):
-    from fimp.data.features import collate, scene_to_features
-    from fimp.data.synthetic import make_synthetic_scene
-
-    batch = collate([scene_to_features(make_synthetic_scene(num_agents=12, num_lanes=10, seed=s, partial_fraction=0.0))
-                     for s in (1, 2)])
-    b, n = batch.agent_mask.shape
-    m, z, k, t = 2, 3, 3, batch.fut.shape[2]
-    gt = batch.agent_to_world(batch.fut)
-    # an oracle selection: at every zone, the k agents nearest in the ground truth at the zone's end
-    oracle = torch.full((b, m, z, n, k), -1, dtype=torch.long)
-    for zi in range(z):
-        tz = (zi + 1) * (t // z) - 1
-        d = torch.cdist(gt[:, :, tz], gt[:, :, tz])
-        d = d.masked_fill(torch.eye(n, dtype=torch.bool), float("inf"))
-        d = d.masked_fill(~(batch.agent_mask & batch.fut_mask[:, :, tz])[:, None, :], float("inf"))
-        oracle[:, :, zi] = d.topk(k, largest=False).indices[:, None]
-    prob = torch.full((b, n, m), 1.0 / m)
-    s = abl.topk_hit_stats(batch, SimpleNamespace(topk_index=oracle, prob=prob), k)
-    agents = s["agents"]
-    assert float(agents.sum()) > 0
-    assert torch.allclose(s["affinity_best"] / agents, torch.ones(z, dtype=torch.float64))
-    assert torch.allclose(s["affinity_best_recall3"] / agents, torch.ones(z, dtype=torch.float64))  # k = 3
-    # the nearest-by-current-distance selection is a real baseline: at most perfect, and above chance here
-    near = s["nearest_now"] / agents
-    assert bool((near <= 1 + 1e-9).all())
-    rnd = s["random"] / agents
-    assert bool((rnd < 1).all()) and bool((rnd > 0).all())
-    # a selection of nobody judges nobody: no agent counted
-    empty = torch.full_like(oracle, -1)
-    s2 = abl.topk_hit_stats(batch, SimpleNamespace(topk_index=empty, prob=prob), k)
-    assert float(s2["agents"].sum()) == 0
-
-
-def test_paired_stats_sign_and_agent_bins(abl):
-    rows = [{"fimp_minFDE_6": 1.0, "before_minFDE_6": 2.0, "fimp_overlap": False, "before_overlap": True, "agents": 5},
-            {"fimp_minFDE_6": 3.0, "before_minFDE_6": 2.0, "fimp_overlap": False, "before_overlap": False, "agents": 30},
-            {"fimp_minFDE_6": 1.0, "before_minFDE_6": 1.5, "fimp_overlap": True, "before_overlap": True, "agents": 15}]
-    p = abl.paired_stats(rows, k=10)
-    assert p["all"]["scenes"] == 3 and p["all"]["diff_mean"] == pytest.approx(0.5 / 3)
-    assert p["all"]["share_fimp_better"] == pytest.approx(2 / 3)
-    assert p["all"]["before_overlap_rate"] == pytest.approx(2 / 3) and p["all"]["fimp_overlap_rate"] == pytest.approx(1 / 3)
-    bins = p["by_agents"]
-    assert [b["scenes"] for b in bins.values()] == [1, 1, 1]  # <= 11, 12-21, > 21 agents
-    assert bins["<= 11 agents"]["diff_mean"] == pytest.approx(1.0) and bins["> 21 agents"]["diff_mean"] == pytest.approx(-1.0)
 
 
 def test_pin_code_snapshots_src_and_refuses_after_fimp_import(abl, tmp_path):
     import fimp  # noqa: F401 - the test process has fimp imported already
 
-    assert abl.pin_code(tmp_path, create=False) is None  # nothing pinned, nothing created
+    assert jobs.pin_code(tmp_path, create=False) is None  # nothing pinned, nothing created
     before = list(sys.path)
-    with pytest.raises(abl.AblationError, match="imported before"):
-        abl.pin_code(tmp_path, create=True)
-    snap = abl.Paths(tmp_path).runs / "_code"
+    with pytest.raises(common.AblationError, match="imported before"):
+        jobs.pin_code(tmp_path, create=True)
+    snap = common.Paths(tmp_path).runs / "_code"
     assert (snap / "src" / "fimp" / "model" / "fimp.py").is_file() and (snap / "COMMIT").read_text().strip()
     assert sys.path == before
 
@@ -257,7 +240,75 @@ def test_gpu_accelerator_without_cuda_is_a_clear_error(abl, capsys):
     if torch.cuda.is_available():
         pytest.skip("this machine has CUDA; the error path is for machines without it")
     with pytest.raises(SystemExit):
-        abl.parse_args(["--accelerator", "gpu"])
+        cli.parse_args(["--accelerator", "gpu"])
     assert "no CUDA device" in capsys.readouterr().err
-    args = abl.parse_args(["--accelerator", "cpu", "--gpus", "2"])
+    args = cli.parse_args(["--accelerator", "cpu", "--gpus", "2"])
     assert args.accelerator == "cpu" and args.gpus == 2
+
+
+def test_only_report_rebuilds_the_committed_report_from_result_files(abl, tmp_path):
+    """The committed results (no runs, no data in git) give exactly the committed docs/results.md block."""
+    import shutil
+
+    out, docs = tmp_path / "results", tmp_path / "docs" / "results.md"
+    shutil.copytree(ROOT / "benchmarks" / "results", out, ignore=shutil.ignore_patterns("runs"))
+    shutil.copytree(ROOT / "docs" / "figures", docs.parent / "figures")
+    docs.write_text("# kept\n\nnotes\n")
+    committed = json.loads((out / "ablations.json").read_text())
+    seeds = max(len(s) for s in committed["per_seed"].values())
+    rc = cli.main(["--tables", "all", "--seeds", str(seeds), "--only-report", "--out", str(out), "--docs", str(docs),
+                   "--data", str(tmp_path / "sim-bench")])  # a folder of the benchmark's name that is absent
+    assert rc == 0
+    text = docs.read_text()
+    assert text.startswith("# kept\n\nnotes\n") and report.BEGIN in text
+
+    def block(t: str) -> str:
+        return t[t.index(report.BEGIN):t.index(report.END)]
+
+    here = block(text).replace(f"`{tmp_path / 'sim-bench'}`", "`data/sim-bench`")  # the only checkout-specific text
+    assert here == block((ROOT / "docs" / "results.md").read_text())
+    rebuilt = json.loads((out / "ablations.json").read_text())
+    for key in ("variants", "per_seed", "train", "headline", "headline_aux", "analysis", "machine", "code"):
+        assert rebuilt[key] == committed[key], key
+    assert not (out / "ablations" / "runs").exists()  # a report-only run pins (copies) no code
+
+
+def test_cached_values_survive_another_checkout(abl, tmp_path):
+    budget = {"mode": "steps", "steps": 5, "data": "d"}
+    f = tmp_path / "analysis.json"
+    f.write_text(json.dumps({"key": {"budget": budget, "seed": 0, "before": "/elsewhere/runs/nfi-s0/final.ckpt"},
+                             "value": {"x": 1}}))
+    key = {"budget": {**budget, "overrides": None}, "seed": 0, "before": str(tmp_path / "runs" / "nfi-s0" / "final.ckpt")}
+    assert evaluation.cached(f, key, None) == {"x": 1}
+    assert evaluation.cached(f, {**key, "seed": 1}, None) is None  # another seed: not this value
+    assert evaluation.cached(f, {**key, "seed": 1}, lambda: {"x": 2}) == {"x": 2}
+    assert json.loads(f.read_text())["key"]["seed"] == 1
+
+
+def test_a_job_trains_through_fit_for_exactly_the_budget_and_resumes(abl, tmp_path):
+    from test_train import TINY_MODEL, make_cache
+
+    from fimp.predict import Predictor
+    from fimp.train.config import load_config
+
+    train = make_cache(tmp_path / "train")
+    base = load_config(None, [f"data.train={train}", "data.batch_size=4", "trainer.threads=1", "trainer.checkpoint_every_n_steps=2",
+                              "trainer.log_every_n_steps=1", *TINY_MODEL])
+    run = tmp_path / "runs" / "fimp-s0"
+    cfg = jobs.job_config(base, "no_future_interaction", 0, run, 5)  # 5 steps: stops inside the second epoch
+    budget = {"mode": "steps", "steps": 5, "accelerator": "cpu"}
+    info = jobs.train_job(cfg, budget, run)
+    assert info["steps"] == 5 and not info["resumed"] and info["epochs"] == pytest.approx(5 * 4 / 12, abs=1e-3)
+    assert info["model_config"]["future_agent_agent"] is False and info["params"] > 0
+    tail = info["train_loss_tail"]  # the end-of-budget loss travels in the result file (runs are not in git)
+    assert len(tail["steps"]) == 4 and tail["steps"] == sorted(tail["steps"]) and tail["loss"] is not None
+    ck = torch.load(run / "final.ckpt", map_location="cpu", weights_only=True)
+    assert ck["global_step"] == 5 and "optimizer_states" not in ck
+    assert (run / "config.yaml").is_file() and (run / "checkpoints" / "last.ckpt").is_file()
+    p = Predictor.from_checkpoint(run / "final.ckpt")
+    assert p.meta["model_config"]["future_agent_agent"] is False
+    assert 0 < jobs.probe_step_time(cfg, steps=2) < 30  # --budget-minutes: seconds per step of this model
+    again = jobs.train_job(cfg, budget, run)  # a rerun resumes at the budget's end: no further step
+    assert again["resumed"] and again["steps"] == 5
+    after = torch.load(run / "final.ckpt", map_location="cpu", weights_only=True)["state_dict"]
+    assert after.keys() == ck["state_dict"].keys() and all(torch.equal(after[k], ck["state_dict"][k]) for k in after)

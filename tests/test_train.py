@@ -222,6 +222,20 @@ def test_train_writes_checkpoints_and_logs(tmp_path, caches):
         fit(cfg)  # refuses to overwrite an existing run
 
 
+def test_step_budget_ends_training_and_the_schedule(tmp_path, caches):
+    """trainer.max_steps (the ablation benchmark's budget) stops mid-epoch, with the cosine at its end."""
+    from fimp.predict import load_checkpoint
+    from fimp.train.runner import fit
+
+    cfg = tiny_config(caches[0], None, tmp_path / "run", "trainer.max_steps=4", "trainer.max_epochs=-1",
+                      "trainer.checkpoint_every_n_steps=100", "optim.eta_min=1e-5")
+    summary = fit(cfg)
+    assert summary["global_step"] == 4  # 3 steps per epoch: stopped inside the second epoch
+    ckpt = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.ckpt")
+    assert ckpt["global_step"] == 4  # last.ckpt holds the final state, not the one of the last interval
+    assert ckpt["optimizer_states"][0]["param_groups"][0]["lr"] == pytest.approx(1e-5, rel=1e-3)
+
+
 def test_same_seed_same_metrics(tmp_path, caches):
     from fimp.train.runner import fit
 

@@ -76,6 +76,7 @@ __all__ = [
     "displacement_errors",
     "agent_metrics",
     "world_probability",
+    "world_ranking",
     "world_metrics",
     "world_overlaps",
     "gt_overlaps",
@@ -226,6 +227,22 @@ def world_probability(prob: ArrayLike, agent_mask: ArrayLike) -> np.ndarray:
     cnt = m.sum(-1, keepdims=True)
     wp = np.where(m[..., None], prob, 0.0).sum(1) / np.maximum(cnt, 1)
     return np.where(cnt > 0, wp, 1.0 / prob.shape[-1])
+
+
+def world_ranking(prob: ArrayLike, scored_mask: ArrayLike, predict_mask: ArrayLike, gt_mask: ArrayLike) -> np.ndarray:
+    """The worlds of every scene ordered by probability, most probable first: long [B, K].
+
+    The one definition of "the most probable joint world" (``overlap_rate`` uses column 0): the
+    world probability (:func:`world_probability`) over the scored agents that have ground truth;
+    a scene without any such agent ranks by its predicted agents instead. Ties keep mode order.
+
+    Args:
+        prob: [B, N, K]; scored_mask, predict_mask: [B, N] bool; gt_mask: [B, N, T] bool.
+    """
+    w = to_numpy(scored_mask, bool) & to_numpy(gt_mask, bool).any(-1)
+    pm = to_numpy(predict_mask, bool)
+    wp = world_probability(prob, np.where(w.any(1, keepdims=True), w, pm))
+    return np.argsort(-wp, axis=-1, kind="stable")
 
 
 @dataclass
@@ -493,9 +510,7 @@ class MetricAccumulator:
             self._add(f"world_MR_{k}", wm.miss_rate, wm.valid)
             self._add(f"world_brierFDE_{k}", wm.brier_fde, wm.valid)
         # overlaps among the top-max(ks) worlds, ranked by the scored agents' world probability
-        w = sm & has
-        wp = world_probability(prob, np.where(w.any(1, keepdims=True), w, pm))
-        top = np.argsort(-wp, axis=-1, kind="stable")[:, : min(max(self.ks), kk)]
+        top = world_ranking(prob, sm, pm, gm)[:, : min(max(self.ks), kk)]
         ptop = np.take_along_axis(pred, top[:, None, :, None, None], 2)
         ov = world_overlaps(ptop, pm, self.overlap_threshold)  # [B', W], world 0 most probable
         ones = np.ones(len(sel), bool)

@@ -40,8 +40,9 @@ def _matplotlib():
 
 def _zone_end(num_future: int, num_zones: int, zone: int) -> int:
     """Index (0-based future step) of the last step of zone ``zone``."""
-    size = num_future // num_zones
-    return (zone + 1) * size - 1
+    from fimp.model.config import zone_end_steps
+
+    return zone_end_steps(num_future, num_zones)[zone]
 
 
 def _interaction_pairs(output: Any, prediction: Any, mode: int, zone: int) -> list[tuple[int, int]]:

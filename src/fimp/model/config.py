@@ -15,7 +15,7 @@ import dataclasses
 from dataclasses import dataclass, fields
 from typing import Any
 
-__all__ = ["FIMPConfig", "MATCHING_STRATEGIES", "PRESETS"]
+__all__ = ["FIMPConfig", "MATCHING_STRATEGIES", "PRESETS", "zone_end_steps"]
 
 #: future agent-agent matching strategies (paper Table II)
 MATCHING_STRATEGIES = ("affinity", "nearest", "radius", "none")
@@ -23,6 +23,21 @@ MATCHING_STRATEGIES = ("affinity", "nearest", "radius", "none")
 
 def _divisors(n: int) -> list[int]:
     return [d for d in range(1, n + 1) if n % d == 0]
+
+
+def zone_end_steps(num_future: int, num_zones: int) -> list[int]:
+    """0-based future step that ends each interaction zone: ``(z + 1) * (T / Z) - 1``.
+
+    The one definition used by the auxiliary affinity loss, the plots and the top-k analysis
+    (each zone's partners are judged at the zone's last step).
+
+    Raises:
+        ValueError: ``num_zones`` does not divide ``num_future``.
+    """
+    if num_zones < 1 or num_future % num_zones != 0:
+        raise ValueError(f"{num_zones} zones do not divide the {num_future} future steps")
+    size = num_future // num_zones
+    return [(z + 1) * size - 1 for z in range(num_zones)]
 
 
 @dataclass(frozen=True)
@@ -122,6 +137,10 @@ class FIMPConfig:
     @property
     def steps_per_zone(self) -> int:
         return self.num_future // self.num_zones
+
+    def zone_end_steps(self) -> list[int]:
+        """The last future step of every zone (see :func:`zone_end_steps`)."""
+        return zone_end_steps(self.num_future, self.num_zones)
 
     @property
     def uses_future_agent_agent(self) -> bool:

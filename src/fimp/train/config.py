@@ -79,6 +79,7 @@ DEFAULTS: dict[str, Any] = {
     },
     "trainer": {
         "max_epochs": 64,
+        "max_steps": None,  # stop after this many optimiser steps (a step budget; the schedule anneals over it)
         "max_time": None,  # minutes (float); Lightning stops cleanly when it runs out
         "accelerator": "auto",
         "devices": 1,

@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 
 from fimp.data.features import Batch
-from fimp.model.config import FIMPConfig
+from fimp.model.config import FIMPConfig, zone_end_steps
 from fimp.model.fimp import FIMPOutput
 from fimp.model.matching import candidate_mask
 
@@ -93,7 +93,7 @@ def affinity_aux_loss(
     t = batch.fut.shape[2]
     if t % z != 0:
         raise ValueError(f"affinity has {z} zones, which do not divide the {t} future steps")
-    ends = torch.arange(1, z + 1, device=affinity.device) * (t // z) - 1  # last step of every zone
+    ends = torch.tensor(zone_end_steps(t, z), device=affinity.device)  # last step of every zone
     pos = future_positions_scene(batch)[:, :, ends].transpose(1, 2)  # [B, Z, N, 2]
     valid = batch.fut_mask[:, :, ends].transpose(1, 2) & batch.agent_mask[:, None]  # [B, Z, N]
     cand = candidate_mask(batch.agent_mask)[:, None] & valid[:, :, None, :]  # [B, Z, N, N]

@@ -164,6 +164,7 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
         strategy="ddp" if multi else "auto",
         precision=str(tr.get("precision", "32")),
         max_epochs=int(tr["max_epochs"]),
+        max_steps=int(tr["max_steps"]) if tr.get("max_steps") else -1,
         max_time=_max_time(tr.get("max_time")),
         gradient_clip_val=float(clip) if clip else None,
         callbacks=callbacks,
