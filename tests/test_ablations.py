@@ -312,3 +312,24 @@ def test_a_job_trains_through_fit_for_exactly_the_budget_and_resumes(abl, tmp_pa
     assert again["resumed"] and again["steps"] == 5
     after = torch.load(run / "final.ckpt", map_location="cpu", weights_only=True)["state_dict"]
     assert after.keys() == ck["state_dict"].keys() and all(torch.equal(after[k], ck["state_dict"][k]) for k in after)
+
+
+def test_a_job_with_ema_weights_evaluates_the_average(abl, tmp_path):
+    """--set trainer.ema_decay=...: the final weights are the averaged ones that fit checkpoints."""
+    from test_train import TINY_MODEL, make_cache
+
+    from fimp.predict import Predictor
+    from fimp.train.config import load_config
+
+    train = make_cache(tmp_path / "train", shards=1)
+    base = load_config(None, [f"data.train={train}", "data.batch_size=2", "trainer.threads=1", "trainer.ema_decay=0.5",
+                              *TINY_MODEL])
+    run = tmp_path / "runs" / "fimp-s0"
+    info = jobs.train_job(jobs.job_config(base, "fimp", 0, run, 3), {"mode": "steps", "steps": 3, "accelerator": "cpu"}, run)
+    assert info["steps"] == 3
+    last = torch.load(run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    final = torch.load(run / "final.ckpt", map_location="cpu", weights_only=True)
+    assert "current_model_state" in last and "current_model_state" not in final and "averaging_state" not in final
+    assert all(torch.equal(final["state_dict"][k], last["state_dict"][k]) for k in last["state_dict"])
+    assert any(not torch.equal(last["state_dict"][k], last["current_model_state"][k]) for k in last["state_dict"])
+    Predictor.from_checkpoint(run / "final.ckpt")
