@@ -58,14 +58,13 @@ def cached(path: Path, key: dict, make: Callable[[], Any] | None) -> Any:
 def eval_constant_velocity(test: Path, limit: int | None = None) -> dict:
     """The constant-velocity baseline on the test split (same metrics as fimp eval)."""
     from fimp.baselines import constant_velocity
+    from fimp.data.loader import SceneDataset, make_loader
     from fimp.metrics import MetricAccumulator
-    from fimp.train.datamodule import SceneDataset, make_loader
-    from fimp.train.module import update_metrics
 
     acc = MetricAccumulator()
     for batch in make_loader(SceneDataset(test, limit=limit), 32):
         cv, prob = constant_velocity(batch)
-        update_metrics(acc, batch, cv, prob)
+        acc.update_batch(batch, cv, prob)  # the path fimp eval feeds its models through
     return clean(acc.compute())
 
 
@@ -100,8 +99,8 @@ def analyse(ckpt_fimp: Path, ckpt_before: Path | None, test: Path, figures: int 
     import torch
 
     from fimp.analysis import AnalysisError, analyse_models
+    from fimp.data.loader import SceneDataset, make_loader
     from fimp.predict import Predictor
-    from fimp.train.datamodule import SceneDataset, make_loader
 
     torch.set_num_threads(1)
     pf = Predictor.from_checkpoint(ckpt_fimp)
@@ -123,9 +122,9 @@ def extra_hit_rates(paths: Paths, test: Path, seeds: list[int], limit: int = 100
     import torch
 
     from fimp.analysis import hit_rates_of_models
+    from fimp.data.loader import SceneDataset, make_loader
     from fimp.model import FIMP, FIMPConfig
     from fimp.predict import Predictor
-    from fimp.train.datamodule import SceneDataset, make_loader
 
     torch.set_num_threads(1)
     models: dict[str, Any] = {}
