@@ -14,7 +14,7 @@ import sys
 from fimp import __version__
 
 #: command modules, in the order --help lists them
-COMMANDS = ("data", "train", "eval", "predict", "submit", "viz", "bench", "pretrained")
+COMMANDS = ("data", "train", "eval", "predict", "submit", "viz", "bench", "pretrained", "export")
 
 
 class UserError(Exception):

@@ -32,7 +32,11 @@ from fimp import __version__
 from fimp.data.features import Batch, collate, scene_to_features
 from fimp.data.scene import Scene
 
-__all__ = ["CheckpointError", "Prediction", "Predictor"]
+__all__ = ["BACKENDS", "CheckpointError", "Prediction", "Predictor"]
+
+#: inference backends of :class:`Predictor` (``torchscript`` / ``onnxruntime`` run the model
+#: traced by :mod:`fimp.export`, which checks nothing here: ``fimp export`` is the checked path)
+BACKENDS = ("torch", "torchscript", "onnxruntime")
 
 
 class CheckpointError(ValueError):
@@ -120,12 +124,28 @@ def load_checkpoint(path: str | Path) -> dict:
 
 
 class Predictor:
-    """A trained model in eval mode plus the scene -> prediction plumbing the CLI uses."""
+    """A trained model in eval mode plus the scene -> prediction plumbing the CLI uses.
 
-    def __init__(self, model: torch.nn.Module, meta: dict, device: str | torch.device = "cpu") -> None:
+    ``backend`` (one of :data:`BACKENDS`) picks what runs the forward pass: ``torch`` (the
+    module itself), ``torchscript`` or ``onnxruntime`` (the model traced once at construction
+    by :mod:`fimp.export`; onnxruntime needs ``pip install 'fimp[export]'`` and the CPU).
+    ``self.model`` is always the PyTorch module.
+    """
+
+    def __init__(
+        self, model: torch.nn.Module, meta: dict, device: str | torch.device = "cpu", backend: str = "torch"
+    ) -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
         self.model = model.eval().to(device)
         self.meta = meta
         self.device = torch.device(device)
+        self.backend = backend
+        self.runner: Callable[[Batch], Any] = self.model
+        if backend != "torch":
+            from fimp.export import compile_backend
+
+            self.runner = compile_backend(self.model, backend, self.device)
         cfg = meta.get("model_config", {})
         self.num_history = cfg.get("num_history")
         self.num_future = cfg.get("num_future")
@@ -136,8 +156,10 @@ class Predictor:
         path: str | Path,
         device: str | torch.device = "cpu",
         model_factory: Callable[[dict], torch.nn.Module] | None = None,
+        backend: str = "torch",
     ) -> Predictor:
-        """Load a ``fimp train`` checkpoint (``best.ckpt`` / ``last.ckpt``) or a shipped model by name."""
+        """Load a ``fimp train`` checkpoint (``best.ckpt`` / ``last.ckpt``) or a shipped model by name;
+        see the class for ``backend``."""
         from fimp.checkpoint import build_model
 
         ckpt = load_checkpoint(path)
@@ -161,10 +183,10 @@ class Predictor:
                 f"(missing {list(result.missing_keys)[:5]}, unexpected {list(result.unexpected_keys)[:5]}); "
                 "the checkpoint comes from another model version"
             )
-        return cls(model, meta, device)
+        return cls(model, meta, device, backend)
 
     @classmethod
-    def from_pretrained(cls, name: str, device: str | torch.device = "cpu") -> Predictor:
+    def from_pretrained(cls, name: str, device: str | torch.device = "cpu", backend: str = "torch") -> Predictor:
         """Load a shipped model by name (``fimp.pretrained.available()`` lists them)."""
         from fimp import pretrained
 
@@ -172,7 +194,7 @@ class Predictor:
             p = pretrained.path(name)
         except pretrained.PretrainedError as e:
             raise CheckpointError(str(e)) from None
-        return cls.from_checkpoint(p, device=device)
+        return cls.from_checkpoint(p, device=device, backend=backend)
 
     # ---- batches ---------------------------------------------------------------------------
     def check_scene(self, scene: Scene) -> None:
@@ -185,13 +207,13 @@ class Predictor:
     @torch.no_grad()
     def run(self, batch: Batch) -> Any:
         """Model output (FIMPOutput) for a collated batch, on this predictor's device."""
-        return self.model(batch.to(self.device))
+        return self.runner(batch.to(self.device))
 
     @torch.no_grad()
     def predict_batch(self, batch: Batch) -> tuple[Any, list[Prediction]]:
         """(raw output, one Prediction per scene) for a collated batch."""
         batch = batch.to(self.device)
-        out = self.model(batch)
+        out = self.runner(batch)
         world = batch.agent_to_world(out.loc.float()).cpu().numpy()
         prob = out.prob.float().cpu().numpy()
         preds = []

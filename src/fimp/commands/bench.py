@@ -79,8 +79,13 @@ def run_benchmark(
     seed: int = 0,
     overrides: dict[str, Any] | None = None,
     malloc_tune: bool = True,
+    backend: str = "torch",
 ) -> dict[str, Any]:
     """Measure one configuration; returns the JSON-able result dict (see the module docstring).
+
+    ``backend``: ``torch``, ``torchscript`` or ``onnxruntime`` (the same model traced by
+    :func:`fimp.export.compile_backend`; the timed call is the whole ``Batch -> FIMPOutput``
+    path, input conversion included). The training step always runs in torch.
 
     Times are wall-clock; ``*_cpu_ms`` are this process's CPU time for the same calls (on a
     shared machine wall time also counts the time other processes held the core).
@@ -116,16 +121,21 @@ def run_benchmark(
 
     model = FIMP(cfg, fast_path=True).to(dev).eval()
     params = sum(p.numel() for p in model.parameters())
+    forward = model
+    if backend != "torch":
+        from fimp.export import compile_backend
+
+        forward = compile_backend(model, backend, dev, threads)
     data = scenes(batch)
     times: list[float] = []
     cpu: list[float] = []
     with torch.no_grad():
         for _ in range(warmup):
-            model(data)
+            forward(data)
         sync()
         for _ in range(runs):
             t0, c0 = time.perf_counter(), time.process_time()
-            model(data)
+            forward(data)
             sync()
             times.append((time.perf_counter() - t0) * 1000.0)
             cpu.append((time.process_time() - c0) * 1000.0)
@@ -137,6 +147,7 @@ def run_benchmark(
         "batch": batch,
         "threads": threads,
         "device": str(dev),
+        "backend": backend,
         "params": params,
         "latency_ms": {
             "median": statistics.median(times),
@@ -179,6 +190,7 @@ def run_benchmark(
 
 def _handler(args: argparse.Namespace) -> int:
     from fimp.cli import UserError
+    from fimp.export import ExportError
     from fimp.model import PRESETS
 
     if args.preset not in PRESETS:
@@ -214,8 +226,9 @@ def _handler(args: argparse.Namespace) -> int:
             device=args.device,
             overrides=overrides,
             malloc_tune=not args.no_malloc_tune,
+            backend=args.backend,
         )
-    except (ValueError, TypeError) as e:
+    except (ValueError, TypeError, ExportError) as e:
         raise UserError(str(e)) from None
     text = json.dumps(res, indent=2)
     if args.json:
@@ -243,6 +256,10 @@ def register(sub) -> None:
     p.add_argument("--warmup", type=int, default=3, help="untimed forward calls first (default 3)")
     p.add_argument("--train-runs", type=int, default=3, help="timed training steps (after one warm-up step)")
     p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default cpu)")
+    p.add_argument(
+        "--backend", default="torch", choices=("torch", "torchscript", "onnxruntime"),
+        help="what runs the forward pass (default torch); onnxruntime: CPU, pip install 'fimp[export]'",
+    )  # fmt: skip
     p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override a FIMPConfig field (repeatable)")
     p.add_argument(
         "--no-malloc-tune", action="store_true", help="keep glibc's default mmap/trim thresholds (see tune_glibc_malloc)"

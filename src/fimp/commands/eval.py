@@ -27,14 +27,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def load_predictor(ckpt: Path, device: str = "cpu"):
+def load_predictor(ckpt: Path, device: str = "cpu", backend: str = "torch"):
     """Predictor.from_checkpoint with errors turned into one-line UserErrors."""
     from fimp.cli import UserError
+    from fimp.export import ExportError
     from fimp.predict import CheckpointError, Predictor
 
     try:
-        return Predictor.from_checkpoint(ckpt, device=device)
-    except CheckpointError as e:
+        return Predictor.from_checkpoint(ckpt, device=device, backend=backend)
+    except (CheckpointError, ExportError) as e:
         raise UserError(str(e)) from None
 
 

@@ -22,6 +22,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--limit", type=int, help="only the first N scenes")
     p.add_argument("--batch-size", type=int, default=32, help="scenes per forward pass (default 32)")
     p.add_argument("--device", default="cpu", help="torch device")
+    p.add_argument(
+        "--backend", default="torch", choices=("torch", "torchscript", "onnxruntime"),
+        help="what runs the model: torch (default), torchscript or onnxruntime (traced at load; CPU; pip install 'fimp[export]')",
+    )  # fmt: skip
     p.add_argument("--all-agents", action="store_true", help="also write rows for agents that cannot be predicted")
     p.add_argument("--json", type=Path, metavar="PATH", help="write a summary (rows, scenes, agents) as JSON")
     p.set_defaults(func=run)
@@ -36,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     from fimp.data.cache import CacheError
     from fimp.predict import predictions_to_table
 
-    predictor = load_predictor(args.ckpt, args.device)
+    predictor = load_predictor(args.ckpt, args.device, args.backend)
     tables, scenes, agents = [], 0, 0
     try:
         for _, _, preds in predictor.iter_cache(args.data, batch_size=args.batch_size, limit=args.limit):
@@ -50,7 +54,8 @@ def run(args: argparse.Namespace) -> int:
     tmp = args.out.with_name(f".{args.out.name}.tmp")
     pq.write_table(table, tmp, compression="zstd")
     tmp.replace(args.out)
-    summary = {"out": str(args.out), "rows": table.num_rows, "num_scenes": scenes, "num_predicted_agents": agents}
+    summary = {"out": str(args.out), "rows": table.num_rows, "num_scenes": scenes, "num_predicted_agents": agents,
+               "backend": args.backend}
     print(f"fimp predict: {table.num_rows} rows ({scenes} scenes, {agents} predicted agents) -> {args.out}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

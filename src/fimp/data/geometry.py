@@ -32,7 +32,8 @@ def relative_poses(pos: torch.Tensor, heading: torch.Tensor) -> tuple[torch.Tens
 def agent_pairs(agent_mask: torch.Tensor) -> torch.Tensor:
     """bool [B, N, N]: (i, j) is a pair of distinct real agents of the same scene (j != i)."""
     n = agent_mask.shape[1]
-    eye = torch.eye(n, dtype=torch.bool, device=agent_mask.device)
+    ar = torch.arange(n, device=agent_mask.device)
+    eye = ar[:, None] == ar[None, :]  # not torch.eye(bool): ONNX Runtime has no boolean EyeLike
     return agent_mask[:, :, None] & agent_mask[:, None, :] & ~eye
 
 

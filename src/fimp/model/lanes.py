@@ -64,8 +64,9 @@ class LaneEncoder(nn.Module):
         """The lane sets of the real agents (``batch.agent_mask`` order), or None without lanes."""
         am = batch.agent_mask
         bi = am.nonzero(as_tuple=True)[0]  # scene of every real agent
-        a = int(bi.shape[0])
-        if a == 0 or batch.lane_mask.shape[1] == 0:
+        tracing = torch.jit.is_tracing()  # fimp.export: one traced path for every scene size
+        a = bi.shape[0] if tracing else int(bi.shape[0])
+        if not tracing and (a == 0 or batch.lane_mask.shape[1] == 0):
             return None
         start, vec = lanes_in_agent_frames(
             batch.pos[am][:, None], batch.heading[am][:, None], batch.lane_start[bi], batch.lane_end[bi]
@@ -81,11 +82,21 @@ class LaneEncoder(nn.Module):
 
         hist, fut = near(self.history_region), near(self.future_region)
         union = hist if fut is None else fut if hist is None else hist | fut
-        k = int(union.sum(-1).max())
-        if k == 0:
-            return None
-        # the lanes of the union first (stable order), cut to the largest count of the batch
-        idx = torch.sort(union.to(torch.uint8), dim=-1, descending=True, stable=True).indices[:, :k]
+        if tracing:
+            # k stays a tensor (dynamic lane count); without any lane one masked lane is gathered,
+            # which the attention blocks ignore (queries without keys stay unchanged)
+            k = union.sum(-1).max().clamp_min(1)
+            nl = union.shape[-1]
+            # the union's lanes first, each group in index order: what the stable sort gives
+            # (the TorchScript-based ONNX exporter has no stable sort)
+            rank = union.float() * (nl + 1) - torch.arange(nl, device=union.device, dtype=torch.float32)
+            idx = rank.topk(nl, dim=-1).indices[:, :k]
+        else:
+            k = int(union.sum(-1).max())
+            if k == 0:
+                return None
+            # the lanes of the union first (stable order), cut to the largest count of the batch
+            idx = torch.sort(union.to(torch.uint8), dim=-1, descending=True, stable=True).indices[:, :k]
         rows = torch.arange(a, device=start.device)[:, None]
         feats = torch.cat([start[rows, idx], vec[rows, idx], self.onehot(batch.lane_attr)[bi][rows, idx]], -1)
         hist = None if hist is None else hist[rows, idx]

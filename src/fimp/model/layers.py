@@ -83,6 +83,7 @@ class MultiMLP(nn.Module):
 
     def __init__(self, num: int, dim: int) -> None:
         super().__init__()
+        self.dim = dim
         self.w1 = nn.Parameter(torch.empty(num, dim, dim))
         self.b1 = nn.Parameter(torch.zeros(num, dim))
         self.ln_w = nn.Parameter(torch.ones(num, dim))
@@ -97,7 +98,7 @@ class MultiMLP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h = torch.einsum("rc,mcd->rmd", x, self.w1) + self.b1
-        h = F.layer_norm(h, h.shape[-1:]) * self.ln_w + self.ln_b
+        h = F.layer_norm(h, (self.dim,)) * self.ln_w + self.ln_b
         h = F.relu(h)
         return torch.einsum("rmc,mcd->rmd", h, self.w2) + self.b2
 
