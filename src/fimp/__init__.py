@@ -7,6 +7,8 @@ Package map:
 * :mod:`fimp.model` — the FIMP network, its configuration and loss.
 * :mod:`fimp.metrics` — minADE / minFDE / MR / brier, multi-agent world metrics, overlap rate.
 * :mod:`fimp.train`, :mod:`fimp.predict` — Lightning training and the inference API.
+* :mod:`fimp.export`, :mod:`fimp.streaming` — ONNX / TorchScript export, inference backends and
+  the streaming predictor (``fimp.StreamingPredictor``).
 * :mod:`fimp.cli` — the ``fimp`` command line.
 """
 
@@ -19,4 +21,8 @@ def __getattr__(name: str):
         from fimp import predict
 
         return getattr(predict, name)
+    if name in ("StreamingPredictor", "Observation"):
+        from fimp import streaming
+
+        return getattr(streaming, name)
     raise AttributeError(f"module 'fimp' has no attribute {name!r}")
