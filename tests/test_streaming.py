@@ -23,9 +23,9 @@ TINY = dict(hidden=16, heads=2, encoder_layers=1, history_agent_layers=1, future
 
 def tiny_predictor(**over) -> Predictor:
     torch.manual_seed(0)
-    model = FIMP(FIMPConfig.from_dict({**FIMPConfig().to_dict(), **TINY, **over})).eval()
+    model = FIMP(FIMPConfig.from_dict({**FIMPConfig().to_dict(), **TINY, **over}), fast_path=True).eval()
     with torch.no_grad():  # metre-sized outputs (an untrained head predicts centimetres)
-        model.head.net[-1].weight.mul_(40.0)
+        model.head.laplace.net[-1].weight.mul_(40.0)
     return Predictor(model, {"model_config": model.cfg.to_dict()})
 
 
