@@ -209,3 +209,25 @@ def test_ethucy_test_splits_match_the_protocol_table(tmp_path: Path) -> None:
     assert first.scene_id == "biwi_eth:800" and first.agents.track_id.tolist() == ["1", "2", "3", "4", "5", "6"]
     d = inspect_path(ETH / "eth" / "test")
     assert d["kind"] == "ethucy" and d["num_scenes"] == 253 and d["roles"]["scored"] == 364
+
+
+def test_inspect_a_dataset_folder_of_splits_and_a_named_table(tmp_path: Path, capsys) -> None:
+    from fimp.data.cache import CacheWriter
+    from fimp.data.synthetic import make_synthetic_scene
+
+    for split, n in (("train", 3), ("val", 1), ("test", 2)):  # the layout `fimp data sim --out` writes
+        w = CacheWriter(tmp_path / "sim" / split, source="sumo", num_history=20, num_future=30)
+        w.write("000000", [make_synthetic_scene(num_agents=3, num_lanes=5, seed=k, scene_id=f"{split}-{k}")
+                           for k in range(n)])
+        w.finalize()
+    d = inspect_path(tmp_path / "sim")
+    assert d["kind"] == "splits" and d["num_scenes"] == 6
+    assert {k: v["num_scenes"] for k, v in d["splits"].items()} == {"test": 2, "train": 3, "val": 1}
+    assert main(["data", "inspect", str(tmp_path / "sim")]) == 0
+    assert "splits: test 2, train 3, val 1" in capsys.readouterr().out
+    # a table named explicitly, with its options; without the required --dt a one-line error
+    f = _write(tmp_path / "t.txt", _eth_rows())
+    d = inspect_path(f, dataset="table", options={"dt": 0.4, "history": 8, "future": 12})
+    assert d["kind"] == "table" and d["num_scenes"] == 5 and d["roles"]["scored"] == 6
+    assert main(["data", "inspect", str(f), "--dataset", "table"]) == 2
+    assert "not readable as table: --dataset table needs --dt" in capsys.readouterr().err

@@ -19,7 +19,7 @@ def _add_source_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("source options (each applies to the sources named in its help)")
     for name, (o, owners) in sources.all_options().items():
         kw = {"choices": o.choices} if o.choices else {}
-        g.add_argument(o.flag, dest=f"src_{name}", type=o.type, default=None,
+        g.add_argument(o.flag, dest=f"src_{name}", type=o.type, default=None, metavar=None if o.choices else name.upper(),
                        help=f"[{', '.join(owners)}] {o.help}" + (f" (default {o.default})" if o.default is not None else ""), **kw)
 
 

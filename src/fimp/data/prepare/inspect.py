@@ -14,23 +14,28 @@ from fimp.data.prepare.stats import SceneStats
 __all__ = ["inspect_path", "format_summary", "detect"]
 
 
-def detect(path: Path, dataset: str | None = None) -> tuple[str, list[Path]]:
-    """('cache' or a source name, inputs) for a path; ``dataset`` forces a source."""
+def detect(path: Path, dataset: str | None = None, options: dict | None = None) -> tuple[str, list[Path]]:
+    """('cache' or a source name, inputs) for a path; ``dataset`` (with its ``options``) forces a source."""
     if path.is_file() and path.name == "manifest.json":
         return "cache", [path.parent]
     if not path.exists():
         raise PrepareError(f"{path} does not exist")
     if path.is_dir() and (path / "manifest.json").exists() and dataset is None:
         return "cache", [path]
+    if path.is_dir() and dataset is None:
+        # a dataset folder of caches, e.g. what `fimp data sim --out DIR` writes (train/ val/ test/)
+        splits = sorted(d for d in path.iterdir() if d.is_dir() and (d / "manifest.json").exists())
+        if splits:
+            return "splits", splits
     candidates = [dataset] if dataset else sources.names()
     for name in candidates:
         src = sources.get(name)
         found = src.detect(path)
         if found is None and dataset and src.preparable:
             try:
-                found = src.list_files(path, None, src.resolve(path, None, {}))
-            except PrepareError:
-                found = None
+                found = src.list_files(path, None, src.resolve(path, None, options or {}))
+            except PrepareError as e:
+                raise PrepareError(f"{path}: not readable as {dataset}: {e}") from None
         if found:
             return name, found
     if dataset:
@@ -52,11 +57,20 @@ def inspect_path(
 ) -> dict:
     """Summarise raw inputs (auto-detected, or of ``dataset``) or a prepared cache (any source)."""
     path = Path(path)
-    kind, inputs = detect(path, dataset)
+    kind, inputs = detect(path, dataset, options)
     stats = SceneStats()
     skipped: list[dict] = []
     info: dict = {"path": str(path), "kind": kind}
-    if kind == "cache":
+    if kind == "splits":
+        info["splits"] = {}
+        for d in inputs:
+            part = SceneStats()
+            source = _add_cache(part, d, limit)
+            stats.merge(part)
+            prev = _skipped_of(d)
+            skipped += prev
+            info["splits"][d.name] = {"num_scenes": part.num_scenes, "source": source, "num_skipped": len(prev)}
+    elif kind == "cache":
         from fimp.data.cache import CacheError, SceneCache
 
         try:
@@ -110,6 +124,29 @@ def inspect_path(
     return {**stats.summary(), "skipped": skipped, "num_skipped": len(skipped), **info}
 
 
+def _add_cache(stats: SceneStats, folder: Path, limit: int | None) -> str:
+    """Add the scenes of the cache ``folder`` (the first ``limit``) to ``stats``; returns its source."""
+    from fimp.data.cache import CacheError, SceneCache
+
+    try:
+        cache = SceneCache(folder, max_shards_in_memory=1)
+    except CacheError as e:
+        raise PrepareError(str(e)) from None
+    for k, scene in enumerate(cache):
+        if limit and k >= limit:
+            break
+        stats.add(scene)
+    return cache.source
+
+
+def _skipped_of(folder: Path) -> list[dict]:
+    try:
+        prev = json.loads((folder / SUMMARY).read_text())
+    except (OSError, ValueError):
+        return []
+    return prev["skipped"] if isinstance(prev, dict) and isinstance(prev.get("skipped"), list) else []
+
+
 def format_summary(s: dict) -> str:
     """Human-readable lines of an :func:`inspect_path` / :func:`~fimp.data.prepare.prepare` summary."""
     a, ln = s["agents_per_scene"], s["lanes_per_scene"]
@@ -127,6 +164,8 @@ def format_summary(s: dict) -> str:
         "  roles: " + ", ".join(f"{k} {v}" for k, v in roles.items()),
         "  object types: " + ", ".join(f"{k} {v}" for k, v in s["object_types"].items()),
     ]
+    if s.get("splits"):
+        lines.insert(2, "  splits: " + ", ".join(f"{k} {v['num_scenes']}" for k, v in s["splits"].items()))
     if s.get("cities"):
         cities = list(s["cities"].items())
         lines.append("  cities: " + ", ".join(f"{k} {v}" for k, v in cities[:10]) + (" ..." if len(cities) > 10 else ""))

@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from fimp.data.errors import PrepareError
-from fimp.data.sources import Option, Source
+from fimp.data.sources import Source
 
 if TYPE_CHECKING:
     from fimp.data.scene import Scene
@@ -21,8 +21,7 @@ _HORIZONS = {"av1": (20, 30), "av2": (50, 60)}
 class SumoSource(Source):
     name = "sumo"
     description = "scenes simulated with SUMO by `fimp data sim` (train/, val/, test/ caches)"
-    options = (Option("horizon", "SUMO horizons: av1 (20 + 30 steps) or av2 (50 + 60)", default="av1",
-                      choices=tuple(_HORIZONS)),)
+    # its options are those of `fimp data sim` (commands/data_sim.py); none applies to prepare
     preparable = False
 
     def horizons(self, options: dict) -> tuple[int, int]:

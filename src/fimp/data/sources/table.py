@@ -359,18 +359,18 @@ class TableSource(Source):
     name = "table"
     description = "any trajectory table (CSV or whitespace; frame/time, id, x, y[, heading, type])"
     options = (
-        Option("dt", "table: seconds per frame (required)", type=float),
-        Option("history", "table: history (observed) frames per scene, current one included", default=8, type=int),
-        Option("future", "table: future frames per scene", default=12, type=int),
-        Option("stride", "table: frames between the starts of consecutive windows", default=1, type=int),
-        Option("frame_col", "table: frame or time column, a header name or 0-based position", default="0"),
-        Option("id_col", "table: agent id column (name or position)", default="1"),
-        Option("x_col", "table: x column in metres (name or position)", default="2"),
-        Option("y_col", "table: y column in metres (name or position)", default="3"),
-        Option("heading_col", "table: optional heading column, radians CCW from +x (name or position)"),
-        Option("type_col", "table: optional agent type column (pedestrian, car, cyclist, ... or an ObjectType int)"),
-        Option("delimiter", "table: field separator", default="auto", choices=tuple(_DELIMITERS)),
-        Option("agent_type", "table: type of every agent when there is no type column", default="pedestrian"),
+        Option("dt", "seconds per frame (required)", type=float),
+        Option("history", "history (observed) frames per scene, current one included", default=8, type=int),
+        Option("future", "future frames per scene", default=12, type=int),
+        Option("stride", "frames between the starts of consecutive windows", default=1, type=int),
+        Option("frame_col", "frame or time column, a header name or 0-based position", default="0"),
+        Option("id_col", "agent id column (name or position)", default="1"),
+        Option("x_col", "x column in metres (name or position)", default="2"),
+        Option("y_col", "y column in metres (name or position)", default="3"),
+        Option("heading_col", "optional heading column, radians CCW from +x (name or position)"),
+        Option("type_col", "optional agent type column (pedestrian, car, cyclist, ... or an ObjectType int)"),
+        Option("delimiter", "field separator", default="auto", choices=tuple(_DELIMITERS)),
+        Option("agent_type", "type of every agent when there is no type column", default="pedestrian"),
     )
 
     def spec(self, options: dict) -> TableSpec:
