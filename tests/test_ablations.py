@@ -210,6 +210,11 @@ def test_aggregate_layout_mean_std_and_headline(abl, tmp_path):
     assert ha["variant"] == "fimp_aux" and ha["minFDE_6"]["fimp_aux"] == pytest.approx(1.325)
     assert ha["minFDE_6"]["fimp_aux_range"] == [1.3, 1.35] and not ha["minFDE_6"]["beyond_seed_spread"]
     md = report.render_markdown(s, None, [])
+    assert "agents each" not in md  # no test-split sizes recorded (results made before they were)
+    s["data"] = {"path": "data/sim-dense", "scenes": {"test": 100}, "test_agents_median": 31.0,
+                 "test_share_more_than_k_plus_1": 0.84, "test_k": 10}
+    md = report.render_markdown(s, None, [])
+    assert "100 test scenes (median 31 agents each, 84% with more than k + 1 = 11, where top-k has to choose)" in md
     assert "## Headline: full FIMP vs no future interaction" in md
     assert "## Headline: full FIMP + auxiliary affinity loss vs no future interaction" in md
     assert "`fimp_aux` 1.325" in md

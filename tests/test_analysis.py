@@ -226,3 +226,14 @@ def test_paired_stats_sign_and_agent_bins():
     assert bins["<= 11 agents"]["diff_mean"] == pytest.approx(1.0) and bins["> 21 agents"]["diff_mean"] == pytest.approx(-1.0)
 
 
+
+
+def test_scene_size_stats_counts_where_topk_has_a_choice():
+    from fimp.analysis import AnalysisError, batch_scene_sizes, scene_size_stats
+
+    s = scene_size_stats([3, 11, 12, 30], k=10)
+    assert s == {"mean": 14.0, "p50": 11.5, "share_scenes_with_more_than_k_plus_1": 0.5}  # 12 and 30 > 11
+    with pytest.raises(AnalysisError):
+        scene_size_stats([], k=10)
+    b = SimpleNamespace(agent_mask=torch.tensor([[True, True, False], [True, True, True]]))
+    assert batch_scene_sizes([b, b], k=1) == {"mean": 2.5, "p50": 2.5, "share_scenes_with_more_than_k_plus_1": 0.5}

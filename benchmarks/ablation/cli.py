@@ -17,10 +17,11 @@ from .evaluation import (
     existing_figures,
     extra_hit_rates,
     latency_ms_b1,
+    test_scene_sizes,
 )
 from .jobs import base_config, budget_key, data_info, machine, make_budget, pending_jobs, pin_code, run_job, run_pool
 from .report import aggregate, change_text, headline, render_markdown, write_docs
-from .variants import VARIANTS, variant_names
+from .variants import VARIANTS, variant_model_config, variant_names
 
 __all__ = ["parse_args", "finish", "main"]
 
@@ -91,6 +92,12 @@ def finish(names: list[str], seeds: list[int], args: argparse.Namespace, analysi
     summary["data"] = data_info(Path(args.data))
     if len(summary["data"]) == 1 and previous.get("data"):  # no summary.json here: keep what the runs recorded
         summary["data"] = {**previous["data"], "path": str(args.data)}
+    k = int(variant_model_config("fimp", base["model"])["top_k"])
+    sizes = cached(paths.jobs / "data-test.json", {"data_sha": budget["data_sha"], "test_limit": args.test_limit, "k": k},
+                   (lambda: test_scene_sizes(test, k, args.test_limit)) if have_data else None)
+    if sizes is not None:  # how many test scenes make top-k choose (issue: dense benchmark data)
+        summary["data"].update(test_agents_median=sizes["p50"], test_agents_mean=sizes["mean"],
+                               test_share_more_than_k_plus_1=sizes["share_scenes_with_more_than_k_plus_1"], test_k=k)
     commit = paths.runs / "_code" / "COMMIT"
     summary["code"] = commit.read_text().strip() if commit.is_file() else previous.get("code", "installed fimp (not pinned)")
     analysis, figures = None, []

@@ -14,7 +14,7 @@ from typing import Any
 
 from .common import AblationError, Paths, atomic_json, clean
 
-__all__ = ["cached", "eval_constant_velocity", "latency_ms_b1", "analyse", "extra_hit_rates", "draw_figures"]
+__all__ = ["cached", "test_scene_sizes", "eval_constant_velocity", "latency_ms_b1", "analyse", "extra_hit_rates", "draw_figures"]
 
 
 def _same_key(stored: Any, key: dict) -> bool:
@@ -66,6 +66,15 @@ def eval_constant_velocity(test: Path, limit: int | None = None) -> dict:
         cv, prob = constant_velocity(batch)
         acc.update_batch(batch, cv, prob)  # the path fimp eval feeds its models through
     return clean(acc.compute())
+
+
+def test_scene_sizes(test: Path, k: int, limit: int | None = None) -> dict:
+    """Agents per test scene (as they enter the model) and the share of scenes with more than
+    k + 1 of them (:func:`fimp.analysis.scene_size_stats`)."""
+    from fimp.analysis import batch_scene_sizes
+    from fimp.data.loader import SceneDataset, make_loader
+
+    return batch_scene_sizes(make_loader(SceneDataset(test, limit=limit), 64), k)
 
 
 def latency_ms_b1(ckpt: Path, test: Path, scenes: int = 30, repeats: int = 3) -> float:

@@ -183,6 +183,14 @@ def _hit_rows(hr: dict, only: tuple[str, ...] | None = None, prefix: str = "") -
     return rows
 
 
+def _test_sizes(d: dict) -> str:
+    """' (median N agents each, X% with more than k + 1)' for the test scenes, when the data summary has them."""
+    if d.get("test_agents_median") is None:
+        return ""
+    return (f" (median {d['test_agents_median']:.0f} agents each, {100 * d['test_share_more_than_k_plus_1']:.0f}% "
+            f"with more than k + 1 = {d['test_k'] + 1}, where top-k has to choose)")
+
+
 def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) -> str:  # noqa: C901
     """The generated part of docs/results.md."""
     v, b, d = summary["variants"], summary["budget"], summary.get("data", {})
@@ -194,7 +202,7 @@ def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) ->
         f"lr {b['lr']} (AdamW, cosine over the budget), {b['threads_per_job']} torch thread per job, recipe `{b['config']}`; "
         f"fimp code `{summary.get('code', '?').splitlines()[0][:60]}`. "
         f"**Data:** `{rel(d.get('path', '?'))}` (preset `{d.get('preset')}`, generator seed {d.get('seed')}): "
-        f"{sc.get('train', '?')} train / {sc.get('val', '?')} val / {sc.get('test', '?')} test scenes; the test split "
+        f"{sc.get('train', '?')} train / {sc.get('val', '?')} val / {sc.get('test', '?')} test scenes{_test_sizes(d)}; the test split "
         "comes from networks and simulation seeds unseen in training; all numbers below are on the test split, "
         "last checkpoint (no selection on val). "
         f"**Seeds:** {summary['seeds']} (training seed: init, data order, dropout). Values are means over the finished "

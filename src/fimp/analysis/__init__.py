@@ -5,6 +5,7 @@
 * :mod:`fimp.analysis.compare`: a scene-by-scene comparison of two models (prediction change,
   focal minFDE, overlap of the most probable world, paired statistics).
 * :func:`analyse_models` / :func:`hit_rates_of_models`: both over an iterable of batches.
+* :func:`scene_size_stats`: agents per scene and the share of scenes where top-k has a choice.
 
 Used by the ablation benchmark (``benchmarks/ablations.py``); every function takes models or
 outputs, not files, so it works on any checkpoint :class:`fimp.predict.Predictor` loads.
@@ -25,6 +26,8 @@ from fimp.data.features import Batch
 __all__ = [
     "AnalysisError",
     "analyse_models",
+    "scene_size_stats",
+    "batch_scene_sizes",
     "hit_rates_of_models",
     "topk_hit_stats",
     "add_stats",
@@ -39,6 +42,33 @@ __all__ = [
 
 class AnalysisError(ValueError):
     """The model cannot be analysed (e.g. it has no future top-k selection)."""
+
+
+def scene_size_stats(agents_per_scene: Iterable[int], k: int) -> dict[str, float]:
+    """How many agents the scenes hold, and in how many the top-k selection has a choice.
+
+    Args:
+        agents_per_scene: agents entering the model per scene (``batch.agent_mask.sum(1)``).
+        k: the top-k of the future matching; with at most k + 1 agents every other agent is
+            selected, so learned affinity, nearest-k and radius matching cannot differ there.
+    Returns:
+        ``mean``, ``p50`` (median) and ``share_scenes_with_more_than_k_plus_1``.
+    Raises:
+        AnalysisError: no scenes.
+    """
+    aps = np.asarray(list(agents_per_scene), float)
+    if aps.size == 0:
+        raise AnalysisError("no scenes to count agents in")
+    return {"mean": float(aps.mean()), "p50": float(np.median(aps)),
+            "share_scenes_with_more_than_k_plus_1": float((aps > k + 1).mean())}
+
+
+def batch_scene_sizes(batches: Iterable[Batch], k: int) -> dict[str, float]:
+    """:func:`scene_size_stats` of every scene of ``batches``."""
+    counts: list[int] = []
+    for batch in batches:
+        counts += batch.agent_mask.sum(1).tolist()
+    return scene_size_stats(counts, k)
 
 
 def analyse_models(model: torch.nn.Module, before: torch.nn.Module | None, batches: Iterable[Batch], k: int,
@@ -65,12 +95,7 @@ def analyse_models(model: torch.nn.Module, before: torch.nn.Module | None, batch
             agents += batch.agent_mask.sum(1).tolist()
             if before is not None:
                 per_scene += compare_batch(batch, out, before(batch), travel)
-    aps = np.asarray(agents, float)
-    res: dict[str, Any] = {
-        "hit_rate": hit_rates(total, k),
-        "agents_per_scene": {"mean": float(aps.mean()), "p50": float(np.median(aps)),
-                             "share_scenes_with_more_than_k_plus_1": float((aps > k + 1).mean())},
-    }
+    res: dict[str, Any] = {"hit_rate": hit_rates(total, k), "agents_per_scene": scene_size_stats(agents, k)}
     res.update(summarise_comparison(per_scene, travel, k, figures))
     return res
 
