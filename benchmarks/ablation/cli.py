@@ -55,14 +55,21 @@ def finish(names: list[str], seeds: list[int], args: argparse.Namespace, analysi
     previous = json.loads(paths.summary.read_text()) if paths.summary.is_file() else {}
     have_data = _has_data(args.data)
     base = base_config(Path(args.config), Path(args.data), args.set)
+    recorded = previous.get("budget")
     data_sha = None
     if not have_data:
-        data_sha = (previous.get("budget") or {}).get("data_sha")
-        if data_sha is None:
-            raise AblationError(f"{args.data} is not a finished scene cache and {paths.summary} records no data "
-                                "fingerprint to rebuild the report from")
-        print(f"{args.data} not found: report from the result files (data fingerprint {data_sha} of {paths.summary})")
+        if not recorded:
+            raise AblationError(f"{args.data} is not a finished scene cache and {paths.summary} records no budget "
+                                "to rebuild the report from")
+        data_sha = recorded.get("data_sha") or "-"
+        print(f"{args.data} not found: report from the result files (data fingerprint {recorded.get('data_sha')} "
+              f"of {paths.summary})")
     budget = make_budget(args, base, data_sha)
+    if args.only_report and recorded and budget_key(recorded) != budget_key(budget):
+        # a report of the results in OUT: the budget they were made with, whatever the defaults are now
+        print(f"--only-report: the budget recorded in {paths.summary} ({budget_key(recorded)}) instead of "
+              f"the one of these options ({budget_key(budget)})")
+        budget = recorded
     bkey = budget_key(budget)
     test = Path(base["data"]["test"])
     cv = cached(paths.jobs / "constant_velocity.json", {"data": budget["data"], "test_limit": args.test_limit},
@@ -93,7 +100,7 @@ def finish(names: list[str], seeds: list[int], args: argparse.Namespace, analysi
     if len(summary["data"]) == 1 and previous.get("data"):  # no summary.json here: keep what the runs recorded
         summary["data"] = {**previous["data"], "path": str(args.data)}
     k = int(variant_model_config("fimp", base["model"])["top_k"])
-    sizes = cached(paths.jobs / "data-test.json", {"data_sha": budget["data_sha"], "test_limit": args.test_limit, "k": k},
+    sizes = cached(paths.jobs / "data-test.json", {"data_sha": budget.get("data_sha"), "test_limit": args.test_limit, "k": k},
                    (lambda: test_scene_sizes(test, k, args.test_limit)) if have_data else None)
     if sizes is not None:  # how many test scenes make top-k choose (issue: dense benchmark data)
         summary["data"].update(test_agents_median=sizes["p50"], test_agents_mean=sizes["mean"],
