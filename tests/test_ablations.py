@@ -338,3 +338,23 @@ def test_a_job_with_ema_weights_evaluates_the_average(abl, tmp_path):
     assert all(torch.equal(final["state_dict"][k], last["state_dict"][k]) for k in last["state_dict"])
     assert any(not torch.equal(last["state_dict"][k], last["current_model_state"][k]) for k in last["state_dict"])
     Predictor.from_checkpoint(run / "final.ckpt")
+
+
+def test_round1_results_stay_readable(abl, tmp_path):
+    """Round 1 (200 steps, another recipe, results without a data fingerprint) rebuilds from its files."""
+    import shutil
+
+    src = ROOT / "benchmarks" / "results" / "ablations-round1"
+    out = tmp_path / "out"
+    (out / "ablations").mkdir(parents=True)
+    shutil.copy(src / "ablations.json", out / "ablations.json")
+    for f in src.glob("*.json"):
+        if f.name != "ablations.json":
+            shutil.copy(f, out / "ablations" / f.name)
+    old = json.loads((src / "ablations.json").read_text())
+    assert cli.main(["--tables", "all", "--seeds", "3", "--only-report", "--out", str(out), "--docs", str(tmp_path / "r.md"),
+                     "--data", str(tmp_path / "sim-bench")]) == 0
+    new = json.loads((out / "ablations.json").read_text())
+    assert new["per_seed"] == old["per_seed"] and new["budget"]["steps"] == 200
+    assert new["headline"]["minFDE_6"]["reduction"] == pytest.approx(old["headline"]["minFDE_6"]["reduction"])
+    assert "## Headline: full FIMP vs no future interaction" in (tmp_path / "r.md").read_text()
