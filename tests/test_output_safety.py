@@ -67,6 +67,26 @@ def test_second_writer_is_refused_naming_the_holder_and_a_dead_holder_is_taken_o
             prepare(opts(av1_root, out))
 
 
+def test_lock_without_flock_falls_back_to_the_recorded_pid(tmp_path, monkeypatch):
+    import errno
+    import fcntl
+
+    def no_flock(fd, op):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(fcntl, "flock", no_flock)
+    out = tmp_path / "out"
+    holder = _hold_lock(out)  # a process that holds the real lock and records itself
+    try:
+        with pytest.raises(OutputLockedError, match=f"pid {holder.pid}"):
+            OutputLock(out).acquire()
+    finally:
+        holder.kill()
+        holder.wait()
+    with OutputLock(out) as lock:  # its pid is dead now: taken over
+        assert lock.took_over["pid"] == holder.pid
+
+
 def test_lock_file_symlink_is_not_followed(tmp_path):
     victim = tmp_path / "victim.txt"
     victim.write_text("precious")

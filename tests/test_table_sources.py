@@ -231,3 +231,13 @@ def test_inspect_a_dataset_folder_of_splits_and_a_named_table(tmp_path: Path, ca
     assert d["kind"] == "table" and d["num_scenes"] == 5 and d["roles"]["scored"] == 6
     assert main(["data", "inspect", str(f), "--dataset", "table"]) == 2
     assert "not readable as table: --dataset table needs --dt" in capsys.readouterr().err
+
+
+def test_string_ids_in_the_first_column_are_data_not_a_header(tmp_path: Path) -> None:
+    rows = [f"ped_{k % 2},{10 * (k // 2)},{k},0.5" for k in range(8)]  # id, frame, x, y: no header
+    f = _write(tmp_path / "s.csv", rows)
+    spec = TableSpec(dt=0.1, history=2, future=2, id_col="0", frame_col="1", x_col="2", y_col="3")
+    t = read_table(f, spec)
+    assert len(t.frame) == 8 and t.track.tolist()[:2] == ["ped_0", "ped_1"]
+    (s,) = table_scenes(t, spec)
+    assert s.scene_id == "s:0" and s.agents.track_id.tolist() == ["ped_0", "ped_1"]

@@ -77,11 +77,10 @@ def _pid_alive(pid: int) -> bool:
 class OutputLock:
     """Exclusive write lock of one output folder (a context manager; see the module docstring)."""
 
-    def __init__(self, folder: str | Path, command: str | None = None, error: type[Exception] = OutputLockedError):
+    def __init__(self, folder: str | Path, command: str | None = None):
         self.folder = Path(folder)
         self.path = self.folder / LOCK_FILE
         self.command = command or current_command()
-        self.error = error
         self._fd: int | None = None
         #: the record of a dead holder whose lock this one took over (None if it was free)
         self.took_over: dict | None = None
@@ -95,35 +94,42 @@ class OutputLock:
     def _refuse(self, holder: dict) -> None:
         since = holder.get("started")
         since_s = time.strftime(" since %Y-%m-%d %H:%M:%S", time.localtime(since)) if isinstance(since, int | float) else ""
-        raise self.error(
+        raise OutputLockedError(
             f"{self.folder} is being written by another fimp process (pid {holder.get('pid', '?')}, "
             f"`{holder.get('command', '?')}`{since_s}); wait for it to finish or stop it, or use another folder"
         )
 
+    @staticmethod
+    def _lock(fd: int, holder: dict) -> bool:
+        """Take the flock of ``fd``; False when another process holds it. Where the file system has
+        no flock (some network mounts), a recorded holder that is alive on this host holds it."""
+        try:
+            import fcntl
+        except ImportError:
+            fcntl = None
+        if fcntl is not None:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                return True
+            except BlockingIOError:
+                return False
+            except OSError as e:
+                if e.errno not in (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS):
+                    raise
+        pid = holder.get("pid")
+        return not (isinstance(pid, int) and pid != os.getpid() and holder.get("host") == socket.gethostname()
+                    and _pid_alive(pid))
+
     def acquire(self) -> OutputLock:
-        check_writable(self.folder, self.error if self.error is not OutputLockedError else PrepareError)
+        check_writable(self.folder)
         try:
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o644)
         except OSError as e:
             raise PrepareError(f"cannot create the lock file {self.path}: {e.strerror or e}") from None
         holder = self._read()
-        try:
-            import fcntl
-
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                os.close(fd)
-                self._refuse(self._read() or holder)
-            except OSError as e:
-                if e.errno not in (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS):
-                    raise
-                raise ImportError from None  # no flock on this file system: fall back to the pid
-        except ImportError:
-            pid = holder.get("pid")
-            if isinstance(pid, int) and pid != os.getpid() and _pid_alive(pid) and holder.get("host") == socket.gethostname():
-                os.close(fd)
-                self._refuse(holder)
+        if not self._lock(fd, holder):
+            os.close(fd)
+            self._refuse(self._read() or holder)
         if holder.get("pid") not in (None, os.getpid()):
             self.took_over = holder
         record = {"pid": os.getpid(), "command": self.command, "started": time.time(), "host": socket.gethostname()}

@@ -75,9 +75,11 @@ class PrepareOptions:
         """The options given for ``source``; one it does not take is a :class:`PrepareError`."""
         known = {o.name for o in source.options}
         given = {k: v for k, v in self.options.items() if v is not None}
+        every = sources.all_options()
         for k in _LEGACY_OPTION_FIELDS:
             v = getattr(self, k)
-            if v is not None and not (k == "centerline" and v == "json") and not (k == "reader" and v == "fast"):
+            # a legacy field left at its owner's default is no request (callers of earlier versions set them)
+            if v is not None and (k in known or v != every[k][0].default):
                 given.setdefault(k, v)
         unknown = sorted(set(given) - known)
         if unknown:

@@ -188,9 +188,10 @@ def read_table(path: str | Path, spec: TableSpec) -> Table:
     if not rows:
         raise DataFileError(path, "no data rows")
     header = None
-    first_required = [c for c in (spec.frame_col, spec.id_col, spec.x_col, spec.y_col) if c is not None]
-    names_given = any(not c.isdigit() for c in first_required)
-    if names_given or not all(_is_number(f) for f in rows[0][:4] if f):
+    numeric = [spec.frame_col, spec.x_col, spec.y_col]  # the fields that must be numbers in a data row
+    names_given = any(not c.isdigit() for c in (*numeric, spec.id_col))
+    first = rows[0]
+    if names_given or not all(int(c) < len(first) and _is_number(first[int(c)]) for c in numeric):
         header, rows, lines = rows[0], rows[1:], lines[1:]
         if not rows:
             raise DataFileError(path, "no data rows after the header")
