@@ -6,7 +6,9 @@ Layout of ``ablations.json``::
     {"variants": {name: {<fimp eval --json metric keys, mean over seeds>, "params", "latency_ms_b1",
                          "std": {key: std over seeds}, "min": {...}, "max": {...}, "num_seeds"}},
      "seeds": [...], "per_seed": {name: {seed: {...}}}, "train": {name: {seed: {...}}},
-     "budget": {...}, "machine": "...", "data": {...}, "tables": {...}, "paper_av1": {...},
+     "budget": {...}, "machine": "...", "tables": {...}, "paper_av1": {...},
+     "data": {"path", "preset", "scenes", ..., "test_agents_median", "test_agents_mean",
+              "test_share_more_than_k_plus_1", "test_k"},
      "code": "...", "analysis": {...}, "analysis_aux": {...}, "analysis_extra": {...},
      "headline": {...}, "headline_aux": {...}}
 """
