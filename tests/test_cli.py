@@ -181,20 +181,33 @@ def test_sigkill_then_resume_matches_uninterrupted_run(data, tmp_path):
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=1e-6, msg=f"parameter {k} differs after resume")
 
 
-def test_demo_runs_end_to_end_on_a_tiny_dataset(data, tmp_path, capsys):
-    """`python -m fimp.demo` with a few seconds of training: metrics.json in the eval layout, plots, reuse."""
-    from fimp import demo
+def test_demo_runs_end_to_end_on_a_tiny_dataset(data, tmp_path, capsys, monkeypatch):
+    """`python -m fimp.demo` with a few seconds of training: metrics.json in the eval layout, plots, reuse;
+    with a shipped checkpoint in the registry it is evaluated on the same scenes and draws the plots."""
+    from fimp import demo, pretrained
 
     ds = tmp_path / "ds"
     ds.mkdir()
     for split, src in (("train", data["train"]), ("val", data["val"]), ("test", data["val"])):
         (ds / split).symlink_to(src)
     out = tmp_path / "demo"
+    monkeypatch.setenv("FIMP_PRETRAINED_DIR", str(tmp_path / "zoo"))  # an empty registry: no shipped model
     assert demo.main(["--data", str(ds), "--out", str(out), "--minutes", "0.03", "--threads", "1", "--plots", "2"]) == 0
     result = json.loads((out / "metrics.json").read_text())
     assert set(result["models"]) == {"fimp", "constant_velocity"} and result["num_scenes"] == 4
     assert len(list(out.glob("scene-*.png"))) == 2 and (out / "metrics.md").is_file()
-    assert "constant velocity" in capsys.readouterr().out
-    # a second run reuses the finished training run
+    printed = capsys.readouterr().out
+    assert "constant velocity" in printed and "no shipped checkpoint 'sim-av1'" in printed
+    # ship the demo's own run as "sim-av1": the second run reuses the training and evaluates the shipped one
+    evaluated = json.loads((out / "demo_summary.json").read_text())["checkpoint"]
+    pretrained.register("sim-av1", evaluated, {"steps": 1}, root=tmp_path / "zoo")
     assert demo.main(["--data", str(ds), "--out", str(out), "--plots", "1", "--threads", "1"]) == 0
-    assert "reusing the finished run" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "reusing the finished run" in printed and "shipped sim-av1" in printed
+    result = json.loads((out / "metrics.json").read_text())
+    assert set(result["models"]) == {"fimp", "constant_velocity", "fimp_pretrained"} and result["pretrained"] == "sim-av1"
+    # the shipped copy of the evaluated checkpoint gives the same numbers on the same scenes
+    for key in ("minFDE_6", "minFDE_1", "overlap_rate"):
+        assert result["models"]["fimp_pretrained"][key] == pytest.approx(result["models"]["fimp"][key], abs=1e-6)
+    assert demo.main(["--data", str(ds), "--out", str(out), "--plots", "1", "--threads", "1", "--pretrained", "none"]) == 0
+    assert "fimp_pretrained" not in json.loads((out / "metrics.json").read_text())["models"]

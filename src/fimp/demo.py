@@ -4,9 +4,12 @@
    unless it is already there;
 2. train the small config (``configs/fimp-sim-small.yaml``) on CPU for a bounded time
    (Lightning ``max_time``; a finished run is reused, an interrupted one resumed);
-3. evaluate FIMP and the constant-velocity baseline on the test split;
+3. evaluate FIMP and the constant-velocity baseline on the test split, and the shipped
+   checkpoint ``sim-av1`` (trained for much longer, see docs/pretrained.md) on the same scenes
+   (``models.fimp_pretrained`` in the JSON);
 4. write ``outputs/demo/metrics.json`` (the ``fimp eval --json`` layout), ``metrics.md`` and a
-   few prediction plots ``outputs/demo/*.png``, and print where they are.
+   few prediction plots ``outputs/demo/*.png`` (drawn with the shipped checkpoint when there is
+   one), and print where they are.
 """
 
 from __future__ import annotations
@@ -75,6 +78,19 @@ def pick_scenes(predictor, test: Path, n: int = 3, pool: int = 64) -> list[str]:
     return [sid for _, sid in sorted(scores, reverse=True)[:n]]
 
 
+def load_pretrained(name: str):
+    """The shipped checkpoint ``name`` as a Predictor, or None (``none``, or not shipped: a note says so)."""
+    if name.lower() == "none":
+        return None
+    from fimp import pretrained
+    from fimp.predict import Predictor
+
+    if name not in pretrained.available():
+        print(f"[3/4] no shipped checkpoint {name!r} in {pretrained.registry_dir()}: evaluating the demo run only")
+        return None
+    return Predictor.from_pretrained(name)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m fimp.demo", description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=Path("data/sim-demo"), help="dataset folder (generated if absent)")
@@ -84,6 +100,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="torch CPU threads (default: the config's trainer.threads, or the idle cores when it is null)")
     ap.add_argument("--retrain", action="store_true", help="train again even if a finished run exists")
     ap.add_argument("--plots", type=int, default=3, help="number of prediction plots")
+    ap.add_argument("--pretrained", default="sim-av1",
+                    help="shipped checkpoint evaluated beside the demo run and used for the plots ('none': skip)")
     args = ap.parse_args(argv)
     t0 = time.time()
 
@@ -124,9 +142,21 @@ def main(argv: list[str] | None = None) -> int:
     predictor = Predictor.from_checkpoint(ckpt)
     result = evaluate(predictor, args.data / "test", checkpoint=str(ckpt))
     args.out.mkdir(parents=True, exist_ok=True)
+    shipped = load_pretrained(args.pretrained)
+    if shipped is not None:
+        print(f"[3/4] evaluating the shipped checkpoint {args.pretrained} on the same scenes", flush=True)
+        try:
+            pre = evaluate(shipped, args.data / "test", checkpoint=args.pretrained)
+        except ValueError as e:  # e.g. a dataset generated with other horizons than the shipped model's
+            print(f"[3/4] {args.pretrained} cannot be evaluated on {args.data / 'test'}: {e}")
+            shipped = None
+        else:
+            result["models"]["fimp_pretrained"] = pre["models"]["fimp"]
+            result["pretrained"] = args.pretrained
+            predictor = shipped  # the plots show the good model
     write_results(result, args.out / "metrics.json", args.out / "metrics.md")
 
-    print("[4/4] plotting", flush=True)
+    print("[4/4] plotting" + (f" with {args.pretrained}" if shipped is not None else ""), flush=True)
     from fimp.data.cache import SceneCache
     from fimp.data.features import collate, scene_to_features
     from fimp.viz import save_scene_png
@@ -146,8 +176,12 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(markdown_table(result))
     gain = 100.0 * (c["minFDE_6"] - f["minFDE_6"]) / c["minFDE_6"]
-    print(f"FIMP minFDE_6 {f['minFDE_6']:.3f} m vs constant velocity {c['minFDE_6']:.3f} m ({gain:.0f}% lower); "
-          f"minADE_6 {f['minADE_6']:.3f} vs {c['minADE_6']:.3f}; MR_6 {f['MR_6']:.3f} vs {c['MR_6']:.3f}")
+    print(f"FIMP (this demo's short run) minFDE_6 {f['minFDE_6']:.3f} m vs constant velocity {c['minFDE_6']:.3f} m "
+          f"({gain:.0f}% lower); minADE_6 {f['minADE_6']:.3f} vs {c['minADE_6']:.3f}; MR_6 {f['MR_6']:.3f} vs {c['MR_6']:.3f}")
+    if shipped is not None:
+        g = result["models"]["fimp_pretrained"]
+        print(f"shipped {args.pretrained}: minFDE_6 {g['minFDE_6']:.3f} m, minFDE_1 {g['minFDE_1']:.3f} m, "
+              f"MR_6 {g['MR_6']:.3f} (same scenes)")
     print(f"metrics: {args.out / 'metrics.json'}, {args.out / 'metrics.md'}")
     print("plots:   " + ", ".join(str(p) for p in plots))
     print(f"run:     {run} (TensorBoard: tensorboard --logdir {run / 'logs'})")
@@ -157,7 +191,8 @@ def main(argv: list[str] | None = None) -> int:
         {"wall_time_s": round(time.time() - t0, 1), "train_wall_time_s": train.get("wall_time_s"),
          "train_steps": train.get("global_step"), "threads": cfg["trainer"]["threads"], "checkpoint": str(ckpt),
          "plots": [str(p) for p in plots],
-         "minFDE_6": {"fimp": f["minFDE_6"], "constant_velocity": c["minFDE_6"]}}, indent=2) + "\n")
+         "pretrained": args.pretrained if shipped is not None else None,
+         "minFDE_6": {name: m["minFDE_6"] for name, m in result["models"].items()}}, indent=2) + "\n")
     return 0
 
 
