@@ -220,3 +220,16 @@ def test_predict_and_bench_cli_backend_switch(tmp_path):
                  "--backend", "onnxruntime", "--quiet", "--json", str(js)]) == 0
     res = json.loads(js.read_text())
     assert res["backend"] == "onnxruntime" and res["latency_ms"]["median"] > 0
+
+
+def test_export_by_shipped_model_name(tmp_path, monkeypatch):
+    from fimp import pretrained
+
+    monkeypatch.setenv("FIMP_PRETRAINED_DIR", str(tmp_path / "zoo"))
+    pretrained.register("sim-av1", write_checkpoint(tiny_model(seed=4), tmp_path / "m.ckpt"), {"data": "test"})
+    js = tmp_path / "e.json"
+    out = tmp_path / "sim-av1.pt"
+    assert main(["export", "--ckpt", "sim-av1", "--format", "torchscript", "--out", str(out), "--json", str(js)]) == 0
+    rep = json.loads(js.read_text())
+    assert out.is_file() and rep["ckpt"] == "sim-av1" and rep["max_abs_diff_m"] <= 1e-3
+    assert main(["export", "--ckpt", "sim-av2", "--format", "onnx", "--out", str(tmp_path / "x.onnx")]) == 2
