@@ -80,10 +80,10 @@ def test_round_trip_at_edge_sizes(fmt, fast_path, tmp_path):
         np.testing.assert_allclose(got.loc.numpy(), ref.loc.numpy(), atol=1e-4)
         np.testing.assert_allclose(got.scale.numpy(), ref.scale.numpy(), atol=1e-4)
         np.testing.assert_allclose(got.prob.numpy(), ref.prob.numpy(), atol=1e-5)
-        kk = ref.topk_index.shape[-1]
-        assert got.topk_index.shape[-1] == model.cfg.top_k  # always top_k columns, -1 padded
-        np.testing.assert_array_equal(got.topk_index[..., :kk].sort(-1).values, ref.topk_index.sort(-1).values)
-        assert bool((got.topk_index[..., kk:] == -1).all())
+        # k = min(top_k, N - 1) follows the scene in the graph too (1 for a single agent: -1 = none)
+        assert got.topk_index.shape == ref.topk_index.shape
+        assert ref.topk_index.shape[-1] == max(1, min(model.cfg.top_k, n - 1))
+        np.testing.assert_array_equal(got.topk_index.sort(-1).values, ref.topk_index.sort(-1).values)
 
 
 def test_onnx_dynamic_batch_of_scenes_of_different_sizes(tmp_path):

@@ -8,15 +8,10 @@ agents N and lane segments L, and returns ``EXPORT_OUTPUTS`` (``loc``, ``scale``
 Both formats are produced by tracing (``torch.jit.trace``; ONNX through the TorchScript-based
 ``torch.onnx.export(..., dynamo=False)``: the torch.export-based exporter refuses the model's
 data-dependent shapes, the number of real agents and of lanes near them). Tracing records one
-path through the Python code, so :class:`ExportableFIMP` makes the two sizes that would
-otherwise be baked into the graph constant on purpose:
-
-* the number of future partners k: ``min(top_k, N - 1)`` would be frozen at the example's N,
-  so the wrapper appends ``top_k + 1`` padded agent slots (agent_mask False) before the model
-  and cuts them off the outputs. Padded agents never influence a real agent (the model's
-  padding invariant), and ``topk_index`` then always has ``top_k`` columns (-1 = no partner).
-* the number of gathered lanes per agent: the model computes it as a tensor while tracing
-  (see ``LaneEncoder.forward``).
+path through the Python code, so the model keeps the sizes that depend on the scene as tensors
+while it is traced (``torch.jit.is_tracing()``): the number of gathered lanes per agent
+(``LaneEncoder.forward``; one masked lane when there is none) and the number of future
+partners ``k = min(top_k, N - 1)`` (``FutureMatching.forward``).
 
 :func:`check_export` runs the exported file and PyTorch on the same scenes and reports the
 largest difference of the predicted positions in metres; :func:`export_model` fails when it
@@ -82,7 +77,7 @@ EXPORT_OUTPUTS: tuple[tuple[str, str, tuple[Any, ...]], ...] = (
     ("scale", "float32", ("B", "N", "M", "T", 2)),
     ("prob", "float32", ("B", "N", "M")),
     ("pred_error", "float32", ("B", "N", "M")),
-    ("topk_index", "int64", ("B", "M", "Z", "N", "top_k")),
+    ("topk_index", "int64", ("B", "M", "Z", "N", "K")),
 )
 
 #: the default ONNX opset (scaled_dot_product_attention needs >= 14)
@@ -107,14 +102,13 @@ class ExportableFIMP(nn.Module):
     """FIMP on plain tensors: ``forward(*EXPORT_INPUTS) -> (loc, scale, prob, pred_error[, topk_index])``.
 
     Builds a :class:`Batch` from the tensors and runs the unchanged ``FIMP.forward``, so the
-    exported graph is the model's own code path (see the module docstring for the padding).
+    exported graph is the model's own code path.
     """
 
     def __init__(self, model: nn.Module) -> None:
         super().__init__()
         self.model = model
         self.cfg = model.cfg
-        self.pad = self.cfg.top_k + 1 if _uses_topk(self.cfg) else 0
 
     def forward(
         self,
@@ -130,18 +124,9 @@ class ExportableFIMP(nn.Module):
         lane_end: torch.Tensor,
         lane_attr: torch.Tensor,
     ) -> tuple[torch.Tensor, ...]:
-        n = agent_mask.shape[1]
-        if self.pad:
-
-            def grow(x: torch.Tensor) -> torch.Tensor:
-                return torch.cat([x, x.new_zeros(x.shape[0], self.pad, *x.shape[2:])], 1)
-
-            agent_mask, agent_type, hist_disp, hist_mask, pos, heading = (
-                grow(x) for x in (agent_mask, agent_type, hist_disp, hist_mask, pos, heading)
-            )
-        b, np_ = agent_mask.shape
+        b, n = agent_mask.shape
         # fields the forward pass does not read get cheap placeholders of the right shape
-        fut = hist_disp.new_zeros(b, np_, self.cfg.num_future, 2)
+        fut = hist_disp.new_zeros(b, n, self.cfg.num_future, 2)
         no = torch.zeros_like(agent_mask)
         batch = Batch(
             scene_id=[""], source=[""], city=[""], track_id=[[]],
@@ -153,9 +138,9 @@ class ExportableFIMP(nn.Module):
             origin=pos.new_zeros(b, 2), rotation=pos.new_zeros(b),
         )  # fmt: skip
         out = self.model(batch)
-        res = [out.loc[:, :n], out.scale[:, :n], out.prob[:, :n], out.pred_error[:, :n]]
-        if self.pad:
-            res.append(out.topk_index[:, :, :, :n])
+        res = [out.loc, out.scale, out.prob, out.pred_error]
+        if _uses_topk(self.cfg):
+            res.append(out.topk_index)
         return tuple(res)
 
 
@@ -208,7 +193,7 @@ def _trace(model: nn.Module, fmt: str, opset: int) -> bytes:
                 raise ExportError("ONNX export needs the optional package onnx: pip install 'fimp[export]'") from None
             if opset < 14:
                 raise ExportError(f"opset {opset} is too old: attention (scaled_dot_product_attention) needs opset >= 14")
-            dims = {"B": "scenes", "N": "agents", "L": "lanes"}
+            dims = {"B": "scenes", "N": "agents", "L": "lanes", "K": "partners"}
             dyn = {name: {k: dims[s] for k, s in enumerate(shape) if s in dims} for name, _, shape in EXPORT_INPUTS}
             outs = output_names(cfg)
             for name, _, shape in EXPORT_OUTPUTS:

@@ -54,7 +54,7 @@ def select_topk(score: torch.Tensor, allowed: torch.Tensor, k: int) -> tuple[tor
         than k candidates exist.
     """
     n = score.shape[-1]
-    k = min(k, n)
+    k = k if torch.jit.is_tracing() else min(k, n)  # a traced k is already <= n (FutureMatching)
     val, idx = score.masked_fill(~allowed, float("-inf")).topk(k, dim=-1)
     sel = torch.isfinite(val)
     mask = torch.zeros(score.shape, dtype=torch.bool, device=score.device).scatter(-1, idx, sel)
@@ -98,7 +98,10 @@ class FutureMatching(nn.Module):
         if self.strategy == "radius":
             return Matches(agent_neighbours(batch.pos, am, self.radius)[:, None])
         allowed = candidate_mask(am)[:, None]
-        k = min(self.top_k, max(am.shape[1] - 1, 1))  # i itself is never a candidate
+        if torch.jit.is_tracing():  # fimp.export: k follows the traced number of agents
+            k = torch.clamp(torch.as_tensor(am.shape[1]) - 1, 1, self.top_k)
+        else:
+            k = min(self.top_k, max(am.shape[1] - 1, 1))  # i itself is never a candidate
         if self.strategy == "nearest":
             score = -torch.cdist(batch.pos.float(), batch.pos.float())[:, None]  # [B, 1, N, N]
             mask, idx = select_topk(score, allowed, k)
