@@ -19,7 +19,7 @@ from fimp.model.config import FIMPConfig
 from fimp.model.history import to_dense
 from fimp.model.lanes import LaneSet
 from fimp.model.layers import CrossAttentionBlock, MultiMLP, PairAttentionBlock, SelfAttentionBlock
-from fimp.model.matching import FutureMatching, Matches
+from fimp.model.matching import FutureMatching, Matches, partner_list
 
 __all__ = ["FutureDecoder", "TemporalAttention", "zone_gru"]
 
@@ -112,9 +112,19 @@ class FutureDecoder(nn.Module):
             # every (m, z) group interacts separately: dense scenes [B, M*Z, N, C]
             fd = to_dense(fz.reshape(a, m * z, c), am).transpose(1, 2).contiguous()
             matches = self.matching(fd, batch)
-            for layer in self.agent:
-                fd = layer(fd, pair_pose, matches.mask, matches.bias)
-            fz = fd.transpose(1, 2)[am].reshape(a * m, z, c)
+            if self.fast and matches.index is not None and torch.is_grad_enabled():
+                # training: the same interaction over the k listed partners of every (agent, group)
+                # row; no padded slot and no [N, N] logits whose backward copies dominate a CPU step
+                # (without autograd the dense logits are cheaper than gathering 2C-wide pair keys)
+                partners = partner_list(matches, am, m * z)
+                rows = fz.reshape(a * m * z, c)
+                for layer in self.agent:
+                    rows = layer.forward_listed(rows, pair_pose, partners)
+                fz = rows.reshape(a * m, z, c)
+            else:
+                for layer in self.agent:
+                    fd = layer(fd, pair_pose, matches.mask, matches.bias)
+                fz = fd.transpose(1, 2)[am].reshape(a * m, z, c)
         fz = self.temporal(fz)
         ft = zone_gru(self.gru2, fz, fm_rows, self.steps_per_zone, self.fast)  # F~^{m,t} [A*M, T, C]
         return ft.reshape(a, m, -1, c), matches

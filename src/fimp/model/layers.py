@@ -9,6 +9,7 @@ zeroed), so no softmax over an empty set can produce NaN.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -22,6 +23,7 @@ __all__ = [
     "SelfAttentionBlock",
     "CrossAttentionBlock",
     "PairAttentionBlock",
+    "PartnerList",
 ]
 
 
@@ -115,6 +117,12 @@ class FeedForward(nn.Module):
         return self.net(x)
 
 
+def _head_indicator(dim: int, heads: int, like: torch.Tensor) -> torch.Tensor:
+    """[dim, heads] float: 1 where channel c belongs to head h (channels split as in _split_heads)."""
+    d = dim // heads
+    return torch.eye(heads, dtype=like.dtype, device=like.device).repeat_interleave(d, dim=0)
+
+
 def _split_heads(x: torch.Tensor, heads: int) -> torch.Tensor:
     """[..., S, C] -> [..., heads, S, C / heads]."""
     *lead, s, c = x.shape
@@ -132,6 +140,22 @@ def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tenso
     return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
 
 
+def _short_attention(qkv: torch.Tensor, heads: int) -> torch.Tensor:
+    """Unmasked multi-head attention over short sequences from a fused projection [R, S, 3C].
+
+    Fast path under autograd (the Z zones): all (i, j) channel products in one [R, S, S, C]
+    tensor, summed per head with a 0/1 [C, heads] matrix, so no head split / merge copies and no
+    tiny batched matmuls (both slow on CPU for S = 5). Returns [R, S, C], heads merged.
+    """
+    r, s, c3 = qkv.shape
+    c = c3 // 3
+    q, k, v = qkv.split(c, dim=-1)
+    ind = _head_indicator(c, heads, qkv)
+    logits = ((q[:, :, None, :] * k[:, None, :, :]).reshape(-1, c) @ ind).view(r, s, s, heads)
+    att = torch.softmax(logits * (1.0 / math.sqrt(c // heads)), dim=2)  # over the keys j
+    return ((att.reshape(-1, heads) @ ind.t()).view(r, s, s, c) * v[:, None, :, :]).sum(2)
+
+
 class SelfAttentionBlock(nn.Module):
     """Pre-norm transformer layer over sequences [R, S, C] with an optional key mask [R, S].
 
@@ -139,8 +163,9 @@ class SelfAttentionBlock(nn.Module):
     (broadcastable to [R, S, C]) is added to the layer input, in every layer. Every sequence
     must keep at least one attendable key (the motion encoder's token always is).
 
-    Fast path (``fast``): unmasked attention under autograd uses plain matmuls on one contiguous
-    q/k/v copy (their backward is faster on CPU than the fused kernel's); same function.
+    Fast path (``fast``): unmasked attention under autograd uses :func:`_short_attention` (its
+    backward is faster on CPU than the fused kernel's for the Z zones), else one contiguous
+    q/k/v copy for the fused kernel; same function.
     """
 
     def __init__(self, dim: int, heads: int, ffn_ratio: int, dropout: float) -> None:
@@ -158,18 +183,16 @@ class SelfAttentionBlock(nn.Module):
         if pos is not None:
             x = x + pos
         r, n, c = x.shape
-        qkv = self.qkv(self.norm1(x)).reshape(r, n, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)
-        mask = None if key_mask is None else key_mask[:, None, None, :]
-        if self.fast:
-            qkv = qkv.contiguous()  # the fused kernel is much slower on strided views
-            q, k, v = qkv[0], qkv[1], qkv[2]
-            if key_mask is None and torch.is_grad_enabled():
-                a = torch.softmax((q @ k.transpose(-1, -2)) * (1.0 / math.sqrt(q.shape[-1])), dim=-1) @ v
-            else:
-                a = _attend(q, k, v, mask)
+        h = self.heads
+        if self.fast and key_mask is None and torch.is_grad_enabled():
+            o = _short_attention(self.qkv(self.norm1(x)), h)
         else:
-            a = _attend(qkv[0], qkv[1], qkv[2], mask)
-        x = x + self.drop(self.out(_merge_heads(a)))
+            qkv = self.qkv(self.norm1(x)).reshape(r, n, 3, h, c // h).permute(2, 0, 3, 1, 4)
+            if self.fast:
+                qkv = qkv.contiguous()  # the fused kernel is much slower on strided views
+            mask = None if key_mask is None else key_mask[:, None, None, :]
+            o = _merge_heads(_attend(qkv[0], qkv[1], qkv[2], mask))
+        x = x + self.drop(self.out(o))
         return x + self.drop(self.ffn(self.norm2(x)))
 
 
@@ -314,3 +337,54 @@ class PairAttentionBlock(nn.Module):
         att = torch.softmax(logits.masked_fill(~allowed[:, :, None], float("-inf")), dim=-1)
         msg = att @ vs + torch.einsum("bghij,bijhd->bghid", att, vr)  # [B, G, h, N, d]
         return _merge_heads(msg)
+
+    def forward_listed(self, x: torch.Tensor, rel: torch.Tensor, partners: PartnerList) -> torch.Tensor:
+        """Fast path over partner lists: the same block for rows [R, C] of real agents.
+
+        ``x`` holds one row per (real agent i, group g); ``partners`` lists the k partners of
+        every row (:class:`PartnerList`). K/V of pair (i, j) = per-row term of j + per-pair term
+        of (i, j) (MLP last layers folded in, as in the dense fast path), gathered for the k
+        listed partners only, so cost and memory grow with R * k instead of B * G * N * N, and
+        padded agent slots cost nothing. Rows without partners are returned unchanged.
+        """
+        r, c = x.shape
+        h, d = self.heads, c // self.heads
+        k = partners.valid.shape[1]
+        q = self.q(self.norm_q(x))  # [R, C]
+        w, src_out, rel_out = self.kv.weight, self.src.net[-1], self.rel.net[-1]
+        kv_src = F.linear(self.src.net[:-1](x), w @ src_out.weight, w @ src_out.bias + self.kv.bias)  # [R, 2C]
+        rel_h = self.rel.net[:-1](rel).reshape(-1, rel_out.in_features)  # [B * N * N, C]
+        kv_rel = F.linear(rel_h, w @ rel_out.weight, w @ rel_out.bias)  # [B * N * N, 2C]
+        kv = kv_src.index_select(0, partners.src_rows) + kv_rel.index_select(0, partners.rel_rows)
+        keys, vals = kv.view(r, k, 2 * c).split(c, dim=-1)  # [R, k, C] each
+        # per-head dot products q_h . k_h: channel products summed per head by one [C, h] 0/1 matrix
+        heads = _head_indicator(c, h, x)
+        logits = ((keys * q[:, None, :]).view(r * k, c) @ heads).view(r, k, h) * (1.0 / math.sqrt(d))
+        if partners.bias is not None:
+            logits = logits + partners.bias[..., None]
+        att = torch.softmax(logits.masked_fill(~partners.keep[..., None], float("-inf")), dim=1)  # [R, k, h]
+        msg = ((att.view(r * k, h) @ heads.t()).view(r, k, c) * vals).sum(1)  # each channel weighted by its head
+        y = x + self.drop(self.out(msg))
+        y = y + self.drop(self.ffn(self.norm2(y)))
+        return torch.where(partners.has[:, None], y, x)
+
+
+@dataclass(eq=False)
+class PartnerList:
+    """Partners of every row (real agent i, group g) for :meth:`PairAttentionBlock.forward_listed`.
+
+    Attributes:
+        src_rows: long [R * k], row of partner j (same group) in the [R, C] row table.
+        rel_rows: long [R * k], row of the pair (i, j) in the flattened [B * N * N] pair table.
+        valid: bool [R, k], the slot holds a partner.
+        keep: bool [R, k], slot attended (the valid partners; every slot for rows without any).
+        has: bool [R], the row has at least one partner.
+        bias: [R, k] additive logit bias of every listed pair, or None.
+    """
+
+    src_rows: torch.Tensor
+    rel_rows: torch.Tensor
+    valid: torch.Tensor
+    keep: torch.Tensor
+    has: torch.Tensor
+    bias: torch.Tensor | None = None

@@ -22,9 +22,9 @@ from torch import nn
 from fimp.data.features import Batch
 from fimp.data.geometry import agent_neighbours, agent_pairs, relative_poses
 from fimp.model.config import FIMPConfig
-from fimp.model.layers import MLP
+from fimp.model.layers import MLP, PartnerList
 
-__all__ = ["Matches", "FutureMatching", "candidate_mask", "pairwise_affinity", "select_topk"]
+__all__ = ["Matches", "FutureMatching", "candidate_mask", "pairwise_affinity", "select_topk", "partner_list"]
 
 
 def candidate_mask(agent_mask: torch.Tensor) -> torch.Tensor:
@@ -113,8 +113,44 @@ class FutureMatching(nn.Module):
         rows = torch.arange(am.shape[0], device=am.device)
         p_a, th_a = p[rows, ref], th[rows, ref]  # [B, N, 2], [B, N]
         pose = torch.cat([p_a, torch.cos(th_a)[..., None], torch.sin(th_a)[..., None]], -1)
-        fa = self.feat(fz) + self.pose(pose)[:, None]  # [B, G, N, C]
+        fa = self.feat(fz) + self.pose(pose)[:, None]  # [B, G, N, C] (padded rows are never candidates)
         aff = pairwise_affinity(fa)
         mask, idx = select_topk(aff, allowed, k)
         bias = aff * self.log_scale.exp() if hasattr(self, "log_scale") else None
         return Matches(mask, bias, idx, aff)
+
+
+def partner_list(matches: Matches, agent_mask: torch.Tensor, groups: int) -> PartnerList:
+    """The top-k partners of ``matches`` as lists per row (real agent a, group g), row a * G + g.
+
+    For the fast path of future agent-agent interaction (``PairAttentionBlock.forward_listed``):
+    row tables hold the real agents in ``agent_mask`` order, pair tables the dense [B, N, N]
+    pairs. Needs ``matches.index`` (affinity and nearest matching).
+    """
+    am = agent_mask
+    b, n = am.shape
+    idx = matches.index.expand(b, groups, n, -1)  # [B, G, N, k]
+    k = idx.shape[-1]
+    dev = am.device
+    slots = idx.transpose(1, 2)[am]  # [A, G, k] partner slot j of every real agent (-1 = none)
+    a = slots.shape[0]
+    valid = slots >= 0
+    j = slots.clamp_min(0)
+    scene, slot = am.nonzero(as_tuple=True)  # [A] scene and slot of every real agent
+    flat = torch.zeros(b, n, dtype=torch.long, device=dev)
+    flat[am] = torch.arange(a, device=dev)
+    src_rows = flat[scene[:, None, None], j] * groups + torch.arange(groups, device=dev)[None, :, None]
+    rel_rows = (scene[:, None, None] * n + slot[:, None, None]) * n + j
+    has = valid.any(-1)  # [A, G]
+    keep = valid | ~has[..., None]
+    bias = None
+    if matches.bias is not None:
+        bias = matches.bias.transpose(1, 2)[am].gather(-1, j).reshape(a * groups, k)  # [A * G, k]
+    return PartnerList(
+        src_rows=src_rows.reshape(-1),
+        rel_rows=rel_rows.reshape(-1),
+        valid=valid.reshape(a * groups, k),
+        keep=keep.reshape(a * groups, k),
+        has=has.reshape(-1),
+        bias=bias,
+    )
