@@ -6,6 +6,13 @@ benchmarks/results/latency.md (a short table against the HiVT reference targets)
     python benchmarks/latency.py                 # full sweep (several minutes on one core)
     python benchmarks/latency.py --quick         # latency only, no training steps
     python benchmarks/latency.py --threads 1     # only the 1-thread rows
+    python benchmarks/latency.py --baseline /tmp/base75/src   # this code vs another checkout
+
+``--baseline SRC`` (the ``src`` folder of another checkout, e.g. ``git worktree add /tmp/base75
+75cbeaf``) times batch-1 forward passes of the paper preset at 30 / 400, 50 / 800, 100 / 2000,
+200 / 2000 and 400 / 2000 agents / lane segments, this code and the baseline back to back, plus a
+per-module breakdown of the forward CPU time, into ``latency_vs_baseline.json`` and a section of
+``latency.md``.
 
 Every configuration runs in its own process, so the peak memory (max RSS) is its own.
 Targets (1 thread, this machine kind, HiVT official code at the same sizes): paper preset
@@ -25,6 +32,23 @@ import time
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
+HERE_SRC = Path(__file__).resolve().parents[1] / "src"
+SECTION = "<!-- latency vs baseline (benchmarks/latency.py --baseline) -->"
+#: module groups of the breakdown: (label, module names in this layout, names in the flat format-1 layout)
+MODULES = [
+    ("lane gathering + Eq. 7 embedding", ["lanes"], ["lane_encoder"]),
+    ("motion encoder", ["history.motion"], ["encoder"]),
+    ("history agent-lane", ["history.lane"], ["history_lane"]),
+    ("history agent-agent", ["history.agent"], ["history_agent"]),
+    ("multi-head projection", ["future.projection"], ["projection"]),
+    ("future agent-lane", ["future.lane"], ["future_lane"]),
+    ("GRU_1", ["future.gru1"], ["gru1"]),
+    ("matching (Eq. 12, top-k)", ["future.matching"], []),
+    ("future agent-agent (3 layers, M*Z groups)", ["future.agent"], ["future_agent"]),
+    ("temporal attention", ["future.temporal"], ["temporal"]),
+    ("GRU_2", ["future.gru2"], ["gru2"]),
+    ("head + confidence", ["head"], ["head", "confidence"]),
+]
 TARGETS = {"paper": (110.0, 13000.0), "small": (55.0, 5000.0)}  # (ms per scene, ms per train step)
 
 
@@ -36,7 +60,119 @@ def _bench(args: list[str], timeout: float) -> dict:
         return json.loads(out.read_text())
 
 
+def breakdown_worker(agents: int, lanes: int, runs: int) -> dict:
+    """Per-module forward CPU ms at batch 1 (paper preset, no grad) of the code on sys.path."""
+    import torch
+
+    from fimp.data.features import collate, scene_to_features
+    from fimp.data.synthetic import make_synthetic_scene
+    from fimp.model import FIMP, FIMPConfig
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    cfg = FIMPConfig.preset("paper")
+    try:
+        model = FIMP(cfg, fast_path=True)
+    except TypeError:  # code of before the fast-path switch
+        model = FIMP(cfg)
+    model.eval()
+    batch = collate([scene_to_features(make_synthetic_scene(num_agents=agents, num_lanes=lanes, seed=0))])
+    mods = dict(model.named_modules())
+    spent: dict[str, float] = {}
+    started: dict[str, float] = {}
+
+    def hook(label: str, name: str, module: torch.nn.Module) -> None:
+        module.register_forward_pre_hook(lambda *_: started.__setitem__(name, time.process_time()))
+        module.register_forward_hook(lambda *_: spent.__setitem__(label, spent.get(label, 0.0) + time.process_time() - started[name]))
+
+    for label, new, old in MODULES:
+        for name in new if "history" in mods or "future" in mods else old:
+            if name not in mods:
+                continue
+            targets = list(mods[name]) if isinstance(mods[name], torch.nn.ModuleList) else [mods[name]]
+            for k, m in enumerate(targets):
+                hook(label, f"{name}.{k}", m)
+    with torch.no_grad():
+        for _ in range(2):
+            model(batch)
+        spent.clear()
+        t0 = time.process_time()
+        for _ in range(runs):
+            model(batch)
+        total = (time.process_time() - t0) / runs * 1000.0
+    parts = {k: v / runs * 1000.0 for k, v in spent.items()}
+    parts["other (GRU_1 / GRU_2 loops without autograd, glue, pair geometry, outputs)"] = total - sum(parts.values())
+    return {"agents": agents, "lanes": lanes, "total_cpu_ms": total, "modules_cpu_ms": parts}
+
+
+def _sub(src: Path, args: list[str], timeout: float) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(src), OMP_NUM_THREADS="1")
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "r.json"
+        subprocess.run([sys.executable, *args, "--json", str(out)], check=True, timeout=timeout, env=env)
+        return json.loads(out.read_text())
+
+
+def compare(baseline: Path, label: str, out_dir: Path, runs: int) -> int:
+    """This code vs ``baseline``, back to back (see the module docstring)."""
+    sizes = [(30, 400), (50, 800), (100, 2000), (200, 2000), (400, 2000)]
+    rows = []
+    for agents, lanes in sizes:
+        cli = ["-m", "fimp", "bench", "--preset", "paper", "--agents", str(agents), "--lanes", str(lanes), "--batch", "1",
+               "--threads", "1", "--runs", str(runs if agents < 400 else max(3, runs // 3)), "--quiet"]
+        base = _sub(baseline, cli, 3600)
+        cur = _sub(HERE_SRC, cli, 3600)
+        rows.append({"agents": agents, "lanes": lanes, "baseline": base, "current": cur})
+        print(f"{agents:4d} agents / {lanes:4d} lanes: baseline {base['latency_ms']['median']:8.1f} ms "
+              f"(cpu {base['latency_cpu_ms']['median']:.1f}), this {cur['latency_ms']['median']:8.1f} ms "
+              f"(cpu {cur['latency_cpu_ms']['median']:.1f})", flush=True)
+    parts = []
+    for agents, lanes in [(30, 400), (200, 2000)]:
+        w = [str(Path(__file__).resolve()), "--breakdown-worker", str(agents), str(lanes), str(runs)]
+        parts.append({"baseline": _sub(baseline, w, 3600), "current": _sub(HERE_SRC, w, 3600)})
+    result = {"baseline": label, "machine": rows[0]["current"]["machine"], "loadavg_end": os.getloadavg(),
+              "rows": rows, "breakdown": parts}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "latency_vs_baseline.json").write_text(json.dumps(result, indent=2) + "\n")
+    lines = [
+        SECTION,
+        f"## This code vs {label} (paper preset, batch 1, 1 thread, back to back)",
+        "",
+        f"Written by `python benchmarks/latency.py --baseline SRC`; machine: {result['machine']}; load average (1 min) at "
+        f"the end {result['loadavg_end'][0]:.1f} (shared machine: the CPU-time columns are the fairer comparison).",
+        "Synthetic AV1-sized scenes (20 + 30 steps, 6 modes), median of the timed calls.",
+        "",
+        "| agents | lanes | baseline ms | this ms | ratio (wall) | baseline CPU ms | this CPU ms | ratio (CPU) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        b, c = r["baseline"], r["current"]
+        lines.append(
+            f"| {r['agents']} | {r['lanes']} | {b['latency_ms']['median']:.1f} | {c['latency_ms']['median']:.1f} | "
+            f"{c['latency_ms']['median'] / b['latency_ms']['median']:.2f}x | {b['latency_cpu_ms']['median']:.1f} | "
+            f"{c['latency_cpu_ms']['median']:.1f} | {c['latency_cpu_ms']['median'] / b['latency_cpu_ms']['median']:.2f}x |"
+        )
+    for p in parts:
+        b, c = p["baseline"], p["current"]
+        lines += ["", f"Forward CPU ms per module at {c['agents']} agents / {c['lanes']} lanes (forward hooks, no grad):", "",
+                  "| module | baseline | this |", "|---|---|---|"]
+        for label in [m[0] for m in MODULES] + ["other (GRU_1 / GRU_2 loops without autograd, glue, pair geometry, outputs)"]:
+            lines.append(f"| {label} | {b['modules_cpu_ms'].get(label, 0.0):.1f} | {c['modules_cpu_ms'].get(label, 0.0):.1f} |")
+        lines.append(f"| total | {b['total_cpu_ms']:.1f} | {c['total_cpu_ms']:.1f} |")
+    section = "\n".join(lines) + "\n"
+    md = out_dir / "latency.md"
+    text = md.read_text() if md.is_file() else ""
+    text = (text.split(SECTION)[0].rstrip() + "\n\n" if SECTION in text or text else "") + section
+    md.write_text(text)
+    print(f"wrote {out_dir / 'latency_vs_baseline.json'} and the section of {md}")
+    return 0
+
+
 def main() -> int:
+    if len(sys.argv) > 1 and sys.argv[1] == "--breakdown-worker":
+        res = breakdown_worker(int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]))
+        Path(sys.argv[sys.argv.index("--json") + 1]).write_text(json.dumps(res))
+        return 0
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--presets", nargs="+", default=["paper", "small"])
     ap.add_argument("--agents", nargs="+", type=int, default=[10, 30, 60])
@@ -46,7 +182,12 @@ def main() -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--quick", action="store_true", help="no training steps")
     ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--baseline", type=Path, help="src folder of a baseline checkout: run the comparison instead")
+    ap.add_argument("--baseline-label", default="commit 75cbeaf")
+    ap.add_argument("--runs", type=int, default=10, help="timed calls per size of the comparison")
     args = ap.parse_args()
+    if args.baseline:
+        return compare(args.baseline, args.baseline_label, args.out, args.runs)
     threads = args.threads or sorted({1, os.cpu_count() or 1})
     rows = []
     t_start = time.time()
@@ -116,7 +257,10 @@ def main() -> int:
         "mmap/trim thresholds raised (fimp.commands.bench.tune_glibc_malloc), which removes the page",
         "faults of re-allocating large activations every training step.",
     ]
-    (args.out / "latency.md").write_text("\n".join(lines) + "\n")
+    md = args.out / "latency.md"
+    kept = md.read_text().split(SECTION, 1) if md.is_file() else [""]
+    tail = "\n" + SECTION + kept[1] if len(kept) > 1 else ""
+    md.write_text("\n".join(lines) + "\n" + tail)
     print(f"wrote {args.out / 'latency.json'} and {args.out / 'latency.md'}")
     return 0
 

@@ -146,6 +146,10 @@ class FimpLightningModule(L.LightningModule):
         super().__init__()
         self.model_config = dict(model_config)
         self.model = (model_factory or build_model)(self.model_config)
+        if hasattr(self.model, "set_fast_path"):
+            # every run trains on the fast path (same function), also with a custom factory, so a
+            # resumed run continues exactly as an uninterrupted one
+            self.model.set_fast_path(True)
         self.optim_cfg = {"lr": 5e-4, "weight_decay": 1e-4, "betas": [0.9, 0.999], "eta_min": 0.0, "warmup_steps": 0}
         self.optim_cfg.update(optim or {})
         self.optim_cfg.pop("grad_clip", None)
