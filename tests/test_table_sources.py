@@ -205,6 +205,17 @@ def test_ethucy_test_splits_match_the_protocol_table(tmp_path: Path) -> None:
             ade += err.mean(1).sum()
             fde += err[:, -1].sum()
         assert round(ade / scored, 3) == cv_ade and round(fde / scored, 3) == cv_fde
+    # the other folds straight from the source (same code path as the workers)
+    for fold, (windows, scored, cv_ade, cv_fde) in {"hotel": (445, 1197, 0.319, 0.614), "univ": (947, 24334, 0.524, 1.165),
+                                                    "zara2": (998, 5910, 0.324, 0.724)}.items():
+        src = sources.get("ethucy")
+        scenes = [sc for f in src.list_files(ETH / fold, "test", {}) for sc in src.load(f, {})]
+        p = [s.agents.position[s.agents.is_scored] for s in scenes]
+        p = np.concatenate(p)
+        v = p[:, 7] - p[:, 6]
+        err = np.linalg.norm(p[:, 7:8] + v[:, None] * np.arange(1, 13)[None, :, None] - p[:, 8:], axis=-1)
+        assert (len(scenes), len(p)) == (windows, scored), fold
+        assert (round(err.mean(1).mean(), 3), round(err[:, -1].mean(), 3)) == (cv_ade, cv_fde), fold
     first = SceneCache(tmp_path / "eth")[0]
     assert first.scene_id == "biwi_eth:800" and first.agents.track_id.tolist() == ["1", "2", "3", "4", "5", "6"]
     d = inspect_path(ETH / "eth" / "test")

@@ -294,7 +294,7 @@ class Scene:
                 f"scene {sid}: has {self.num_future} future steps but the config expects {num_future}"
             )
         if self.num_history < MIN_HISTORY_STEPS or self.num_future < 1:
-            raise SceneError(f"scene {sid}: needs >= 2 history and >= 1 future step, got {self.num_history}/{self.num_future}")
+            raise SceneError(f"scene {sid}: needs >= {MIN_HISTORY_STEPS} history and >= 1 future step, got {self.num_history}/{self.num_future}")
         if not (np.isfinite(self.dt) and self.dt > 0):
             raise SceneError(f"scene {sid}: step duration dt must be positive, got {self.dt}")
         if n == 0:
