@@ -193,10 +193,10 @@ def _test_sizes(d: dict) -> str:
             f"with more than k + 1 = {d['test_k'] + 1}, where top-k has to choose)")
 
 
-def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) -> str:  # noqa: C901
-    """The generated part of docs/results.md."""
-    v, b, d = summary["variants"], summary["budget"], summary.get("data", {})
-    lines = [BEGIN, ""]
+def _intro(summary: dict) -> list[str]:
+    """Machine, budget, data, seeds and what the metrics mean."""
+    b, d = summary["budget"], summary.get("data", {})
+    lines: list[str] = []
     sc = d.get("scenes") or {}
     budget_txt = (f"{b['steps']} optimiser steps" if b["mode"] == "steps" else f"{b['minutes']} minutes (per-variant steps from a 10-step probe)")
     lines += [
@@ -215,6 +215,12 @@ def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) ->
         "(real data, C = 128, 64 epochs): only the *direction* of the differences is comparable, not the values.",
         "",
     ]
+    return lines
+
+
+def _training(summary: dict) -> list[str]:
+    """Training wall time and end-of-budget loss per variant."""
+    lines: list[str] = []
     if summary.get("train"):
         tr = []
         for name, seeds in summary["train"].items():
@@ -233,6 +239,12 @@ def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) ->
         if tl:
             lines += ["Training loss at the end of the budget (mean of the last 4 logged single-batch values, all "
                       "seeds; noisy): " + "; ".join(tl) + ".", ""]
+    return lines
+
+
+def _headlines(summary: dict) -> list[str]:
+    """FIMP (and FIMP + auxiliary loss) vs no future interaction against the goal."""
+    lines: list[str] = []
     for name, title in (("fimp", "full FIMP"), ("fimp_aux", "full FIMP + auxiliary affinity loss")):
         h = headline(summary, name)
         if h is None and name != "fimp":
@@ -261,6 +273,12 @@ def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) ->
                 f"world minFDE₆ {_f(f['world_minFDE_6'])} vs {_f(nb['world_minFDE_6'])}.")
         lines += ["", f"**Goal (≥ 5% lower minFDE and ≥ 30% lower overlap rate, beyond the seed spread): "
                       f"{'MET' if h['goal_met'] else 'NOT MET'}** with {min(h['seeds'])} seed(s).", ""]
+    return lines
+
+
+def _tables(v: dict) -> list[str]:
+    """The core comparison and the paper's Tables I-III."""
+    lines: list[str] = []
     lines += ["## Core comparison", "", _header()]
     for name in CORE:
         lines.append(_row(VARIANTS[name].label, name, v, VARIANTS[name].paper, True))
@@ -276,90 +294,110 @@ def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) ->
     if missing:
         lines += [f"Rows marked *not run* need `--tables all` (a GPU machine or a few hours of CPU): "
                   f"{', '.join(sorted(set(missing)))}.", ""]
+    return lines
+
+
+def _topk(summary: dict, analysis: dict) -> list[str]:
+    """The top-k hit-rate section."""
+    lines: list[str] = []
+    hr = analysis.get("hit_rate", {})
+    lines += ["## Top-k analysis: are the affinity partners the agents that are near in the future?", ""]
+    if "k" in hr:
+        lines += [
+            f"For every predicted agent i, zone z and the last step t_z of that zone, G = the k = {hr['k']} other "
+            "agents nearest to i in the **ground-truth** positions at t_z (among agents with ground truth there). "
+            "Hit rate of a selection S = |S ∩ G| / |S| (S restricted to agents with ground truth at t_z). "
+            f"Only agents with more than k candidates are judged ({hr['agents_judged']} agent-zone pairs; "
+            f"{100 * analysis['agents_per_scene']['share_scenes_with_more_than_k_plus_1']:.0f}% of test scenes have "
+            f"more than k + 1 agents, median {analysis['agents_per_scene']['p50']:.0f} agents per scene). "
+            f"Checkpoint: `{Path(analysis['checkpoint']).parent.name}`.",
+            "",
+            "| selection | hit rate (mean) | zone 1 … zone Z |",
+            "|---|---|---|",
+        ]
+        lines += _hit_rows(hr)
+        hra = (summary.get("analysis_aux") or {}).get("hit_rate", {})
+        if "affinity_topk_best_mode" in hra:
+            lines += _hit_rows(hra, only=("affinity_topk_best_mode", "affinity_topk_all_modes",
+                                          "focal_affinity_topk_best_mode", "recall3_affinity_topk_best_mode"),
+                               prefix="`fimp_aux` (auxiliary affinity loss): ")
+        ex = summary.get("analysis_extra") or {}
+        if ex:
+            lines += ["", f"Trained seeds vs an untrained FIMP ({ex.get('note', '')}):", "",
+                      "| model | affinity top-k hit rate | nearest-k hit rate | random | recall of 3 GT-nearest: affinity | nearest-k |",
+                      "|---|---|---|---|---|---|"]
+            for name, e in ex.items():
+                if isinstance(e, dict):
+                    lines.append(f"| `{name}` | {_f(e['affinity_topk_best_mode'])} | {_f(e['nearest_k_current_distance'])} | "
+                                 f"{_f(e['random_k'])} | {_f(e['recall3_affinity_topk_best_mode'])} | "
+                                 f"{_f(e['recall3_nearest_k_current_distance'])} |")
+        e = hr["affinity_overlap_with_nearest_k"]
+        lines += ["", f"Share of the affinity top-k that is also in the nearest-k-by-current-distance set: "
+                      f"{_f(e['mean'])} (per zone {' / '.join(_f(x) for x in e['per_zone'])}).", ""]
+    else:
+        lines += [hr.get("note", "not computed"), ""]
+    return lines
+
+
+def _comparison(summary: dict, analysis: dict, figures: list[str]) -> list[str]:
+    """Where future interaction changes the prediction most: change, paired table, travel, figures."""
+    lines: list[str] = []
+    if figures and analysis.get("most_changed"):
+        ch = analysis.get("change_m", {})
+        fl = analysis.get("overlap_flips", {})
+        lines += [
+            "## Where future interaction changes the prediction most",
+            "",
+            "The 3 test scenes (with at least 4 predicted agents) where the two models' predicted endpoint sets "
+            "differ most (symmetric Chamfer distance between the 6 endpoints of each model, mean over the "
+            "predicted agents): left *before* (`no_future_interaction`), right *after* "
+            "(full FIMP, purple = the affinity top-k partners of the focal agent's most probable mode in the last "
+            f"zone). Over the whole test split the mean change is {_f(ch.get('mean'), 2)} m (median "
+            f"{_f(ch.get('p50'), 2)} m); FIMP removes the overlap of the most probable world in {fl.get('removed', 0)} "
+            f"scenes and adds one in {fl.get('added', 0)}. Drawn with `fimp.viz.plot_scene` (the `fimp viz` plot).",
+            "",
+        ]
+        pr = analysis.get("paired")
+        if pr:
+            lines += ["Scene-paired on the same test scenes (seed-0 checkpoints; difference = before − FIMP, "
+                      "> 0 means FIMP is better; ± one standard error over scenes):", "",
+                      "| scenes | n | focal minFDE₆ before | FIMP | difference | FIMP better in | overlap before | FIMP |",
+                      "|---|---|---|---|---|---|---|---|"]
+            for label, e in [("all", pr["all"]), *pr["by_agents"].items()]:
+                if not e["scenes"]:
+                    continue
+                lines.append(f"| {label} | {e['scenes']} | {_f(e['before_minFDE_6'])} | {_f(e['fimp_minFDE_6'])} | "
+                             f"{_f(e['diff_mean'])} ± {_f(e['diff_se'])} | {100 * e['share_fimp_better']:.0f}% | "
+                             f"{_f(e['before_overlap_rate'])} | {_f(e['fimp_overlap_rate'])} |")
+            pa = (summary.get("analysis_aux") or {}).get("paired")
+            if pa:
+                for label, e in [("all", pa["all"]), *pa["by_agents"].items()]:
+                    if e["scenes"]:
+                        lines.append(f"| {label}, `fimp_aux` instead of FIMP | {e['scenes']} | {_f(e['before_minFDE_6'])} | "
+                                     f"{_f(e['fimp_minFDE_6'])} | {_f(e['diff_mean'])} ± {_f(e['diff_se'])} | "
+                                     f"{100 * e['share_fimp_better']:.0f}% | {_f(e['before_overlap_rate'])} | "
+                                     f"{_f(e['fimp_overlap_rate'])} |")
+            lines.append("")
+        tv = analysis.get("travel_3s_m")
+        if tv:
+            lines += [f"Distance travelled in 3 s by the predicted agents with a full ground truth ({tv['agents']} agents): "
+                      f"ground truth {_f(tv['gt'], 2)} m; most probable mode: before {_f(tv['before_top_mode'], 2)} m, "
+                      f"FIMP {_f(tv['fimp_top_mode'], 2)} m; spread of the 6 endpoints around their mean: before "
+                      f"{_f(tv['before_mode_spread'], 2)} m, FIMP {_f(tv['fimp_mode_spread'], 2)} m.", ""]
+        for name, info in zip(figures, analysis["most_changed"], strict=False):
+            lines += [f"![scene {info['scene_id']}](figures/{name})", "",
+                      f"*{info['scene_id']}: focal minFDE₆ {info['before_minFDE_6']:.2f} → {info['fimp_minFDE_6']:.2f} m, "
+                      f"overlap {'yes' if info['before_overlap'] else 'no'} → {'yes' if info['fimp_overlap'] else 'no'}, "
+                      f"{info['agents']} predicted agents.*", ""]
+    return lines
+
+
+def render_markdown(summary: dict, analysis: dict | None, figures: list[str]) -> str:
+    """The generated part of docs/results.md."""
+    lines = [BEGIN, "", *_intro(summary), *_training(summary), *_headlines(summary), *_tables(summary["variants"])]
     if analysis:
-        hr = analysis.get("hit_rate", {})
-        lines += ["## Top-k analysis: are the affinity partners the agents that are near in the future?", ""]
-        if "k" in hr:
-            lines += [
-                f"For every predicted agent i, zone z and the last step t_z of that zone, G = the k = {hr['k']} other "
-                "agents nearest to i in the **ground-truth** positions at t_z (among agents with ground truth there). "
-                "Hit rate of a selection S = |S ∩ G| / |S| (S restricted to agents with ground truth at t_z). "
-                f"Only agents with more than k candidates are judged ({hr['agents_judged']} agent-zone pairs; "
-                f"{100 * analysis['agents_per_scene']['share_scenes_with_more_than_k_plus_1']:.0f}% of test scenes have "
-                f"more than k + 1 agents, median {analysis['agents_per_scene']['p50']:.0f} agents per scene). "
-                f"Checkpoint: `{Path(analysis['checkpoint']).parent.name}`.",
-                "",
-                "| selection | hit rate (mean) | zone 1 … zone Z |",
-                "|---|---|---|",
-            ]
-            lines += _hit_rows(hr)
-            hra = (summary.get("analysis_aux") or {}).get("hit_rate", {})
-            if "affinity_topk_best_mode" in hra:
-                lines += _hit_rows(hra, only=("affinity_topk_best_mode", "affinity_topk_all_modes",
-                                              "focal_affinity_topk_best_mode", "recall3_affinity_topk_best_mode"),
-                                   prefix="`fimp_aux` (auxiliary affinity loss): ")
-            ex = summary.get("analysis_extra") or {}
-            if ex:
-                lines += ["", f"Trained seeds vs an untrained FIMP ({ex.get('note', '')}):", "",
-                          "| model | affinity top-k hit rate | nearest-k hit rate | random | recall of 3 GT-nearest: affinity | nearest-k |",
-                          "|---|---|---|---|---|---|"]
-                for name, e in ex.items():
-                    if isinstance(e, dict):
-                        lines.append(f"| `{name}` | {_f(e['affinity_topk_best_mode'])} | {_f(e['nearest_k_current_distance'])} | "
-                                     f"{_f(e['random_k'])} | {_f(e['recall3_affinity_topk_best_mode'])} | "
-                                     f"{_f(e['recall3_nearest_k_current_distance'])} |")
-            e = hr["affinity_overlap_with_nearest_k"]
-            lines += ["", f"Share of the affinity top-k that is also in the nearest-k-by-current-distance set: "
-                          f"{_f(e['mean'])} (per zone {' / '.join(_f(x) for x in e['per_zone'])}).", ""]
-        else:
-            lines += [hr.get("note", "not computed"), ""]
-        if figures and analysis.get("most_changed"):
-            ch = analysis.get("change_m", {})
-            fl = analysis.get("overlap_flips", {})
-            lines += [
-                "## Where future interaction changes the prediction most",
-                "",
-                "The 3 test scenes (with at least 4 predicted agents) where the two models' predicted endpoint sets "
-                "differ most (symmetric Chamfer distance between the 6 endpoints of each model, mean over the "
-                "predicted agents): left *before* (`no_future_interaction`), right *after* "
-                "(full FIMP, purple = the affinity top-k partners of the focal agent's most probable mode in the last "
-                f"zone). Over the whole test split the mean change is {_f(ch.get('mean'), 2)} m (median "
-                f"{_f(ch.get('p50'), 2)} m); FIMP removes the overlap of the most probable world in {fl.get('removed', 0)} "
-                f"scenes and adds one in {fl.get('added', 0)}. Drawn with `fimp.viz.plot_scene` (the `fimp viz` plot).",
-                "",
-            ]
-            pr = analysis.get("paired")
-            if pr:
-                lines += ["Scene-paired on the same test scenes (seed-0 checkpoints; difference = before − FIMP, "
-                          "> 0 means FIMP is better; ± one standard error over scenes):", "",
-                          "| scenes | n | focal minFDE₆ before | FIMP | difference | FIMP better in | overlap before | FIMP |",
-                          "|---|---|---|---|---|---|---|---|"]
-                for label, e in [("all", pr["all"]), *pr["by_agents"].items()]:
-                    if not e["scenes"]:
-                        continue
-                    lines.append(f"| {label} | {e['scenes']} | {_f(e['before_minFDE_6'])} | {_f(e['fimp_minFDE_6'])} | "
-                                 f"{_f(e['diff_mean'])} ± {_f(e['diff_se'])} | {100 * e['share_fimp_better']:.0f}% | "
-                                 f"{_f(e['before_overlap_rate'])} | {_f(e['fimp_overlap_rate'])} |")
-                pa = (summary.get("analysis_aux") or {}).get("paired")
-                if pa:
-                    for label, e in [("all", pa["all"]), *pa["by_agents"].items()]:
-                        if e["scenes"]:
-                            lines.append(f"| {label}, `fimp_aux` instead of FIMP | {e['scenes']} | {_f(e['before_minFDE_6'])} | "
-                                         f"{_f(e['fimp_minFDE_6'])} | {_f(e['diff_mean'])} ± {_f(e['diff_se'])} | "
-                                         f"{100 * e['share_fimp_better']:.0f}% | {_f(e['before_overlap_rate'])} | "
-                                         f"{_f(e['fimp_overlap_rate'])} |")
-                lines.append("")
-            tv = analysis.get("travel_3s_m")
-            if tv:
-                lines += [f"Distance travelled in 3 s by the predicted agents with a full ground truth ({tv['agents']} agents): "
-                          f"ground truth {_f(tv['gt'], 2)} m; most probable mode: before {_f(tv['before_top_mode'], 2)} m, "
-                          f"FIMP {_f(tv['fimp_top_mode'], 2)} m; spread of the 6 endpoints around their mean: before "
-                          f"{_f(tv['before_mode_spread'], 2)} m, FIMP {_f(tv['fimp_mode_spread'], 2)} m.", ""]
-            for name, info in zip(figures, analysis["most_changed"], strict=False):
-                lines += [f"![scene {info['scene_id']}](figures/{name})", "",
-                          f"*{info['scene_id']}: focal minFDE₆ {info['before_minFDE_6']:.2f} → {info['fimp_minFDE_6']:.2f} m, "
-                          f"overlap {'yes' if info['before_overlap'] else 'no'} → {'yes' if info['fimp_overlap'] else 'no'}, "
-                          f"{info['agents']} predicted agents.*", ""]
+        lines += _topk(summary, analysis) + _comparison(summary, analysis, figures)
+    b = summary["budget"]
     bud = f"--budget-steps {b['steps']}" if b["mode"] == "steps" else f"--budget-minutes {b['minutes']}"
     lines += [f"Reproduce: `python benchmarks/ablations.py --tables core --seeds {len(summary['seeds'])} {bud}` "
               "(finished jobs are skipped, so `--only V1,V2` runs can add seeds or rows later; per-seed numbers and "
