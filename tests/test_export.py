@@ -233,3 +233,13 @@ def test_export_by_shipped_model_name(tmp_path, monkeypatch):
     rep = json.loads(js.read_text())
     assert out.is_file() and rep["ckpt"] == "sim-av1" and rep["max_abs_diff_m"] <= 1e-3
     assert main(["export", "--ckpt", "sim-av2", "--format", "onnx", "--out", str(tmp_path / "x.onnx")]) == 2
+
+
+def test_export_cli_checks_an_av2_model_on_the_av2_sample_by_default(tmp_path):
+    if not AV2_SAMPLE.is_dir():
+        pytest.skip(f"real AV2 sample scenario not found at {AV2_SAMPLE}")
+    ckpt = write_checkpoint(tiny_model(num_history=50, num_future=60), tmp_path / "av2.ckpt")
+    js = tmp_path / "e.json"
+    assert main(["export", "--ckpt", str(ckpt), "--format", "onnx", "--out", str(tmp_path / "av2.onnx"), "--json", str(js)]) == 0
+    rep = json.loads(js.read_text())
+    assert rep["real_scenes"] == 1 and "av2" in rep["sources"] and rep["max_abs_diff_m"] <= 1e-3

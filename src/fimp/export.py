@@ -172,7 +172,8 @@ def require_onnxruntime():
 
 
 def _trace(model: nn.Module, fmt: str, opset: int) -> bytes:
-    """Trace ``ExportableFIMP(model)`` into ONNX or TorchScript bytes."""
+    """Trace ``ExportableFIMP(model)`` into ONNX or TorchScript bytes, on the model's device
+    (a traced graph keeps the device it was traced on)."""
     if fmt not in EXPORT_FORMATS:
         raise ExportError(f"unknown export format {fmt!r}; choose one of {', '.join(EXPORT_FORMATS)}")
     cfg = getattr(model, "cfg", None)
@@ -181,7 +182,8 @@ def _trace(model: nn.Module, fmt: str, opset: int) -> bytes:
     if model.training:
         raise ExportError("the model is in training mode (dropout would be traced): call model.eval() first")
     wrapper = ExportableFIMP(model).eval()
-    example = tuple(batch_to_inputs(_example_batch(cfg)).values())
+    dev = next(model.parameters()).device
+    example = tuple(batch_to_inputs(_example_batch(cfg).to(dev)).values())
     buf = io.BytesIO()
     with torch.no_grad(), warnings.catch_warnings():
         # tracing warns about every Python int it freezes; the ones left are config constants
@@ -266,13 +268,13 @@ class TorchScriptModel:
 
     backend = "torchscript"
 
-    def __init__(self, source: str | Path | bytes, cfg: Any) -> None:
+    def __init__(self, source: str | Path | bytes, cfg: Any, device: str | torch.device = "cpu") -> None:
         f = io.BytesIO(source) if isinstance(source, bytes) else str(source)
+        self.device = torch.device(device)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)  # torch 2.13 marks torch.jit deprecated
-            self.module = torch.jit.load(f, map_location="cpu").eval()
+            self.module = torch.jit.load(f, map_location=self.device).eval()
         self.cfg = cfg
-        self.device = torch.device("cpu")
         self.output_names = output_names(cfg)
 
     def eval(self) -> TorchScriptModel:
@@ -318,10 +320,9 @@ def compile_backend(model: nn.Module, backend: str, device: str | torch.device =
             raise ExportError(f"the onnxruntime backend runs on the CPU only (asked for device {device})")
         return OnnxRuntimeModel(_trace(model.eval(), "onnx", DEFAULT_OPSET), model.cfg, threads)
     if backend == "torchscript":
-        dev = next(model.parameters()).device
-        traced = TorchScriptModel(_trace(model.eval().cpu(), "torchscript", DEFAULT_OPSET), model.cfg)
-        model.to(dev)
-        return traced.to(device)
+        # traced on the device it will run on (untested on CUDA here: the dev machines have no GPU)
+        model = model.eval().to(device)
+        return TorchScriptModel(_trace(model, "torchscript", DEFAULT_OPSET), model.cfg, device)
     raise ExportError(f"unknown backend {backend!r}; choose torchscript or onnxruntime")
 
 
