@@ -217,3 +217,17 @@ def test_stream_example_replays_a_cached_scene(tmp_path, capsys):
     assert mod.main(["--scene", str(cache), "--ckpt", str(ckpt), "--quiet"]) == 0
     out = capsys.readouterr().out
     assert "50 ticks at 10 Hz" in out and "per tick (update + predict): median" in out
+
+
+def test_stream_runs_on_the_onnxruntime_backend():
+    pytest.importorskip("onnxruntime", reason="needs the optional extra: pip install 'fimp[export]'")
+    scene = make_synthetic_scene(num_agents=6, num_lanes=60, seed=8)
+    torch_pred = tiny_predictor()
+    ort_pred = Predictor(torch_pred.model, torch_pred.meta, backend="onnxruntime")
+    streams = [stream_for(p, scene) for p in (torch_pred, ort_pred)]
+    for k in range(scene.num_history):
+        for s in streams:
+            s.update(k * scene.dt, observations_from_scene(scene, k))
+    a, b = (s.predict() for s in streams)
+    assert a.predicted.any() and np.array_equal(a.predicted, b.predicted)
+    np.testing.assert_allclose(b.trajectories[b.predicted], a.trajectories[a.predicted], atol=1e-3)
