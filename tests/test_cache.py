@@ -200,7 +200,7 @@ def test_lru_is_bounded(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     c = SceneCache(tmp_path, max_shards_in_memory=2)
     reads: list[str] = []
     real = cache_mod.read_shard
-    monkeypatch.setattr(cache_mod, "read_shard", lambda p: reads.append(Path(p).name) or real(p))
+    monkeypatch.setattr(cache_mod, "read_shard", lambda p, **kw: reads.append(Path(p).name) or real(p, **kw))
     for i in (0, 1, 0, 2, 3, 4, 4, 0):
         c[i]
         assert len(c._lru) <= 2

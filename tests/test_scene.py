@@ -98,7 +98,9 @@ def test_focal_needs_two_history_steps_including_current(case: str):
     else:
         s.agents.valid[0, TH - 1] = False  # not observed at the current step
     s.agents.position[~s.agents.valid] = 0.0
-    with pytest.raises(SceneError, match=r"scene scene-xyz: focal track t0 has"):
+    # a focal missing only at the current step is reported as such, not as "has 19 valid history steps"
+    msg = r"focal track t0 has 1 valid history step" if case == "one_step" else r"focal track t0 is not observed at the current step"
+    with pytest.raises(SceneError, match=rf"scene scene-xyz: {msg}"):
         s.validate()
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from fimp import __version__
@@ -48,6 +49,34 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # the reader went away (`fimp data inspect ... | head`): stop quietly, like other tools
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141
+    except Exception as e:
+        if not _is_input_error(e):
+            raise
+        # a bad file that a command did not catch itself: still one line, never a traceback
+        print(f"fimp {args.command}: error: {_one_line(e)}", file=sys.stderr)
+        return 2
+
+
+def _one_line(e: BaseException) -> str:
+    text = " ".join(str(e).split())
+    return text if len(text) <= 2000 else text[:2000] + " ..."
+
+
+def _is_input_error(e: BaseException) -> bool:
+    """Errors that describe bad input data (their message names the file / scene)."""
+    from fimp.data.errors import DataFileError, PrepareError, SceneError
+
+    kinds: list[type] = [DataFileError, PrepareError, SceneError]
+    for module, name in (("fimp.data.cache", "CacheError"), ("fimp.predict", "CheckpointError")):
+        mod = sys.modules.get(module)  # only imported when the command used it
+        if mod is not None:
+            kinds.append(getattr(mod, name))
+    return isinstance(e, tuple(kinds))
 
 
 if __name__ == "__main__":

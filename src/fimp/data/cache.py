@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fimp.data.scene import AGENT_FIELDS, LANE_FIELDS, AgentTracks, LaneSegments, Scene
+from fimp.data.scene import AGENT_FIELDS, LANE_FIELDS, AgentTracks, LaneSegments, Scene, SceneError
 
 __all__ = [
     "FORMAT_VERSION",
@@ -40,6 +40,7 @@ __all__ = [
     "CacheWriter",
     "SceneCache",
     "atomic_write_text",
+    "read_manifest",
 ]
 
 #: bump whenever the meaning or layout of any stored array changes
@@ -125,53 +126,140 @@ def write_shard(path: str | Path, scenes: list[Scene]) -> Path:
     return path
 
 
-def read_shard(path: str | Path) -> list[Scene]:
-    """Read every scene of a shard (exactly as written)."""
-    path = Path(path)
+#: numpy dtype kind of every stored array ("U" text, "b" bool, "i" integer, "f" float)
+_KINDS = {
+    "scene_id": "U", "source": "U", "city": "U", "dt": "f", "num_history": "i", "num_future": "i",
+    "agent_offset": "i", "lane_offset": "i", "polyline_offset": "i",
+    "agents.track_id": "U", "agents.object_type": "i", "agents.is_focal": "b", "agents.is_scored": "b",
+    "agents.is_av": "b", "agents.position": "f", "agents.heading": "f", "agents.heading_valid": "b",
+    "agents.valid": "b", "lanes.start": "f", "lanes.end": "f", "lanes.is_intersection": "b",
+    "lanes.has_traffic_control": "b", "lanes.turn_direction": "i", "lanes.lane_type": "i",
+    "lanes.polyline_index": "i", "lanes.polyline_id": "U",
+}
+_PER_SCENE = ("scene_id", "source", "city", "dt", "num_history", "num_future")
+
+
+def _bad(path: Path, what: str) -> CacheError:
+    return CacheError(f"shard {path} is corrupt: {what}; delete it and rerun the preparation")
+
+
+def _open_npz(path: Path):
     try:
-        z = np.load(path, allow_pickle=False)
+        return np.load(path, allow_pickle=False)
     except FileNotFoundError:
         raise CacheError(f"shard {path} does not exist") from None
-    except Exception as e:  # zipfile / value errors from a truncated file
-        raise CacheError(f"shard {path} is unreadable ({e}); delete it and rerun the preparation") from None
-    with z:
-        if "__format_version__" not in z.files:
-            raise StaleCacheError(f"shard {path} has no format stamp; rebuild the cache")
-        version = int(z["__format_version__"][0])
-        if version != FORMAT_VERSION:
-            raise StaleCacheError(
-                f"shard {path} has cache format {version}, this fimp reads {FORMAT_VERSION}; rebuild the cache"
-            )
-        d = {k: z[k] for k in z.files}
-    ao, lo, po = d["agent_offset"], d["lane_offset"], d["polyline_offset"]
+    except IsADirectoryError:
+        raise CacheError(f"shard {path} is a folder, not a shard file") from None
+    except ValueError as e:
+        if "pickle" in str(e):  # a raw pickle, never loaded
+            raise CacheError(f"shard {path} holds pickled data, which fimp never loads; delete it and rerun "
+                             "the preparation") from None
+        raise CacheError(f"shard {path} is unreadable (not a .npz archive); delete it and rerun the preparation") from None
+    except Exception as e:  # zipfile / OS errors from a truncated or foreign file
+        raise CacheError(f"shard {path} is unreadable ({type(e).__name__}); delete it and rerun the preparation") from None
+
+
+def _load_arrays(path: Path, keys: Iterable[str] | None = None) -> dict[str, np.ndarray]:
+    """The arrays of a shard (all, or ``keys``), after the format stamp check; one-line errors."""
+    z = _open_npz(path)
+    try:
+        with z:
+            if "__format_version__" not in z.files:
+                raise StaleCacheError(f"shard {path} has no format stamp; rebuild the cache")
+            try:
+                version = int(np.asarray(z["__format_version__"]).reshape(-1)[0])
+            except (ValueError, TypeError, IndexError):
+                raise _bad(path, "unreadable format stamp") from None
+            if version != FORMAT_VERSION:
+                raise StaleCacheError(
+                    f"shard {path} has cache format {version}, this fimp reads {FORMAT_VERSION}; rebuild the cache"
+                )
+            want = list(_KINDS) if keys is None else list(keys)
+            missing = [k for k in want if k not in z.files]
+            if missing:
+                raise _bad(path, f"array {missing[0]!r} is missing")
+            d = {}
+            for k in want:
+                try:
+                    d[k] = z[k]
+                except ValueError as e:
+                    if "pickle" in str(e):
+                        raise CacheError(f"shard {path}: array {k!r} holds pickled objects, which fimp never "
+                                         "loads; delete the shard and rerun the preparation") from None
+                    raise _bad(path, f"array {k!r} is unreadable") from None
+                except Exception as e:  # truncated member, bad CRC, ...
+                    raise _bad(path, f"array {k!r} is unreadable ({type(e).__name__})") from None
+    except CacheError:
+        raise
+    except Exception as e:  # closing a broken archive
+        raise _bad(path, type(e).__name__) from None
+    for k, arr in d.items():
+        kind = _KINDS.get(k)
+        if kind is not None and arr.dtype.kind != kind and not (kind == "i" and arr.dtype.kind == "u"):
+            raise _bad(path, f"array {k!r} has dtype {arr.dtype}, expected {dict(U='text', b='bool', i='int', f='float')[kind]}")
+    return d
+
+
+def _check_offsets(path: Path, d: dict[str, np.ndarray], name: str, rows: int, n: int) -> np.ndarray:
+    off = d[name]
+    if off.shape != (n + 1,) or off[0] != 0 or off[-1] != rows or (np.diff(off) < 0).any():
+        raise _bad(path, f"{name} does not split the {rows} rows into {n} scenes")
+    return off
+
+
+def read_shard(path: str | Path, expected: int | None = None) -> list[Scene]:
+    """Read every scene of a shard (exactly as written), checking it on the way.
+
+    Every array must be present with its dtype, the offsets must split the rows into the
+    shard's scenes, and every scene must pass :meth:`Scene.validate`; anything else raises a
+    :class:`CacheError` naming the shard (and scene). ``expected``: the scene count the
+    manifest lists for this shard (a mismatch is an error, never a silently shorter split).
+    """
+    path = Path(path)
+    d = _load_arrays(path)
+    n = len(d["scene_id"])
+    if d["scene_id"].ndim != 1 or any(d[k].shape != (n,) for k in _PER_SCENE):
+        raise _bad(path, "the per-scene arrays have different lengths")
+    if expected is not None and n != expected:
+        raise CacheError(f"shard {path} holds {n} scenes but the manifest lists {expected}; rerun the preparation")
+    na = len(d["agents.track_id"])
+    if any(len(d[f"agents.{k}"]) != na for k in AGENT_FIELDS):
+        raise _bad(path, "the agent arrays have different lengths")
+    nl = len(d["lanes.start"])
+    if any(len(d[f"lanes.{k}"]) != nl for k in LANE_FIELDS):
+        raise _bad(path, "the lane arrays have different lengths")
+    ao = _check_offsets(path, d, "agent_offset", na, n)
+    lo = _check_offsets(path, d, "lane_offset", nl, n)
+    po = _check_offsets(path, d, "polyline_offset", len(d["lanes.polyline_id"]), n)
     scenes = []
-    for i in range(len(d["scene_id"])):
+    for i in range(n):
         a0, a1, l0, l1, p0, p1 = ao[i], ao[i + 1], lo[i], lo[i + 1], po[i], po[i + 1]
         agents = AgentTracks(**{k: d[f"agents.{k}"][a0:a1] for k in AGENT_FIELDS})
         lanes = LaneSegments(
             **{k: d[f"lanes.{k}"][l0:l1] for k in LANE_FIELDS},
             polyline_id=d["lanes.polyline_id"][p0:p1],
         )
-        scenes.append(
-            Scene(
-                scene_id=str(d["scene_id"][i]),
-                source=str(d["source"][i]),
-                city=str(d["city"][i]),
-                dt=float(d["dt"][i]),
-                num_history=int(d["num_history"][i]),
-                num_future=int(d["num_future"][i]),
-                agents=agents,
-                lanes=lanes,
-            )
+        scene = Scene(
+            scene_id=str(d["scene_id"][i]),
+            source=str(d["source"][i]),
+            city=str(d["city"][i]),
+            dt=float(d["dt"][i]),
+            num_history=int(d["num_history"][i]),
+            num_future=int(d["num_future"][i]),
+            agents=agents,
+            lanes=lanes,
         )
+        try:
+            scene.validate()
+        except (SceneError, ValueError, IndexError) as e:
+            raise CacheError(f"shard {path}: {e}; delete the shard and rerun the preparation") from None
+        scenes.append(scene)
     return scenes
 
 
 def _shard_num_scenes(path: Path) -> int:
-    with np.load(path, allow_pickle=False) as z:
-        if "__format_version__" not in z.files or int(z["__format_version__"][0]) != FORMAT_VERSION:
-            raise StaleCacheError(f"shard {path} has another cache format; rebuild the cache")
-        return int(len(z["scene_id"]))
+    d = _load_arrays(path, ["scene_id"])
+    return int(len(d["scene_id"]))
 
 
 class CacheWriter:
@@ -279,6 +367,52 @@ class CacheWriter:
         return manifest
 
 
+def _is_int(v: object) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def read_manifest(man: Path) -> dict:
+    """The checked ``manifest.json`` of a cache: a JSON object of this format with its horizons and
+    a list of shards, each a plain file name inside the cache (never an absolute path or one with
+    ``..``) and a scene count that add up to ``num_scenes``. Raises :class:`CacheError`."""
+    try:
+        m = json.loads(man.read_text())
+    except UnicodeDecodeError:
+        raise CacheError(f"{man} is corrupt (not UTF-8 text); rerun the preparation") from None
+    except json.JSONDecodeError as e:
+        raise CacheError(f"{man} is corrupt ({e}); rerun the preparation") from None
+    except OSError as e:
+        raise CacheError(f"{man} cannot be read ({e.strerror or e})") from None
+    if not isinstance(m, dict) or m.get("format") != _FORMAT_NAME:
+        raise CacheError(f"{man} is not a fimp cache manifest")
+    if m.get("format_version") != FORMAT_VERSION:
+        raise StaleCacheError(
+            f"{man.parent} was written with cache format {m.get('format_version')}, this fimp reads "
+            f"{FORMAT_VERSION}; rerun the preparation to rebuild it"
+        )
+    for key in ("source", "num_history", "num_future", "num_scenes", "shards"):
+        if key not in m:
+            raise CacheError(f"{man} is corrupt: no {key!r} entry; rerun the preparation")
+    if not isinstance(m["source"], str) or not all(_is_int(m[k]) and m[k] >= 1 for k in ("num_history", "num_future")):
+        raise CacheError(f"{man} is corrupt: source must be text and num_history / num_future positive integers")
+    shards = m["shards"]
+    if not isinstance(shards, list):
+        raise CacheError(f"{man} is corrupt: 'shards' must be a list")
+    for k, sh in enumerate(shards):
+        if not isinstance(sh, dict) or not isinstance(sh.get("file"), str) or not _is_int(sh.get("num_scenes")) \
+                or sh["num_scenes"] < 0:
+            raise CacheError(f"{man} is corrupt: shard entry {k} needs a 'file' name and a 'num_scenes' count >= 0")
+        name = sh["file"]
+        if name in ("", ".", "..") or Path(name).name != name or "\\" in name or "\0" in name:
+            raise CacheError(f"{man}: shard entry {k} names {name!r}; a shard must be a file inside the cache "
+                             "folder (no absolute path, no '..', no sub-folder)")
+    total = sum(sh["num_scenes"] for sh in shards)
+    if not _is_int(m["num_scenes"]) or m["num_scenes"] != total:
+        raise CacheError(f"{man} is corrupt: num_scenes is {m['num_scenes']!r} but its shards list {total} scenes; "
+                         "rerun the preparation")
+    return m
+
+
 @dataclass(frozen=True)
 class _Loc:
     shard: int
@@ -303,24 +437,14 @@ class SceneCache:
                 f"{self.root} has no {MANIFEST}: it is not a prepared fimp cache "
                 "(run `fimp data prepare` or `fimp data sim`, or the preparation was interrupted: rerun it)"
             )
-        try:
-            m = json.loads(man.read_text())
-        except json.JSONDecodeError as e:
-            raise CacheError(f"{man} is corrupt ({e}); rerun the preparation") from None
-        if m.get("format") != _FORMAT_NAME:
-            raise CacheError(f"{man} is not a fimp cache manifest")
-        if m.get("format_version") != FORMAT_VERSION:
-            raise StaleCacheError(
-                f"{self.root} was written with cache format {m.get('format_version')}, this fimp reads "
-                f"{FORMAT_VERSION}; rerun the preparation to rebuild it"
-            )
+        m = read_manifest(man)
         self.manifest = m
         self.source: str = m["source"]
         self.num_history: int = int(m["num_history"])
         self.num_future: int = int(m["num_future"])
         self.shard_files = [self.root / s["file"] for s in m["shards"]]
-        counts = [int(s["num_scenes"]) for s in m["shards"]]
-        self._offsets = _offsets(counts)
+        self._counts = [int(s["num_scenes"]) for s in m["shards"]]
+        self._offsets = _offsets(self._counts)
         self._lru: OrderedDict[int, list[Scene]] = OrderedDict()
         self._max = max(1, max_shards_in_memory)
 
@@ -343,7 +467,7 @@ class SceneCache:
         if shard in self._lru:
             self._lru.move_to_end(shard)
             return self._lru[shard]
-        scenes = read_shard(self.shard_files[shard])
+        scenes = read_shard(self.shard_files[shard], expected=self._counts[shard])
         self._lru[shard] = scenes
         while len(self._lru) > self._max:
             self._lru.popitem(last=False)

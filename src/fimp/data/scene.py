@@ -27,10 +27,15 @@ __all__ = [
     "Scene",
     "SceneError",
     "MIN_HISTORY_STEPS",
+    "MAX_ABS_COORDINATE",
 ]
 
 #: an agent needs this many valid history steps (including the current one) to be predicted
 MIN_HISTORY_STEPS = 2
+#: the largest |x| or |y| (metres) a valid agent position or lane point may have. Real maps span
+#: a few tens of km (AV2's UTM-like city frames stay below 1e5 m); beyond 1e6 m a float32 model
+#: input loses centimetre resolution and 1e300 overflows it, so such a scene is refused.
+MAX_ABS_COORDINATE = 1e6
 
 
 class ObjectType(enum.IntEnum):
@@ -312,11 +317,24 @@ class Scene:
         for name in ("track_id", "object_type", "is_focal", "is_scored", "is_av"):
             if getattr(a, name).shape != (n,):
                 raise SceneError(f"scene {sid}: agents.{name} must have shape ({n},)")
+        if a.position.dtype.kind != "f" or a.valid.dtype != bool or a.heading_valid.dtype != bool:
+            raise SceneError(f"scene {sid}: agents.position must be float and agents.valid / heading_valid bool")
         pos_ok = np.isfinite(a.position).all(axis=-1)
         bad = a.valid & ~pos_ok
         if bad.any():
             i, t = np.argwhere(bad)[0]
             raise SceneError(f"scene {sid}: non-finite position for track {a.track_id[i]} at step {t}")
+        far = a.valid & (np.abs(np.where(pos_ok[..., None], a.position, 0.0)) > MAX_ABS_COORDINATE).any(axis=-1)
+        if far.any():
+            i, t = np.argwhere(far)[0]
+            raise SceneError(
+                f"scene {sid}: track {a.track_id[i]} at step {t} is at ({a.position[i, t, 0]:.6g}, "
+                f"{a.position[i, t, 1]:.6g}), outside |x|, |y| <= {MAX_ABS_COORDINATE:.0e} m"
+            )
+        known = np.isin(a.object_type, [int(t) for t in ObjectType])
+        if not known.all():
+            i = int(np.flatnonzero(~known)[0])
+            raise SceneError(f"scene {sid}: track {a.track_id[i]} has unknown object type {int(a.object_type[i])}")
         hbad = a.heading_valid & a.valid & ~np.isfinite(a.heading)
         if hbad.any():
             i, t = np.argwhere(hbad)[0]
@@ -326,10 +344,15 @@ class Scene:
         if a.is_av.sum() > 1:
             raise SceneError(f"scene {sid}: more than one AV track")
         fi = self.focal_index
-        if self.history_counts()[fi] < MIN_HISTORY_STEPS or not a.valid[fi, self.current_step]:
+        if not a.valid[fi, self.current_step]:
+            raise SceneError(
+                f"scene {sid}: focal track {a.track_id[fi]} is not observed at the current step "
+                f"{self.current_step} (the last history step), so it cannot be predicted"
+            )
+        if self.history_counts()[fi] < MIN_HISTORY_STEPS:
             raise SceneError(
                 f"scene {sid}: focal track {a.track_id[fi]} has {int(self.history_counts()[fi])} valid history "
-                f"steps (needs >= {MIN_HISTORY_STEPS}, including the current step {self.current_step})"
+                f"step(s) (needs >= {MIN_HISTORY_STEPS}, including the current step {self.current_step})"
             )
         scored_bad = a.is_scored & ~self.predictable()
         if scored_bad.any():
@@ -346,6 +369,8 @@ class Scene:
                 raise SceneError(f"scene {sid}: lanes.{name} has {arr.shape[0]} rows, expected {nl}")
         if nl and not (np.isfinite(lanes.start).all() and np.isfinite(lanes.end).all()):
             raise SceneError(f"scene {sid}: non-finite lane segment coordinates")
+        if nl and max(np.abs(lanes.start).max(), np.abs(lanes.end).max()) > MAX_ABS_COORDINATE:
+            raise SceneError(f"scene {sid}: lane segment coordinates outside |x|, |y| <= {MAX_ABS_COORDINATE:.0e} m")
         if nl and (lanes.polyline_index.min() < 0 or lanes.polyline_index.max() >= len(lanes.polyline_id)):
             raise SceneError(f"scene {sid}: lane polyline_index out of range")
         return self
