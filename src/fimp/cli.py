@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except UserError as e:
-        print(f"fimp {args.command}: error: {e}", file=sys.stderr)
+        print(f"fimp {args.command}: error: {_one_line(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
@@ -63,8 +63,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _one_line(e: BaseException) -> str:
-    text = " ".join(str(e).split())
-    return text if len(text) <= 2000 else text[:2000] + " ..."
+    """The message on one line, with anything that could drive a terminal escaped."""
+    from fimp.data.errors import printable
+
+    return printable(" ".join(str(e).splitlines()), limit=2000)
 
 
 def _is_input_error(e: BaseException) -> bool:

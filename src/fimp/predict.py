@@ -30,7 +30,7 @@ import torch
 
 from fimp import __version__
 from fimp.data.features import Batch, collate, scene_to_features
-from fimp.data.scene import Scene
+from fimp.data.scene import Scene, SceneError
 
 __all__ = ["BACKENDS", "CheckpointError", "Prediction", "Predictor"]
 
@@ -88,6 +88,9 @@ def load_checkpoint(path: str | Path) -> dict:
     from fimp.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_FORMAT_VERSION
 
     path = Path(path)
+    if path.is_dir():
+        raise CheckpointError(f"checkpoint {path} is a folder; give the checkpoint file "
+                              f"(e.g. {path / 'checkpoints' / 'best.ckpt'})")
     if not path.is_file():
         if not pretrained.looks_like_name(path):
             raise CheckpointError(f"checkpoint {path} does not exist")
@@ -98,10 +101,7 @@ def load_checkpoint(path: str | Path) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # unpickling errors, truncated files
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise CheckpointError(
-            f"checkpoint {path} cannot be loaded safely (weights_only=True): {first}"
-        ) from None
+        raise CheckpointError(f"checkpoint {path} {_load_failure(e)}") from None
     meta = ckpt.get("fimp") if isinstance(ckpt, dict) else None
     if not isinstance(meta, dict) or meta.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path} is not a fimp checkpoint (no 'fimp' header; was it written by `fimp train`?)")
@@ -121,6 +121,21 @@ def load_checkpoint(path: str | Path) -> dict:
     if "state_dict" not in ckpt:
         raise CheckpointError(f"{path} holds no weights (state_dict missing)")
     return ckpt
+
+
+def _load_failure(e: BaseException) -> str:
+    """Why ``torch.load(weights_only=True)`` failed, in fimp's words: torch's own message suggests
+    loading with ``weights_only=False``, which would run the file's pickled code, so it is never shown."""
+    text = str(e)
+    if "Unsupported operand" in text or "invalid load key" in text:
+        return "is not a torch checkpoint (neither a zip archive nor a pickle of weights)"
+    if "Weights only load failed" in text or "Unsupported global" in text or type(e).__name__ == "UnpicklingError":
+        return ("holds pickled Python objects besides tensors and plain values; fimp loads checkpoints without "
+                "running code (weights_only) and refuses it. Use a checkpoint written by `fimp train`")
+    if "zip archive" in text or "central directory" in text or isinstance(e, EOFError):
+        return "is truncated or not a torch checkpoint (the file ends early or is not a zip archive); write it again"
+    first = text.strip().splitlines()[0] if text.strip() else type(e).__name__
+    return f"cannot be loaded ({type(e).__name__}: {first[:200]})"
 
 
 class Predictor:
@@ -198,11 +213,19 @@ class Predictor:
 
     # ---- batches ---------------------------------------------------------------------------
     def check_scene(self, scene: Scene) -> None:
+        """Refuse a scene the model cannot take: other horizons, or one that fails
+        :meth:`Scene.validate` (no single focal agent, non-finite coordinates or any beyond
+        ``MAX_ABS_COORDINATE`` = 1e6 m, ...). Raises :class:`SceneError` (a ``ValueError``)
+        naming the scene and, where one is to blame, the track."""
         if self.num_history is not None and (scene.num_history, scene.num_future) != (self.num_history, self.num_future):
-            raise ValueError(
+            raise SceneError(
                 f"scene {scene.scene_id} has {scene.num_history} history / {scene.num_future} future steps, "
                 f"the model was trained for {self.num_history} / {self.num_future}"
             )
+        try:
+            scene.validate()
+        except SceneError as e:
+            raise SceneError(f"cannot predict: {e}") from None
 
     @torch.no_grad()
     def run(self, batch: Batch) -> Any:
@@ -216,6 +239,7 @@ class Predictor:
         out = self.runner(batch)
         world = batch.agent_to_world(out.loc.float()).cpu().numpy()
         prob = out.prob.float().cpu().numpy()
+        _check_finite(batch, world, prob)
         preds = []
         for b in range(batch.num_scenes):
             n = len(batch.track_id[b])
@@ -254,6 +278,19 @@ class Predictor:
         for batch in tqdm(loader, desc=desc, unit="batch", disable=not progress, leave=False):
             out, preds = self.predict_batch(batch)
             yield batch.to(self.device), out, preds
+
+
+def _check_finite(batch: Batch, world: np.ndarray, prob: np.ndarray) -> None:
+    """Never hand out NaN trajectories: name the first scene and track whose prediction is not finite."""
+    pm = (batch.predict_mask & batch.agent_mask).cpu().numpy()
+    ok = np.isfinite(world).all(axis=(2, 3, 4)) & np.isfinite(prob).all(axis=2)
+    bad = pm & ~ok
+    if bad.any():
+        b, i = (int(x) for x in np.argwhere(bad)[0])
+        raise ValueError(
+            f"scene {batch.scene_id[b]}: the model's prediction for track {batch.track_id[b][i]} is not finite "
+            f"({int(bad.sum())} predicted agent(s) in this batch); check the scene with `fimp data inspect`"
+        )
 
 
 def predictions_to_table(preds: list[Prediction], only_predicted: bool = True):

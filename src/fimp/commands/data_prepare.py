@@ -8,6 +8,7 @@ import os
 import sys
 from pathlib import Path
 
+from fimp.commands._checks import check_output_file, positive_int
 from fimp.data import sources
 
 
@@ -43,7 +44,7 @@ def register(dsub: argparse._SubParsersAction) -> None:
     p.add_argument("--root", required=True, help="dataset root holding the split folders (or the split folder; a file for table)")
     p.add_argument("--split", required=True, help="train, val or test (AV1 test is read from test_obs/)")
     p.add_argument("--out", required=True, help="output cache folder")
-    p.add_argument("--limit", type=int, default=None, help="prepare only the first N files of the sorted split")
+    p.add_argument("--limit", type=positive_int, default=None, help="prepare only the first N files of the sorted split")
     p.add_argument("--workers", type=int, default=None, help="worker processes (default: number of CPUs)")
     p.add_argument("--strict", action="store_true", help="stop at the first unreadable file instead of skipping it")
     p.add_argument("--shard-size", type=int, default=256, help="files per shard (keep it when resuming; default 256)")
@@ -63,7 +64,7 @@ def register(dsub: argparse._SubParsersAction) -> None:
     )
     q.add_argument("path", help="a prepared cache (manifest.json) or raw input: AV1 folder/CSV, AV2 folder/parquet, ETH/UCY folder/txt, a table with --dataset table")
     q.add_argument("--json", dest="json_out", default=None, help="also write the summary as JSON to this file ('-' = stdout)")
-    q.add_argument("--limit", type=int, default=None, help="look at the first N scenes/files only")
+    q.add_argument("--limit", type=positive_int, default=None, help="look at the first N scenes/files only")
     q.add_argument("--dataset", default=None, choices=sources.names(), help="read raw inputs as this source (default: detect)")
     _add_source_options(q)
     q.set_defaults(func=run_inspect)
@@ -103,6 +104,7 @@ def run_inspect(args: argparse.Namespace) -> int:
     from fimp.cli import UserError
     from fimp.data.prepare import PrepareError, format_summary, inspect_path
 
+    check_output_file(args.json_out, "--json")  # before the work; creates a missing folder
     try:
         summary = inspect_path(args.path, limit=args.limit, progress=sys.stderr.isatty(), dataset=args.dataset,
                                options=_source_options(args))

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from fimp.commands._checks import check_output_file, positive_int
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -20,8 +22,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, type=Path, help="cache folder with ground truth (a val or test split)")
     p.add_argument("--json", type=Path, metavar="PATH", help='write {"models": {...}, "num_scenes": n} here')
     p.add_argument("--markdown", type=Path, metavar="PATH", help="write the markdown table here")
-    p.add_argument("--limit", type=int, help="evaluate only the first N scenes")
-    p.add_argument("--batch-size", type=int, default=32, help="scenes per forward pass (default 32)")
+    p.add_argument("--limit", type=positive_int, help="evaluate only the first N scenes")
+    p.add_argument("--batch-size", type=positive_int, default=32, help="scenes per forward pass (default 32)")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
     p.set_defaults(func=run)
@@ -44,6 +46,8 @@ def run(args: argparse.Namespace) -> int:
     from fimp.data.cache import CacheError
     from fimp.evaluate import evaluate, markdown_table, write_results
 
+    check_output_file(args.json, "--json")
+    check_output_file(args.markdown, "--markdown")
     predictor = load_predictor(args.ckpt, args.device)
     try:
         result = evaluate(predictor, args.data, limit=args.limit, batch_size=args.batch_size,

@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from fimp.commands._checks import check_output_file, positive_int
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -19,8 +21,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ckpt", required=True, type=Path, help="checkpoint file or shipped model name (fimp pretrained list)")
     p.add_argument("--data", required=True, type=Path, help="cache folder")
     p.add_argument("--out", required=True, type=Path, help="output .parquet file")
-    p.add_argument("--limit", type=int, help="only the first N scenes")
-    p.add_argument("--batch-size", type=int, default=32, help="scenes per forward pass (default 32)")
+    p.add_argument("--limit", type=positive_int, help="only the first N scenes")
+    p.add_argument("--batch-size", type=positive_int, default=32, help="scenes per forward pass (default 32)")
     p.add_argument("--device", default="cpu", help="torch device")
     p.add_argument(
         "--backend", default="torch", choices=("torch", "torchscript", "onnxruntime"),
@@ -40,6 +42,8 @@ def run(args: argparse.Namespace) -> int:
     from fimp.data.cache import CacheError
     from fimp.predict import predictions_to_table
 
+    check_output_file(args.out, "--out")
+    check_output_file(args.json, "--json")
     predictor = load_predictor(args.ckpt, args.device, args.backend)
     tables, scenes, agents = [], 0, 0
     try:

@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from fimp.commands._checks import check_output_file, positive_int
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -23,8 +25,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, type=Path, help="output file (.h5 or .parquet)")
     p.add_argument("--tracks", choices=["focal", "scored"], default="focal",
                    help="av2-parquet: focal track only (single-agent challenge, default) or every scored track (multi-world)")
-    p.add_argument("--limit", type=int, help="only the first N scenes (for trying it out)")
-    p.add_argument("--batch-size", type=int, default=32, help="scenes per forward pass (default 32)")
+    p.add_argument("--limit", type=positive_int, help="only the first N scenes (for trying it out)")
+    p.add_argument("--batch-size", type=positive_int, default=32, help="scenes per forward pass (default 32)")
     p.add_argument("--device", default="cpu", help="torch device")
     p.add_argument("--json", type=Path, metavar="PATH", help="write a summary as JSON")
     p.set_defaults(func=run)
@@ -36,6 +38,8 @@ def run(args: argparse.Namespace) -> int:
     from fimp.data.cache import CacheError
     from fimp.submit import SubmitError, submit
 
+    check_output_file(args.out, "--out")
+    check_output_file(args.json, "--json")
     predictor = load_predictor(args.ckpt, args.device)
     try:
         summary = submit(predictor, args.data, args.format, args.out, batch_size=args.batch_size,

@@ -77,6 +77,10 @@ def run(args: argparse.Namespace) -> int:
     from fimp.cli import UserError
 
     cfg = build_config(args)
+    from fimp.commands._checks import check_output_file
+
+    check_output_file(args.json, "--json")
+    check_output_file(Path(cfg["out"]) / "config.yaml", "out")
     from fimp.train.module import NonFiniteLossError
     from fimp.train.runner import TrainError, fit
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from fimp.commands._checks import check_output_file, positive_float, positive_int, safe_file_name
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -19,14 +21,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ckpt", type=Path, help="checkpoint file or shipped model name (fimp pretrained list); without it only the scene is drawn")
     p.add_argument("--data", required=True, type=Path, help="cache folder")
     p.add_argument("--scene", help="scene id (default: the first scene of the cache)")
-    p.add_argument("--out", type=Path, help="PNG file to write (default: <scene>.png)")
+    p.add_argument("--out", type=Path, help="PNG file to write (default: <scene>.png in the current folder, the id "
+                   "reduced to letters, digits, '.', '_' and '-')")
     p.add_argument("--gif", type=Path, help="write an animated GIF instead (over future steps, or zones with --interactions)")
     p.add_argument("--interactions", action="store_true", help="draw the top-k future interaction pairs")
     p.add_argument("--mode", type=int, default=0, help="mode m whose interaction pairs are drawn (default 0)")
     p.add_argument("--zone", type=int, default=0, help="zone z whose interaction pairs are drawn (default 0)")
-    p.add_argument("--every", type=int, default=1, help="GIF over steps: one frame every N future steps (default 1)")
-    p.add_argument("--fps", type=int, default=5, help="GIF frames per second (default 5)")
-    p.add_argument("--radius", type=float, default=60.0, help="half-width of the view in metres (default 60)")
+    p.add_argument("--every", type=positive_int, default=1, help="GIF over steps: one frame every N future steps (default 1)")
+    p.add_argument("--fps", type=positive_int, default=5, help="GIF frames per second (default 5)")
+    p.add_argument("--radius", type=positive_float, default=60.0, help="half-width of the view in metres (default 60)")
     p.add_argument("--device", default="cpu", help="torch device")
     p.set_defaults(func=run)
 
@@ -43,6 +46,9 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(str(e)) from None
     except KeyError as e:
         raise UserError(str(e.args[0])) from None
+    # the default name comes from the data (the parquet's scenario_id): never a path of its own
+    out = args.gif if args.gif else (args.out or Path(safe_file_name(scene.scene_id, ".png")))
+    check_output_file(out, "--gif" if args.gif else "--out")
     prediction = output = None
     if args.ckpt is not None:
         from fimp.commands.eval import load_predictor
@@ -71,7 +77,6 @@ def run(args: argparse.Namespace) -> int:
             kw = {k: v for k, v in kw.items() if k not in ("interactions", "zone")}
         path = save_scene_gif(args.gif, scene, prediction, output, over=over, fps=args.fps, every=args.every, **kw)
     else:
-        out = args.out or Path(f"{scene.scene_id}.png")
         path = save_scene_png(out, scene, prediction, output, **kw)
     print(f"fimp viz: scene {scene.scene_id} -> {path}")
     return 0

@@ -33,6 +33,7 @@ Decisions (documented in ``docs/data.md``):
 
 from __future__ import annotations
 
+import re
 import threading
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
@@ -318,6 +319,7 @@ def find_map_dir(root: str | Path, map_dir: str | Path | None = None) -> Path:
     )
 
 
+_CITY_NAME = re.compile(r"[A-Za-z0-9_-]{1,40}")
 _MAPS: dict[tuple[str, str], CityMap] = {}
 _MAPS_LOCK = threading.Lock()
 
@@ -546,5 +548,14 @@ def load_sequence(
     """
     path = Path(path)
     rows = read_sequence(path)
-    city_map = load_city_map(map_dir, rows.city) if map_dir is not None else None
+    city_map = None
+    if map_dir is not None:
+        if not _CITY_NAME.fullmatch(rows.city):
+            raise DataFileError(path, f"CITY_NAME {rows.city[:40]!r} is not a city name (letters, digits, _ or -)")
+        if not any(Path(map_dir).glob(MAP_GLOB.format(city=rows.city))):
+            # one file with an unknown city is skipped (and counted), not the end of the run
+            have = sorted({p.name.split("_")[2] for p in Path(map_dir).glob(MAP_GLOB.format(city="*"))
+                           if len(p.name.split("_")) > 3})
+            raise DataFileError(path, f"unknown CITY_NAME {rows.city!r}: {map_dir} has maps for {', '.join(have) or 'no city'}")
+        city_map = load_city_map(map_dir, rows.city)
     return sequence_to_scene(rows, path.stem, city_map, path, agent_lane_radius, focal_lane_radius)

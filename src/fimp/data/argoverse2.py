@@ -375,8 +375,15 @@ def load_scenario(scenario: str | Path, centerline: str = "json", reader: str = 
     )
     lanes = read_map_lanes(map_json, centerline, reader)
     sids = pd.unique(c["scenario_id"])
+    stem_id = parquet.stem.removeprefix("scenario_")
+    if len(sids) > 1:
+        raise DataFileError(parquet, f"holds {len(sids)} different scenario_id values; one scenario per file")
+    if len(sids) == 1 and str(sids[0]) != stem_id:
+        # a copied / renamed scenario would otherwise become a second scene with the same id
+        raise DataFileError(parquet, f"its scenario_id {str(sids[0])[:80]!r} does not match the file name "
+                                     f"(scenario_<scenario_id>.parquet)")
     scene = Scene(
-        scene_id=str(sids[0]) if len(sids) == 1 else parquet.stem.removeprefix("scenario_"),
+        scene_id=stem_id,
         source="av2",
         city=str(c["city"][0]),
         dt=DT,

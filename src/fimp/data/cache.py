@@ -288,9 +288,10 @@ class CacheWriter:
         self.root = Path(root)
         try:
             self.root.mkdir(parents=True, exist_ok=True)
-            probe = self.root / ".fimp-write-test"
-            probe.write_text("")
-            probe.unlink()
+            # a fresh O_EXCL name: a planted ".fimp-write-test" symlink can never be followed
+            fd, probe = tempfile.mkstemp(prefix=".fimp-write-test-", dir=self.root)
+            os.close(fd)
+            os.unlink(probe)
         except OSError as e:
             raise CacheError(f"cannot write to output folder {self.root}: {e.strerror or e}") from None
         self.source, self.num_history, self.num_future = source, num_history, num_future
@@ -351,8 +352,17 @@ class CacheWriter:
     def finalize(self, extra: dict | None = None) -> dict:
         """Write the manifest listing every shard present; returns it."""
         shards = []
+        first: dict[str, str] = {}
         for p in sorted(self.root.glob("shard-*.npz")):
-            shards.append({"file": p.name, "num_scenes": _shard_num_scenes(p)})
+            ids = [str(x) for x in _load_arrays(p, ["scene_id"])["scene_id"]]
+            for sid in ids:
+                # two scenes with one id (a copied AV2 scenario folder, say) would be counted twice by
+                # eval and collapse into one by submit: refuse the cache instead
+                if sid in first:
+                    raise CacheError(f"{self.root}: scene id {sid!r} occurs twice ({first[sid]} and {p.name}); "
+                                     "remove the duplicate input and rerun")
+                first[sid] = p.name
+            shards.append({"file": p.name, "num_scenes": len(ids)})
         manifest = {
             "format": _FORMAT_NAME,
             "format_version": FORMAT_VERSION,

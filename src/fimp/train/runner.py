@@ -59,7 +59,13 @@ def make_datamodule(cfg: dict):
 def _max_time(minutes: Any) -> timedelta | None:
     if minutes in (None, "", 0):
         return None
-    return timedelta(minutes=float(minutes))
+    try:
+        value = float(minutes)
+    except (TypeError, ValueError):
+        value = float("nan")
+    if isinstance(minutes, bool) or not 0 < value < float("inf"):
+        raise TrainError(f"trainer.max_time must be a positive number of minutes (or null), got {minutes!r}")
+    return timedelta(minutes=value)
 
 
 def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) -> dict:
@@ -83,6 +89,14 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
     last = ckpt_dir / "last.ckpt"
     if resume and not last.is_file():
         raise TrainError(f"--resume: {last} does not exist (nothing to resume in {out})")
+    if resume:  # a truncated or foreign last.ckpt: one line now, not a traceback from deep in Lightning
+        from fimp.predict import CheckpointError, load_checkpoint
+
+        try:
+            load_checkpoint(last)
+        except CheckpointError as e:
+            raise TrainError(f"--resume: {e}") from None
+    _max_time(tr.get("max_time"))  # checked before anything is written into the run folder
     if not resume and last.exists():
         raise TrainError(f"{out} already holds a run ({last}); pass --resume to continue it or choose another --out")
     ema = tr.get("ema_decay")

@@ -134,17 +134,17 @@ class Argoverse2Source(Source):
         for d in cands:
             if d.is_dir():
                 # one stat per scenario (a glob per folder is slow over 200 000 folders)
+                subs = [e for e in os.scandir(d) if e.is_dir() and not e.name.startswith(".")]
                 dirs = [
                     Path(e.path)
-                    for e in os.scandir(d)
-                    if e.is_dir()
-                    and (
-                        os.path.exists(os.path.join(e.path, f"scenario_{e.name}.parquet"))
-                        or any(Path(e.path).glob("scenario_*.parquet"))
-                    )
+                    for e in subs
+                    if os.path.exists(os.path.join(e.path, f"scenario_{e.name}.parquet"))
+                    or any(Path(e.path).glob("scenario_*.parquet"))
                 ]
                 if dirs:
-                    return sorted(dirs, key=lambda p: p.name)
+                    # the other folders of a split are listed too: the loader reports each as a
+                    # skipped file ("found 0 parquet"), instead of dropping them without notice
+                    return sorted((Path(e.path) for e in subs), key=lambda p: p.name)
         raise PrepareError(
             f"no Argoverse 2 scenarios for split {split!r} under {root} "
             f"(expected {root}/{split or 'train'}/<scenario_id>/scenario_<scenario_id>.parquet)"
