@@ -279,3 +279,14 @@ def test_av2_copies_and_folders_without_parquet_are_reported(tmp_path):
     reasons = {Path(s["path"]).name: s["reason"] for s in summary["skipped"]}
     assert "does not match the file name" in reasons["scenario_other.parquet"]
     assert "found 0" in reasons["empty-folder"]
+
+
+def test_av1_header_that_is_not_utf8_is_a_counted_skip(tmp_path):
+    """Found by the property tests: the header was decoded outside the reader's error handling."""
+    from fimp.data import argoverse1 as av1
+    from fimp.data.errors import DataFileError
+
+    f = tmp_path / "1.csv"
+    f.write_bytes(b"\xd4TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME\n1,a,AGENT,1,2,MIA\n")
+    with pytest.raises(DataFileError, match="1.csv: cannot parse CSV"):
+        av1.load_sequence(f, None)

@@ -400,11 +400,11 @@ def read_sequence(path: str | Path) -> SequenceRows:
     ro, co = _csv_options()
     try:
         table = pcsv.read_csv(path, read_options=ro, convert_options=co)
+        names = table.column_names  # decodes the header: bytes that are not UTF-8 fail here
     except FileNotFoundError:
         raise DataFileError(path, "file not found") from None
     except (pa.ArrowException, OSError, UnicodeDecodeError) as e:
         raise DataFileError(path, f"cannot parse CSV ({str(e).strip().splitlines()[0] if str(e).strip() else e})") from None
-    names = table.column_names
     missing = [c for c in CSV_COLUMNS if c not in names]
     if missing:
         raise DataFileError(
