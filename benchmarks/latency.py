@@ -159,6 +159,9 @@ def compare(baseline: Path, label: str, out_dir: Path, runs: int) -> int:
         for label in [m[0] for m in MODULES] + ["other (GRU_1 / GRU_2 loops without autograd, glue, pair geometry, outputs)"]:
             lines.append(f"| {label} | {b['modules_cpu_ms'].get(label, 0.0):.1f} | {c['modules_cpu_ms'].get(label, 0.0):.1f} |")
         lines.append(f"| total | {b['total_cpu_ms']:.1f} | {c['total_cpu_ms']:.1f} |")
+    lines += ["", "The 75cbeaf layout computes the lane frames and the matching inside `FIMP.forward`, not in a module of "
+              "its own, so there they count under 'other'. Module times are from hooks on a separate run (not the "
+              "median calls of the first table)."]
     section = "\n".join(lines) + "\n"
     md = out_dir / "latency.md"
     text = md.read_text() if md.is_file() else ""
