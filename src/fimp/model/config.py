@@ -82,7 +82,7 @@ class FIMPConfig:
     affinity_bias: bool = True
     #: weight of the optional auxiliary affinity loss (0 = off, the paper's training): a listwise
     #: cross-entropy that teaches the affinity of i's winning mode to rank the other agents by their
-    #: ground-truth distance to i at the end of each zone (see fimp.model.loss.affinity_aux_loss)
+    #: ground-truth distance to i at the end of each zone (see fimp.train.loss.affinity_aux_loss)
     affinity_aux_weight: float = 0.0
     #: metres: the target distribution over partners j is softmax(-distance_ij / temperature)
     affinity_aux_temperature: float = 5.0
