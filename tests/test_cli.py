@@ -126,7 +126,7 @@ def test_user_errors_are_one_line(data, tmp_path, capsys):
     bad = tmp_path / "bad.ckpt"
     bad.write_bytes(b"not a checkpoint")
     assert main(["eval", "--ckpt", str(bad), "--data", str(data["val"])]) == 2
-    assert "cannot be loaded safely" in capsys.readouterr().err
+    assert "is not a torch checkpoint" in capsys.readouterr().err
 
 
 def _csv_steps(run: Path) -> dict[str, list[int]]:
