@@ -214,7 +214,7 @@ class Predictor:
     # ---- batches ---------------------------------------------------------------------------
     def check_scene(self, scene: Scene) -> None:
         """Refuse a scene the model cannot take: other horizons, or one that fails
-        :meth:`Scene.validate` (no single focal agent, non-finite coordinates or any beyond
+        ``Scene.validate(dataset_rules=False)`` (no single focal agent, non-finite coordinates or any beyond
         ``MAX_ABS_COORDINATE`` = 1e6 m, ...). Raises :class:`SceneError` (a ``ValueError``)
         naming the scene and, where one is to blame, the track."""
         if self.num_history is not None and (scene.num_history, scene.num_future) != (self.num_history, self.num_future):
@@ -223,7 +223,7 @@ class Predictor:
                 f"the model was trained for {self.num_history} / {self.num_future}"
             )
         try:
-            scene.validate()
+            scene.validate(dataset_rules=False)
         except SceneError as e:
             raise SceneError(f"cannot predict: {e}") from None
 

@@ -279,11 +279,17 @@ class Scene:
         v = self.agents.valid
         return v[:, self.current_step] & (self.history_counts() >= MIN_HISTORY_STEPS)
 
-    def validate(self, num_history: int | None = None, num_future: int | None = None) -> Scene:
+    def validate(self, num_history: int | None = None, num_future: int | None = None,
+                 dataset_rules: bool = True) -> Scene:
         """Check the scene; raise :class:`SceneError` naming the scene and the problem.
 
         Args:
             num_history, num_future: when given, the step counts the config expects.
+            dataset_rules: also check the rules of a benchmark scene (the focal agent is observed
+                now with >= 2 history steps, every scored agent is predictable). False checks only
+                what the model needs of its input (shapes, finite coordinates within
+                ``MAX_ABS_COORDINATE``, known types, one focal agent, lanes): the Predictor's check,
+                which also takes the partial scenes of a live stream.
         Returns:
             the scene itself, so adapters can ``return scene.validate()``.
         """
@@ -344,17 +350,19 @@ class Scene:
         if a.is_av.sum() > 1:
             raise SceneError(f"scene {sid}: more than one AV track")
         fi = self.focal_index
-        if not a.valid[fi, self.current_step]:
+        if not dataset_rules:
+            pass
+        elif not a.valid[fi, self.current_step]:
             raise SceneError(
                 f"scene {sid}: focal track {a.track_id[fi]} is not observed at the current step "
                 f"{self.current_step} (the last history step), so it cannot be predicted"
             )
-        if self.history_counts()[fi] < MIN_HISTORY_STEPS:
+        elif self.history_counts()[fi] < MIN_HISTORY_STEPS:
             raise SceneError(
                 f"scene {sid}: focal track {a.track_id[fi]} has {int(self.history_counts()[fi])} valid history "
                 f"step(s) (needs >= {MIN_HISTORY_STEPS}, including the current step {self.current_step})"
             )
-        scored_bad = a.is_scored & ~self.predictable()
+        scored_bad = a.is_scored & ~self.predictable() & dataset_rules
         if scored_bad.any():
             i = int(np.flatnonzero(scored_bad)[0])
             raise SceneError(
