@@ -80,6 +80,14 @@ __all__ = [
     "world_metrics",
     "world_overlaps",
     "gt_overlaps",
+    "COLLISION_THRESHOLD",
+    "OFFROAD_THRESHOLD",
+    "TURN_THRESHOLD_DEG",
+    "metric_ks",
+    "agent_collisions",
+    "distance_to_segments",
+    "heading_change",
+    "ProtocolMetricAccumulator",
 ]
 
 ArrayLike = Any  # numpy array or torch tensor
@@ -555,4 +563,214 @@ class MetricAccumulator:
         out["num_all_agents"] = self._cnt.get(f"all_minFDE_{k0}", 0)
         out["num_all_predicted_agents"] = self._cnt.get(f"all_predicted_minFDE_{k0}", 0)
         out["num_world_scenes"] = self._cnt.get(f"world_minFDE_{k0}", 0)
+        return out
+
+
+# ---- protocol metrics beyond Argoverse's (ETH/UCY best-of-K, collisions, map compliance, turns) --------------
+
+#: pedestrian collision threshold (m): two pedestrians' centres closer than this at the same step
+#: count as a collision (about one body width; the value common in crowd-prediction papers)
+COLLISION_THRESHOLD = 0.2
+#: offroad threshold (m): an endpoint farther than this from every lane centerline is off the map
+OFFROAD_THRESHOLD = 2.5
+#: a focal agent "turns" when its heading changes by more than this over the future (degrees)
+TURN_THRESHOLD_DEG = 30.0
+
+
+def metric_ks(num_modes: int) -> tuple[int, ...]:
+    """The K values reported for an ``num_modes``-mode model: 1, 6 and K = M (sorted, unique)."""
+    m = int(num_modes)
+    if m < 1:
+        raise ValueError(f"num_modes must be >= 1, got {num_modes}")
+    return tuple(sorted({1, 6, m}))
+
+
+def agent_collisions(xy: ArrayLike, step_mask: ArrayLike, subject_mask: ArrayLike, partner_mask: ArrayLike,
+                     threshold: float = COLLISION_THRESHOLD) -> np.ndarray:
+    """bool [B, N]: subject i comes closer than ``threshold`` (strictly) to another partner j at a step
+    where both are usable.
+
+    Args:
+        xy: [B, N, T, 2] positions in one common frame; step_mask: [B, N, T] usable steps;
+        subject_mask: [B, N] agents tested; partner_mask: [B, N] agents they can collide with.
+    """
+    xy = to_numpy(xy, np.float64)
+    sm = to_numpy(step_mask, bool)
+    subj = to_numpy(subject_mask, bool)
+    part = to_numpy(partner_mask, bool)
+    b, n = xy.shape[:2]
+    out = np.zeros((b, n), bool)
+    if n < 2:
+        return out
+    for s in range(b):  # one scene at a time: [N, N, T] stays small even in crowds
+        i_idx, j_idx = np.flatnonzero(subj[s]), np.flatnonzero(part[s])
+        if not len(i_idx) or not len(j_idx):
+            continue
+        xs, ms = xy[s], sm[s]
+        d2 = ((xs[i_idx][:, None] - xs[j_idx][None]) ** 2).sum(-1)  # [I, J, T]
+        both = ms[i_idx][:, None] & ms[j_idx][None]
+        hit = (d2 < threshold**2) & both
+        hit &= (i_idx[:, None] != j_idx[None, :])[..., None]
+        out[s, i_idx] = hit.any((1, 2))
+    return out
+
+
+def distance_to_segments(points: ArrayLike, start: ArrayLike, end: ArrayLike, segment_mask: ArrayLike) -> np.ndarray:
+    """[B, P]: distance of each point [B, P, 2] to the nearest masked segment (inf without segments)."""
+    p = to_numpy(points, np.float64)
+    a = to_numpy(start, np.float64)[:, None]  # [B, 1, L, 2]
+    d = to_numpy(end, np.float64)[:, None] - a
+    m = to_numpy(segment_mask, bool)[:, None]
+    q = p[:, :, None] - a  # [B, P, L, 2]
+    ll = (d**2).sum(-1)
+    t = np.clip(np.where(ll > 0, (q * d).sum(-1) / np.where(ll > 0, ll, 1.0), 0.0), 0.0, 1.0)
+    dist = np.linalg.norm(q - t[..., None] * d, axis=-1)
+    return np.where(m, dist, np.inf).min(-1, initial=np.inf)
+
+
+def heading_change(fut_local: ArrayLike, fut_mask: ArrayLike, min_chord: float = 0.5) -> np.ndarray:
+    """[B, N] absolute heading change (radians) over the future, NaN where undefined.
+
+    ``fut_local`` [B, N, T, 2] is in each agent's frame (x along its current heading, as the model's
+    frame), so the change is the angle of the final direction of travel: the chord over the last
+    ``max(1, T // 6)`` steps (5 of 30, 10 of 60, 2 of 12). Undefined (NaN) where those steps are not
+    valid or the chord is shorter than ``min_chord`` metres (the agent stops: no direction).
+    """
+    f = to_numpy(fut_local, np.float64)
+    m = to_numpy(fut_mask, bool)
+    t = f.shape[2]
+    s = max(1, t // 6)
+    if t <= s:
+        return np.full(f.shape[:2], np.nan)
+    chord = f[:, :, -1] - f[:, :, -1 - s]
+    ok = m[:, :, -1] & m[:, :, -1 - s] & (np.linalg.norm(chord, axis=-1) >= min_chord)
+    return np.where(ok, np.abs(np.arctan2(chord[..., 1], chord[..., 0])), np.nan)
+
+
+class ProtocolMetricAccumulator:
+    """Metrics of other protocols than Argoverse's, next to :class:`MetricAccumulator`.
+
+    Keys of ``compute()`` (NaN where nothing was scored, ``None``-able in JSON):
+
+    * ``sepminADE_k`` (focal) and ``all_sepminADE_k`` (all scored agents, pooled), for every k in
+      ``ks``: the minimum over the top-k modes of ADE, taken **independently** of the minimum of
+      FDE, the ETH/UCY protocol (Trajectron++, AgentFormer). Argoverse's ``minADE_k`` is instead
+      the ADE of the min-FDE mode, so ``sepminADE_k <= minADE_k``. The FDE minima of both
+      protocols coincide: the ETH/UCY best-of-20 FDE is ``all_minFDE_20``.
+    * ``collision_rate``: share of scored agents (with ground truth) whose trajectory in the most
+      probable joint world (world = mode m of every agent; ranked by the mean of the scored agents'
+      mode probabilities, as for ``overlap_rate``) comes closer than ``collision_threshold``
+      (0.2 m) to another predicted agent's at the same future step; ``gt_collision_rate`` the same
+      test on the ground truth (steps where both are valid); ``collision_rate_scenes`` the share of
+      scenes with at least one such scored agent.
+    * ``offroad_rate``: share of scored agents (with ground truth) whose most probable endpoint
+      (their own highest-probability mode, last future step) is farther than
+      ``offroad_threshold`` (2.5 m) from every lane centerline segment of the scene;
+      ``gt_offroad_rate`` the same for the true endpoint (last valid step). Only scenes with
+      lanes count; without any lane both are NaN (not defined).
+    * ``turning_minADE_k``, ``turning_minFDE_k``: focal-agent minADE / minFDE (Argoverse protocol)
+      over the focal agents whose heading changes by more than ``turn_threshold_deg`` (30) over the
+      future (:func:`heading_change`), with ``num_turning`` such agents.
+
+    Use :meth:`update_batch` with a Batch and agent-frame model outputs.
+    """
+
+    def __init__(self, ks: tuple[int, ...] = (1, 6), collision_threshold: float = COLLISION_THRESHOLD,
+                 offroad_threshold: float = OFFROAD_THRESHOLD, turn_threshold_deg: float = TURN_THRESHOLD_DEG,
+                 miss_threshold: float = 2.0) -> None:
+        if not ks or any(int(k) < 1 for k in ks):
+            raise ValueError(f"ks must be positive integers, got {ks}")
+        self.ks = tuple(int(k) for k in ks)
+        self.collision_threshold = float(collision_threshold)
+        self.offroad_threshold = float(offroad_threshold)
+        self.turn_threshold = np.deg2rad(float(turn_threshold_deg))
+        self.miss_threshold = float(miss_threshold)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything accumulated so far."""
+        self._sum: dict[str, float] = {}
+        self._cnt: dict[str, int] = {}
+
+    def _add(self, key: str, values: np.ndarray, where: np.ndarray) -> None:
+        v = np.asarray(values, np.float64)[where]
+        self._sum[key] = self._sum.get(key, 0.0) + float(v.sum())
+        self._cnt[key] = self._cnt.get(key, 0) + int(v.size)
+
+    def update(self, pred: ArrayLike, prob: ArrayLike | None, gt: ArrayLike, gt_mask: ArrayLike, focal_index: ArrayLike,
+               scored_mask: ArrayLike, predict_mask: ArrayLike, heading_change_rad: ArrayLike | None = None,
+               lane_start: ArrayLike | None = None, lane_end: ArrayLike | None = None,
+               lane_mask: ArrayLike | None = None) -> None:
+        """Add one batch; arrays as for :meth:`MetricAccumulator.update` (one common frame for all
+        agents and lanes of a scene), plus ``heading_change_rad`` [B, N] (NaN = undefined) and the
+        lane segments ``lane_start`` / ``lane_end`` [B, L, 2] with ``lane_mask`` [B, L]."""
+        pred = to_numpy(pred, np.float64)
+        b, n, kk, t, _ = pred.shape
+        prob = np.full((b, n, kk), 1.0 / kk) if prob is None else to_numpy(prob, np.float64)
+        gt, gm = to_numpy(gt, np.float64), to_numpy(gt_mask, bool)
+        fi = to_numpy(focal_index, np.int64).reshape(-1)
+        pm = to_numpy(predict_mask, bool)
+        sm = to_numpy(scored_mask, bool) & pm
+        has = gm.any(-1)
+        scored = sm & has
+        focal = np.zeros((b, n), bool)
+        focal[np.arange(b), fi] = True
+        focal &= has
+        for k in self.ks:
+            pk, _, _ = topk_by_probability(pred, prob, k)
+            ade, _, _ = displacement_errors(pk, gt, gm)
+            sep = np.where(np.isnan(ade), np.inf, ade).min(-1)
+            self._add(f"sepminADE_{k}", sep, focal)
+            self._add(f"all_sepminADE_{k}", sep, scored)
+        # collisions in the most probable joint world
+        wp = world_probability(prob, np.where(scored.any(1, keepdims=True), scored, pm))
+        top = np.argmax(wp, axis=-1)  # first maximum: ties keep mode order
+        world = np.take_along_axis(pred, top[:, None, None, None, None], 2)[:, :, 0]  # [B, N, T, 2]
+        steps = np.broadcast_to(pm[..., None], (b, n, t))
+        col = agent_collisions(world, steps, scored, pm, self.collision_threshold)
+        self._add("collision_rate", col, scored)
+        scene_ok = scored.any(1)
+        self._add("collision_rate_scenes", col.any(1), scene_ok)
+        gcol = agent_collisions(gt, gm & pm[..., None], scored, pm, self.collision_threshold)
+        self._add("gt_collision_rate", gcol, scored)
+        # map compliance of the most probable endpoint (scenes with lanes only)
+        if lane_start is not None and lane_mask is not None and lane_end is not None:
+            lm = to_numpy(lane_mask, bool)
+            with_lanes = lm.any(1)
+            if with_lanes.any():
+                best = np.argmax(prob, axis=-1)  # [B, N]
+                end_pred = np.take_along_axis(pred[:, :, :, -1], best[..., None, None], 2)[:, :, 0]
+                last = t - 1 - np.argmax(gm[..., ::-1], axis=-1)
+                end_gt = np.take_along_axis(gt, last[..., None, None], 2)[:, :, 0]
+                dp = distance_to_segments(end_pred, lane_start, lane_end, lm)
+                dg = distance_to_segments(end_gt, lane_start, lane_end, lm)
+                where = scored & with_lanes[:, None]
+                self._add("offroad_rate", dp > self.offroad_threshold, where)
+                self._add("gt_offroad_rate", dg > self.offroad_threshold, where)
+        # focal agents that turn
+        if heading_change_rad is not None:
+            hc = to_numpy(heading_change_rad, np.float64)
+            turning = focal & (np.nan_to_num(hc, nan=0.0) > self.turn_threshold)
+            for k in self.ks:
+                am = agent_metrics(pred, prob, gt, gm, k, self.miss_threshold)
+                self._add(f"turning_minADE_{k}", am.min_ade, turning)
+                self._add(f"turning_minFDE_{k}", am.min_fde, turning)
+
+    def update_batch(self, batch: Batch, loc: torch.Tensor, prob: torch.Tensor | None) -> None:
+        """Add agent-frame model outputs for a Batch (predictions, ground truth and lanes in the scene frame)."""
+        pm = batch.predict_mask & batch.agent_mask
+        self.update(
+            batch.agent_to_scene(loc.detach().float()), None if prob is None else prob.detach().double(),
+            batch.agent_to_scene(batch.fut), batch.fut_mask, batch.focal_index, batch.scored_mask & pm, pm,
+            heading_change_rad=heading_change(batch.fut, batch.fut_mask),
+            lane_start=batch.lane_start, lane_end=batch.lane_end, lane_mask=batch.lane_mask,
+        )
+
+    def compute(self) -> dict[str, float]:
+        """Every metric as a float (NaN where nothing was scored) plus ``num_turning``."""
+        keys = [f"{p}sepminADE_{k}" for k in self.ks for p in ("", "all_")]
+        keys += ["collision_rate", "gt_collision_rate", "collision_rate_scenes", "offroad_rate", "gt_offroad_rate"]
+        keys += [f"turning_{m}_{k}" for k in self.ks for m in ("minADE", "minFDE")]
+        out = {key: (self._sum[key] / self._cnt[key] if self._cnt.get(key) else float("nan")) for key in keys}
+        out["num_turning"] = self._cnt.get(f"turning_minFDE_{self.ks[0]}", 0)
         return out

@@ -26,6 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch-size", type=positive_int, default=32, help="scenes per forward pass (default 32)")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+    p.add_argument("--sampled-cv", action=argparse.BooleanOptionalAction, default=None,
+                   help="also evaluate M-sample constant velocity (default: for models with more than 6 modes)")
     p.set_defaults(func=run)
 
 
@@ -51,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     predictor = load_predictor(args.ckpt, args.device)
     try:
         result = evaluate(predictor, args.data, limit=args.limit, batch_size=args.batch_size,
-                          num_workers=args.workers, checkpoint=str(args.ckpt))
+                          num_workers=args.workers, checkpoint=str(args.ckpt), sampled_cv=args.sampled_cv)
     except (CacheError, ValueError) as e:
         raise UserError(str(e)) from None
     print(markdown_table(result))

@@ -93,10 +93,10 @@ def run(args: argparse.Namespace) -> int:
         return 1
     if not summary.get("is_global_zero", True):
         return 0  # DDP: only rank 0 reports
-    best = summary.get("best_val_minFDE_6")
+    best = summary.get("best_val_score")
     print(
         f"fimp train: {summary['global_step']} steps, {summary['epochs_completed']} epochs in {summary['wall_time_s']:.0f} s; "
-        f"best val minFDE_6 = {best if best is None else round(best, 4)}; checkpoints in {Path(cfg['out']) / 'checkpoints'}"
+        f"best {summary.get('monitor', 'val/minFDE_6')} = {best if best is None else round(best, 4)}; checkpoints in {Path(cfg['out']) / 'checkpoints'}"
     )
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

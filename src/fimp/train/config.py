@@ -87,7 +87,8 @@ DEFAULTS: dict[str, Any] = {
         "precision": "32",
         "check_val_every_n_epoch": 1,
         "val_check_interval": None,  # also validate every N training steps (int) or fraction of an epoch
-        "checkpoint_every_n_steps": 500,  # last.ckpt refresh interval (resume granularity)
+        "checkpoint_every_n_steps": 500,
+        "monitor": "val/minFDE_6",  # best.ckpt: lowest value of this validation metric (e.g. val/all_minFDE_20)  # last.ckpt refresh interval (resume granularity)
         "log_every_n_steps": 10,
         "deterministic": False,
         "progress_bar": True,

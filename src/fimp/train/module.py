@@ -218,9 +218,10 @@ class FimpLightningModule(L.LightningModule):
 
     # ---- validation ----------------------------------------------------------------------
     def on_validation_epoch_start(self) -> None:
-        from fimp.metrics import MetricAccumulator
+        from fimp.metrics import MetricAccumulator, metric_ks
 
-        self._val_acc = MetricAccumulator()
+        # K = 1, 6 and K = M: an M = 20 model is also validated on its best-of-20 metrics
+        self._val_acc = MetricAccumulator(ks=metric_ks(int(self.model_config.get("num_modes", 6))))
         self._val_loss = [0.0, 0.0]  # scene-weighted loss sum, scenes
 
     def _world_size(self) -> int:

@@ -3,7 +3,7 @@
 Run folder layout (``out``)::
 
     OUT/config.yaml             the resolved config of the run
-    OUT/checkpoints/best.ckpt   best by val minFDE_6 (when a val split is given)
+    OUT/checkpoints/best.ckpt   best by trainer.monitor (val/minFDE_6 by default; when a val split is given)
     OUT/checkpoints/last.ckpt   refreshed every ``trainer.checkpoint_every_n_steps`` steps and
                                 at every epoch end; ``--resume`` continues from it
     OUT/logs/                   TensorBoard and CSV logs
@@ -126,6 +126,7 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
     dump_config(cfg, out / "config.yaml")
 
     has_val = "val" in dm.datasets
+    monitor = str(tr.get("monitor") or "val/minFDE_6")
     callbacks = [
         ModelCheckpoint(
             dirpath=ckpt_dir,
@@ -141,7 +142,7 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
             ModelCheckpoint(
                 dirpath=ckpt_dir,
                 filename="best",
-                monitor="val/minFDE_6",
+                monitor=monitor,
                 mode="min",
                 save_top_k=1,
                 save_last=True,
@@ -204,11 +205,14 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
 
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
     best_cb = callbacks[1] if has_val else None
+    best_score = float(best_cb.best_model_score) if best_cb and best_cb.best_model_score is not None else None
     summary = {
         "out": str(out),
         "last_checkpoint": str(last) if last.exists() else None,
         "best_checkpoint": str(best_cb.best_model_path) if best_cb and best_cb.best_model_path else None,
-        "best_val_minFDE_6": float(best_cb.best_model_score) if best_cb and best_cb.best_model_score is not None else None,
+        "best_val_score": best_score,
+        "best_val_minFDE_6": best_score if monitor == "val/minFDE_6" else None,
+        "monitor": monitor,
         "val": metrics,
         "global_step": int(trainer.global_step),
         "epochs_completed": int(trainer.current_epoch),
