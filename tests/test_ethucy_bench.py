@@ -1,0 +1,108 @@
+"""benchmarks/ethucy.py end to end on a tiny synthetic ETH/UCY-format fold: prepare, train with the
+runner, evaluate once, resume without retraining, ethucy.json layout, docs, shipping by name."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+import ethucy  # noqa: E402
+
+TINY = """
+seed: 0
+model: {preset: small, hidden: 16, heads: 2, dropout: 0.0, num_modes: 20, num_zones: 3, top_k: 3, encoder_layers: 1,
+        history_agent_layers: 1, future_agent_layers: 1, temporal_layers: 1, loc_parametrization: delta,
+        history_agent_lane: false, future_agent_lane: false}
+data: {batch_size: 2, limit_val_scenes: 4}
+optim: {lr: 1.0e-3}
+trainer: {max_epochs: 1, accelerator: cpu, threads: 1, checkpoint_every_n_steps: 1, monitor: val/all_minFDE_20,
+          log_every_n_steps: 1, progress_bar: false}
+"""
+
+
+def _write_split(path: Path, seed: int) -> None:
+    """24 frames of 5 pedestrians walking straight (rows: frame, id, x, y; 10 frames apart)."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for pid in range(5):
+        p0, v = rng.uniform(-5, 5, 2), rng.normal(0, 0.5, 2)
+        for f in range(24):
+            x, y = p0 + v * f
+            rows.append(f"{10 * f}\t{pid + 1}\t{x:.3f}\t{y:.3f}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(rows) + "\n")
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ethb")
+    for i, split in enumerate(("train", "val", "test")):
+        _write_split(root / "raw" / "eth" / split / "scene.txt", i)
+    cfg = root / "tiny.yaml"
+    cfg.write_text(TINY)
+    args = ["--folds", "eth", "--seeds", "1", "--steps", "3", "--max-minutes", "5", "--workers", "1", "--config", str(cfg),
+            "--raw", str(root / "raw"), "--data", str(root / "data"), "--out", str(root / "out"), "--docs", str(root / "r.md")]
+    assert ethucy.main(args) == 0
+    return root, args
+
+
+def test_result_layout_and_docs(bench):
+    root, _ = bench
+    s = json.loads((root / "out" / "ethucy.json").read_text())
+    e = s["folds"]["eth"]
+    assert set(e) >= {"fimp", "constant_velocity", "constant_velocity_sampled", "num_scored"}
+    for model in ("fimp", "constant_velocity"):
+        assert set(e[model]) >= {"ADE", "FDE", "collision_rate"} and e[model]["FDE"] > 0
+    # straight walkers: constant velocity is exact
+    assert e["constant_velocity"]["FDE"] < 0.02  # exact up to the 1 mm rounding of the files
+    assert s["steps_done"] == {"eth/fimp/s0": 3} and s["cpu_hours"]["total"] > 0
+    assert s["avg"]["fimp"]["num_folds"] == 1 and s["latency_ms"]["eth"]["median"] > 0
+    job = json.loads((root / "out" / "ethucy" / "eth-fimp-s0.json").read_text())
+    assert job["train"]["model_config"]["num_modes"] == 20 and not job["train"]["model_config"]["history_agent_lane"]
+    md = (root / "r.md").read_text()
+    assert ethucy.BEGIN in md and "Trajectron++ (ECCV'20) (published)" in md and "**FIMP (this repo)**" in md
+    assert "not measured on all five folds" in md
+
+
+def test_rerun_does_not_retrain_or_retest(bench, monkeypatch):
+    root, args = bench
+    monkeypatch.setattr(ethucy, "_run_pool", lambda jobs, a: jobs and pytest.fail(f"reran {jobs}") or [])
+    before = (root / "out" / "ethucy" / "eth-fimp-s0.json").read_text()
+    assert ethucy.main(args) == 0
+    assert (root / "out" / "ethucy" / "eth-fimp-s0.json").read_text() == before
+
+
+def test_other_budget_is_refused(bench, capsys):
+    root, args = bench
+    other = [a if a != "3" else "4" for a in args]
+    assert ethucy.main([*other, "--report-only"]) == 2
+    assert "was made with budget" in capsys.readouterr().err
+
+
+def test_ship_registers_the_fold_model(bench, tmp_path, monkeypatch):
+    from fimp import pretrained
+    from fimp.predict import Predictor
+
+    root, args = bench
+    monkeypatch.setenv("FIMP_PRETRAINED_DIR", str(tmp_path / "zoo"))
+    assert ethucy.main([*args, "--report-only", "--ship"]) == 0
+    entry = pretrained.info("ethucy-eth")
+    assert entry["steps"] == 3 and entry["metrics"]["FDE_best_of_20"] > 0 and entry["data"]["fold"] == "eth"
+    assert Predictor.from_pretrained("ethucy-eth").meta["model_config"]["num_modes"] == 20
+
+
+def test_goal_check_by_hand():
+    folds = {f: {"fimp": {"ADE": 0.2, "FDE": 0.4, "collision_rate": 0.01, "collision_rate_std": 0.001, "num_seeds": 2},
+                 "no_future_interaction": {"ADE": 0.2, "FDE": 0.4, "collision_rate": 0.02, "collision_rate_std": 0.001, "num_seeds": 2},
+                 "constant_velocity": {"FDE": 0.5 if f == "eth" else 1.0}} for f in ethucy.FOLDS}
+    g = ethucy.goals(folds, {"fimp": {"ADE": 0.2, "FDE": 0.4, "num_folds": 5}})
+    assert g["avg_ade_fde_le_0.25_0.45"] is True
+    assert g["fde_reduction_vs_cv"]["eth"] == pytest.approx(0.2) and g["every_fold_30pct_below_cv"] is False
+    assert all(v["beyond_spread"] for v in g["collision_below_no_future_interaction"].values())
