@@ -33,7 +33,7 @@ data:
   batch_size: 8
   limit_val_scenes: 200
 optim:
-  lr: 3.0e-3
+  lr: 1.0e-3
   weight_decay: 1.0e-4
   warmup_steps: 20
   grad_clip: 5.0
