@@ -290,3 +290,52 @@ def test_av1_header_that_is_not_utf8_is_a_counted_skip(tmp_path):
     f.write_bytes(b"\xd4TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME\n1,a,AGENT,1,2,MIA\n")
     with pytest.raises(DataFileError, match="1.csv: cannot parse CSV"):
         av1.load_sequence(f, None)
+
+
+def _nan_cache(root: Path) -> Path:
+    """A cache whose second scene has a NaN position (written without validation, as a foreign tool might)."""
+    from fimp.data.cache import write_shard
+
+    good, bad = _scene(1), _scene(2)
+    bad.agents.position[1, 4] = (np.nan, 0.0)
+    root.mkdir(parents=True)
+    write_shard(root / "shard-000.npz", [good, bad])
+    (root / "manifest.json").write_text(json.dumps({
+        "format": "fimp-scene-cache", "format_version": 1, "source": "synthetic", "num_history": 20,
+        "num_future": 30, "num_scenes": 2, "shards": [{"file": "shard-000.npz", "num_scenes": 2}], "extra": {}}))
+    return root
+
+
+@pytest.mark.parametrize("command", ["viz", "eval", "submit"])
+def test_a_nan_scene_is_a_one_line_error_naming_it(setup, tmp_path, capsys, command):
+    c = str(_nan_cache(tmp_path / "nan"))
+    argv = {"viz": ["viz", "--data", c, "--scene", "scene-2", "--out", str(tmp_path / "x.png")],
+            "eval": ["eval", "--ckpt", str(setup["ckpt"]), "--data", c],
+            "submit": ["submit", "--ckpt", str(setup["ckpt"]), "--data", c, "--format", "av1-h5",
+                       "--out", str(tmp_path / "s.h5")]}[command]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    last = err.replace("\r", "\n").strip().splitlines()[-1]  # after the progress bar's own lines
+    assert "Traceback" not in err and last.startswith(f"fimp {command}: error:")
+    assert "scene scene-2" in last and "non-finite position" in last
+
+
+def test_submit_refuses_a_cache_with_a_duplicate_scenario(setup, tmp_path, monkeypatch):
+    """A hand-made cache (no CacheWriter) with one id twice: av2-parquet used to keep one silently."""
+    from fimp.data.cache import write_shard
+    from fimp.submit import SubmitError, submit
+
+    root = tmp_path / "dup"
+    root.mkdir()
+    write_shard(root / "shard-000.npz", [_scene(4), _scene(4)])
+    (root / "manifest.json").write_text(json.dumps({
+        "format": "fimp-scene-cache", "format_version": 1, "source": "synthetic", "num_history": 20,
+        "num_future": 30, "num_scenes": 2, "shards": [{"file": "shard-000.npz", "num_scenes": 2}], "extra": {}}))
+    class SixtyStep:  # the 30-step test model, presented as an AV2 (60-step) one to reach the check
+        num_future = 60
+
+        def iter_cache(self, *a, **kw):
+            return setup["predictor"].iter_cache(*a, **kw)
+
+    with pytest.raises(SubmitError, match="scene scene-4 appears twice"):
+        submit(SixtyStep(), root, "av2-parquet", tmp_path / "s.parquet", progress=False)

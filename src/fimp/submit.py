@@ -119,6 +119,8 @@ def submit(predictor: Any, data: str | Path, fmt: str, out: str | Path, batch_si
                 av1_f[seq] = p.trajectories[f]
                 av1_p[seq] = p.probabilities[f]
             else:
+                if p.scene_id in av2:  # one entry per scenario: a duplicate would silently replace the other
+                    raise SubmitError(f"scene {p.scene_id} appears twice in {data}")
                 if tracks == "focal":
                     prob = _normalise(p.probabilities[f], p.scene_id)
                     av2[p.scene_id] = (prob, {str(p.track_id[f]): p.trajectories[f].astype(np.float64)})
