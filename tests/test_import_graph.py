@@ -1,4 +1,4 @@
-"""No import cycles inside ``fimp.data`` (function-level, lazy imports included)."""
+"""No import cycles inside ``fimp`` (function-level, lazy imports included)."""
 
 from __future__ import annotations
 
@@ -73,6 +73,36 @@ def test_fimp_data_has_no_import_cycles() -> None:
     assert graph["fimp.data.errors"] == set()  # the leaf every adapter shares
     cycle = _cycle(graph)
     assert cycle is None, " -> ".join(cycle)
+
+
+def test_fimp_has_no_import_cycles() -> None:
+    """The whole package: evaluation/prediction/shipped models/export never loop back on each other."""
+    graph = _graph("fimp")
+    assert "fimp.pretrained" in graph and "fimp.model.fimp" in graph
+    cycle = _cycle(graph)
+    assert cycle is None, " -> ".join(cycle)
+
+
+def test_evaluation_does_not_import_lightning() -> None:
+    """fimp eval / predict stay light: no module they reach imports Lightning (lazy imports included)."""
+    graph = _graph("fimp")
+    seen, todo = set(), ["fimp.evaluate", "fimp.predict"]
+    while todo:
+        m = todo.pop()
+        if m in seen:
+            continue
+        seen.add(m)
+        todo.extend(graph.get(m, ()))
+    heavy = []
+    for m in sorted(seen):
+        path = SRC / (m.replace(".", "/") + ".py")
+        if not path.is_file():
+            path = SRC / m.replace(".", "/") / "__init__.py"
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
+                [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            heavy += [f"{m} imports {n}" for n in names if n.split(".")[0] in ("lightning", "pytorch_lightning")]
+    assert not heavy, heavy
 
 
 def test_cycle_finder_finds_a_cycle() -> None:

@@ -179,9 +179,9 @@ def export_checkpoint(src: str | Path, dst: str | Path, extra_meta: dict | None 
     """
     import torch
 
-    from fimp.predict import load_checkpoint
+    from fimp.checkpoint import read_checkpoint
 
-    ckpt = load_checkpoint(src)
+    ckpt = read_checkpoint(src)
     meta = dict(ckpt["fimp"])
     if extra_meta:
         meta["pretrained"] = dict(extra_meta)

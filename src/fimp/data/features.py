@@ -32,6 +32,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
+from fimp.data.geometry import wrap_angle
 from fimp.data.scene import MIN_HISTORY_STEPS, LaneType, Scene, TurnDirection
 
 __all__ = [
@@ -91,10 +92,6 @@ def _to_frame(xy: np.ndarray, origin: np.ndarray, theta: np.ndarray | float) -> 
     c, s = np.cos(theta), np.sin(theta)
     d = xy - origin
     return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
-
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2 * np.pi) - np.pi
 
 
 def _estimate_headings(
@@ -170,7 +167,7 @@ def scene_to_features(scene: Scene, cfg: FeatureConfig = FeatureConfig()) -> Sce
     # agents with no usable heading keep heading 0 in the scene frame (documented above)
     head_w = np.where(np.isfinite(head_w), head_w, rotation)
 
-    heading_s = _wrap(head_w - rotation)
+    heading_s = wrap_angle(head_w - rotation)
     pos_s = _to_frame(cur_w, origin, rotation)
     hist_s = _to_frame(pos_w[:, :th], origin, rotation)
     # motion vectors in the agent frame (rotation only)

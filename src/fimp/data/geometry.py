@@ -6,9 +6,11 @@ to any rotation/translation of the scene frame: they only use relative quantitie
 
 from __future__ import annotations
 
+import math
+
 import torch
 
-__all__ = ["relative_poses", "agent_pairs", "agent_neighbours", "lanes_in_agent_frames", "lane_neighbours"]
+__all__ = ["relative_poses", "wrap_angle", "agent_pairs", "agent_neighbours", "lanes_in_agent_frames", "lane_neighbours"]
 
 
 def relative_poses(pos: torch.Tensor, heading: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -24,9 +26,12 @@ def relative_poses(pos: torch.Tensor, heading: torch.Tensor) -> tuple[torch.Tens
     c = torch.cos(heading)[:, :, None]
     s = torch.sin(heading)[:, :, None]
     p = torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
-    th = heading[:, None, :] - heading[:, :, None]
-    th = torch.remainder(th + torch.pi, 2 * torch.pi) - torch.pi
-    return p, th
+    return p, wrap_angle(heading[:, None, :] - heading[:, :, None])
+
+
+def wrap_angle(a):
+    """Angles wrapped to [-pi, pi); numpy arrays and torch tensors alike (both ``%`` take the divisor's sign)."""
+    return (a + math.pi) % (2 * math.pi) - math.pi
 
 
 def agent_pairs(agent_mask: torch.Tensor) -> torch.Tensor:

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from fimp.data.geometry import wrap_angle
 from fimp.data.scene import AgentTracks, ObjectType, Scene
 from fimp.data.simtraffic.lanes import NetLanes
 from fimp.data.simtraffic.simulate import DT, Tracks
@@ -88,10 +89,6 @@ def track_defects(tracks: Tracks) -> np.ndarray:
     return jump | reappear
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2 * np.pi) - np.pi
-
-
 def _categories(tracks: Tracks, cand: np.ndarray, others: np.ndarray, s: int, e: int, cur: int,
                 junction_tree: cKDTree | None) -> np.ndarray:
     """bool [C, 4]: junction, queue, turning, braking for candidate rows ``cand``."""
@@ -119,7 +116,7 @@ def _categories(tracks: Tracks, cand: np.ndarray, others: np.ndarray, s: int, e:
             lon = rel[:, 0] * c + rel[:, 1] * sn
             lat = -rel[:, 0] * sn + rel[:, 1] * c
             out[i, 1] = bool(((lon > 0.5) & (lon < 15.0) & (np.abs(lat) < 2.0)).any())
-    out[:, 2] = np.abs(_wrap(yaw[:, -1] - yaw[:, 0])) > np.radians(30)
+    out[:, 2] = np.abs(wrap_angle(yaw[:, -1] - yaw[:, 0])) > np.radians(30)
     acc = (spd[:, 5:] - spd[:, :-5]) / (5 * DT)
     out[:, 3] = (acc < -2.0).any(axis=1)
     return out
