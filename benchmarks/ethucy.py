@@ -38,7 +38,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import math
 import os
 import platform
 import statistics
@@ -47,6 +46,10 @@ import sys
 import time
 from pathlib import Path
 from typing import Any
+
+if str(Path(__file__).resolve().parent) not in sys.path:  # the shared helpers of benchmarks/ablation
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+from ablation.common import atomic_json, clean  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = ROOT / "configs" / "fimp-ethucy.yaml"
@@ -90,38 +93,15 @@ class BenchError(ValueError):
 
 
 # ------------------------------------------------------------------------------ helpers
-def _atomic_json(path: Path, obj: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, allow_nan=False) + "\n")
-    tmp.replace(path)
-
-
-def _clean(v: Any) -> Any:
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, dict):
-        return {k: _clean(x) for k, x in v.items()}
-    if isinstance(v, list):
-        return [_clean(x) for x in v]
-    return v
-
-
 def _sha(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
 
 
 def machine() -> str:
     """One line describing this machine."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{os.cpu_count()}-core CPU ({cpu}), {platform.system()} {platform.release()}, Python {platform.python_version()}"
+    from fimp.commands.bench import cpu_model
+
+    return f"{os.cpu_count()}-core CPU ({cpu_model()}), {platform.system()} {platform.release()}, Python {platform.python_version()}"
 
 
 def result_path(out: Path, fold: str, variant: str, seed: int) -> Path:
@@ -233,7 +213,7 @@ def run_job(args: argparse.Namespace, fold: str, variant: str, seed: int) -> dic
     summary = fit(cfg, resume=last.is_file())
     wall = time.time() - t0 + float(prev.get("wall_s", 0.0))
     cpu = time.process_time() - c0 + float(prev.get("cpu_s", 0.0))
-    _atomic_json(progress, {"wall_s": wall, "cpu_s": cpu})
+    atomic_json(progress, {"wall_s": wall, "cpu_s": cpu})
     best = summary.get("best_checkpoint") or summary.get("last_checkpoint")
     ckpt = Path(best) if best else last
     t1 = time.time()
@@ -241,9 +221,9 @@ def run_job(args: argparse.Namespace, fold: str, variant: str, seed: int) -> dic
                   checkpoint=str(ckpt), sampled_cv=True)
     res = {
         "fold": fold, "variant": variant, "seed": seed,
-        "metrics": _clean(ev["models"]["fimp"]),
-        "constant_velocity": _clean(ev["models"]["constant_velocity"]),
-        "constant_velocity_sampled": _clean(ev["models"]["constant_velocity_sampled"]),
+        "metrics": clean(ev["models"]["fimp"]),
+        "constant_velocity": clean(ev["models"]["constant_velocity"]),
+        "constant_velocity_sampled": clean(ev["models"]["constant_velocity_sampled"]),
         "num_scenes": ev["num_scenes"],
         "train": {"steps": summary["global_step"], "epochs": summary["epochs_completed"], "wall_s": round(wall, 1),
                   "cpu_s": round(cpu, 1), "best_val_all_minFDE_20": summary.get("best_val_score"),
@@ -254,7 +234,7 @@ def run_job(args: argparse.Namespace, fold: str, variant: str, seed: int) -> dic
         "budget": budget,
         "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
-    _atomic_json(result_path(out, fold, variant, seed), res)
+    atomic_json(result_path(out, fold, variant, seed), res)
     return res
 
 
@@ -557,7 +537,7 @@ def main(argv: list[str] | None = None) -> int:
         summary = aggregate(results, budget)
         if args.ship:
             summary["shipped"] = ship(results, args)
-        _atomic_json(out / "ethucy.json", _clean(summary))
+        atomic_json(out / "ethucy.json", clean(summary))
         write_docs(Path(args.docs), render_markdown(summary))
         print(f"[ethucy] wrote {out / 'ethucy.json'} and {args.docs}", flush=True)
     except BenchError as e:

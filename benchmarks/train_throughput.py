@@ -130,11 +130,9 @@ def _run_worker(src: Path, width: int, threads: int, kind: str, args: argparse.N
 
 
 def _machine() -> str:
-    try:
-        model = next(ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        model = platform.processor() or "unknown CPU"
-    return f"{os.cpu_count()}-core {model}, {platform.system()} (shared dev machine, other jobs running)"
+    from fimp.commands.bench import cpu_model
+
+    return f"{os.cpu_count()}-core {cpu_model()}, {platform.system()} (shared dev machine, other jobs running)"
 
 
 def _markdown(result: dict) -> str:

@@ -116,15 +116,9 @@ def machine() -> str:
     """A one-line description of this machine."""
     import torch
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{os.cpu_count()}-core CPU ({cpu}), {platform.system()} {platform.release()}, Python {platform.python_version()}, torch {torch.__version__}"
+    from fimp.commands.bench import cpu_model
+
+    return f"{os.cpu_count()}-core CPU ({cpu_model()}), {platform.system()} {platform.release()}, Python {platform.python_version()}, torch {torch.__version__}"
 
 
 def data_info(data: Path) -> dict:

@@ -45,17 +45,20 @@ def tune_glibc_malloc() -> bool:
         return False
 
 
-def machine_description() -> str:
-    """CPU model and core count (and the GPU when CUDA is used), in words."""
-    model = platform.processor() or platform.machine()
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``; the platform's processor name elsewhere)."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
+                return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return f"{model}, {os.cpu_count()} logical CPUs, {platform.system()} {platform.release()}"
+    return platform.processor() or platform.machine()
+
+
+def machine_description() -> str:
+    """CPU model and core count (and the GPU when CUDA is used), in words."""
+    return f"{cpu_model()}, {os.cpu_count()} logical CPUs, {platform.system()} {platform.release()}"
 
 
 def _percentile(xs: list[float], q: float) -> float:
