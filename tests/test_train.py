@@ -322,3 +322,29 @@ def test_ema_weights_are_validated_saved_and_resumed(tmp_path, caches):
         with pytest.raises(TrainError, match="ema_decay"):
             fit(tiny_config(*caches, out, f"trainer.ema_decay={bad}"))
         assert not out.exists()
+
+
+def test_init_weights_starts_from_a_checkpoint_with_a_fresh_schedule(tmp_path, caches):
+    """trainer.init_weights (``fimp train --init``): the weights of another run, step 0 and the full
+    warm-up again; a checkpoint of another width is refused in one line naming the difference."""
+    from fimp.predict import load_checkpoint
+    from fimp.train.runner import TrainError, fit
+
+    fit(tiny_config(caches[0], None, tmp_path / "a", "trainer.max_epochs=1"))
+    first = tmp_path / "a" / "checkpoints" / "last.ckpt"
+    w0 = load_checkpoint(first)["state_dict"]
+    # zero steps of training after loading: max_steps=1 with lr 0 leaves the loaded weights unchanged
+    fit(tiny_config(caches[0], None, tmp_path / "b", f"trainer.init_weights={first}", "trainer.max_steps=1",
+                    "trainer.max_epochs=-1", "optim.lr=0.0", "optim.weight_decay=0.0"))
+    b = load_checkpoint(tmp_path / "b" / "checkpoints" / "last.ckpt")
+    assert b["global_step"] == 1
+    assert all(torch.equal(w0[k], b["state_dict"][k]) for k in w0)
+    # a fresh run of the same seed without init starts elsewhere
+    fit(tiny_config(caches[0], None, tmp_path / "c", "trainer.max_steps=1", "trainer.max_epochs=-1",
+                    "optim.lr=0.0", "optim.weight_decay=0.0"))
+    c = load_checkpoint(tmp_path / "c" / "checkpoints" / "last.ckpt")["state_dict"]
+    assert any(not torch.equal(w0[k], c[k]) for k in w0)
+    with pytest.raises(TrainError, match="hidden"):
+        fit(tiny_config(caches[0], None, tmp_path / "d", f"trainer.init_weights={first}", "model.hidden=8"))
+    with pytest.raises(TrainError, match="init_weights.*does not exist"):
+        fit(tiny_config(caches[0], None, tmp_path / "e", f"trainer.init_weights={tmp_path / 'none.ckpt'}"))

@@ -36,6 +36,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, help="DataLoader worker processes (data.num_workers)")
     p.add_argument("--threads", type=int, help="torch CPU threads (trainer.threads)")
     p.add_argument("--seed", type=int, help="random seed (model init, data order, dropout)")
+    p.add_argument(
+        "--init", metavar="CKPT",
+        help="start from the weights of CKPT (a file or a shipped name, e.g. sim-av1) with a fresh optimiser "
+        "and schedule (trainer.init_weights); the model config must match",
+    )
     p.add_argument("--resume", action="store_true", help="continue the run in OUT from OUT/checkpoints/last.ckpt")
     p.add_argument("--json", type=Path, metavar="PATH", help="also write the run summary (best val metrics) as JSON")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides (dotted keys)")
@@ -62,6 +67,7 @@ def build_config(args: argparse.Namespace) -> dict:
         "num_nodes": "trainer.num_nodes", "accelerator": "trainer.accelerator", "precision": "trainer.precision",
         "max_epochs": "trainer.max_epochs", "max_time": "trainer.max_time", "batch_size": "data.batch_size",
         "workers": "data.num_workers", "threads": "trainer.threads", "seed": "seed",
+        "init": "trainer.init_weights",
     }
     for attr, key in mapping.items():
         v = getattr(args, attr)

@@ -96,6 +96,9 @@ DEFAULTS: dict[str, Any] = {
         # exponential moving average of the weights (Lightning's EMAWeightAveraging), e.g. 0.999;
         # validation and the saved state_dict use the averaged weights, resume restores both
         "ema_decay": None,
+        # start from the weights of this checkpoint (a file or a shipped name such as sim-av1) with a
+        # fresh optimiser and schedule (fine-tuning, warm restarts); the model config must match
+        "init_weights": None,
     },
 }
 

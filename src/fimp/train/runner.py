@@ -23,7 +23,7 @@ from typing import Any
 
 from fimp.train.config import dump_config
 
-__all__ = ["TrainError", "fit", "make_datamodule"]
+__all__ = ["TrainError", "fit", "init_weights", "make_datamodule"]
 
 
 class TrainError(ValueError):
@@ -66,6 +66,37 @@ def _max_time(minutes: Any) -> timedelta | None:
     if isinstance(minutes, bool) or not 0 < value < float("inf"):
         raise TrainError(f"trainer.max_time must be a positive number of minutes (or null), got {minutes!r}")
     return timedelta(minutes=value)
+
+
+def init_weights(module, ckpt: str) -> None:
+    """Load the network weights of ``ckpt`` (a file or a shipped name) into ``module``.
+
+    Only the weights: the optimiser, the schedule and the step counter start afresh, so a run can
+    fine-tune a shipped model or restart a finished cosine (a warm restart). The weights are the
+    checkpoint's ``state_dict``, i.e. the exponential moving average where the run kept one
+    (what evaluation of that checkpoint uses).
+
+    Raises:
+        TrainError: the checkpoint cannot be read or its model config differs from the run's.
+    """
+    from fimp.predict import CheckpointError, load_checkpoint
+
+    try:
+        loaded = load_checkpoint(ckpt)
+    except CheckpointError as e:
+        raise TrainError(f"trainer.init_weights: {e}") from None
+    theirs = loaded["fimp"].get("model_config") or {}
+    ours = module.model_config
+    diff = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
+    if diff:
+        shown = ", ".join(f"{k}: {theirs.get(k)!r} there, {ours.get(k)!r} here" for k in diff[:6])
+        raise TrainError(f"trainer.init_weights: {ckpt} has another model config ({shown})")
+    weights = {k[len("model."):]: v for k, v in loaded["state_dict"].items() if k.startswith("model.")}
+    try:
+        module.model.load_state_dict(weights, strict=True)
+    except RuntimeError as e:
+        first = str(e).strip().splitlines()[0]
+        raise TrainError(f"trainer.init_weights: {ckpt} does not fit this network ({first})") from None
 
 
 def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) -> dict:
@@ -122,6 +153,9 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
         data_info={"source": source, "num_history": dm.num_history, "num_future": dm.num_future},
         model_factory=model_factory,
     )
+    init = tr.get("init_weights")
+    if init and not resume:  # on --resume the run's own last.ckpt restores everything
+        init_weights(module, str(init))
     out.mkdir(parents=True, exist_ok=True)
     dump_config(cfg, out / "config.yaml")
 
