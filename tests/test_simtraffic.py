@@ -220,6 +220,19 @@ def test_same_seed_same_scenes_other_seed_differs(tiny_shard, tmp_path):
                 and all(a.equals(b) for a, b in zip(res.scenes, other.scenes, strict=True)))
 
 
+def test_max_agents_keeps_the_focal_the_av_and_the_nearest(tiny_shard, tmp_path):
+    job, res, _ = tiny_shard
+    capped = run_shard(replace(job, preset=replace(job.preset, max_agents=3), workroot=str(tmp_path)))
+    full = {sc.scene_id: sc for sc in res.scenes}
+    assert capped.scenes and max(len(sc.agents) for sc in res.scenes) > 3
+    for sc in capped.scenes:
+        ref = full[sc.scene_id]  # the same focal choice: the cap only trims the agent list
+        n = min(3, len(ref.agents))
+        assert len(sc.agents) == n
+        assert list(sc.agents.track_id) == list(ref.agents.track_id[:n])
+        assert sc.agents.is_focal[0] and (ref.av_index is None or sc.av_index == ref.av_index)
+
+
 def test_simulator_scenes_round_trip_through_the_cache(tiny_shard, tmp_path):
     _, res, _ = tiny_shard
     w = CacheWriter(tmp_path / "c", "sumo", 20, 30)
@@ -247,6 +260,17 @@ def test_generate_writes_splits_summary_and_resumes(tmp_path):
     assert summary["scenes"]["total"] == s["scenes"]["total"] == len(ids)
     assert set(summary["focal_categories"]) == {"junction", "queue", "turning", "braking", "following"}
     assert summary["agents_per_scene"]["p50"] > 1 and summary["lanes_per_scene"]["p50"] > 10
+    # agents per scene per split and the share of scenes where top-10 has to choose, from the caches
+    for split in ("train", "val", "test"):
+        n = np.asarray([len(sc.agents) for sc in SceneCache(out / split)])
+        got = summary["agents_per_scene_by_split"][split]
+        assert got["p50"] == float(np.median(n)) and got["max"] == int(n.max())
+        assert got["share_more_than_11"] == round(float((n > 11).mean()), 4)
+    n_all = np.asarray([len(sc.agents) for split in ("train", "val", "test") for sc in SceneCache(out / split)])
+    assert summary["agents_per_scene"]["share_more_than_11"] == round(float((n_all > 11).mean()), 4)
+    # the settings are recorded: generator version and every preset field (the data fingerprint reads them)
+    assert summary["generator_version"] == 3 and summary["preset_settings"]["radius"] == TINY.radius
+    assert summary["generation_time_s"]["cpu_sum_over_shards"] > 0
     assert not (out / ".sim-work").exists()
     shard = next((out / "train").glob("shard-*.npz"))
     mtime = shard.stat().st_mtime_ns
@@ -255,6 +279,42 @@ def test_generate_writes_splits_summary_and_resumes(tmp_path):
     assert s2["generation_time_s"]["wall"] == s["generation_time_s"]["wall"] > 0
     with pytest.raises(SimError, match="other settings"):
         generate(out, TINY, scenes=6, workers=1, seed=6, progress=False)
+
+
+def test_bench_dense_preset_is_denser_and_recorded_in_the_config():
+    from fimp.data.simtraffic.pipeline import _config
+
+    dense, bench = PRESETS["bench-dense"], PRESETS["bench"]
+    assert dense.radius > bench.radius and dense.density_scale > 1.0 and dense.net_size == "dense"
+    cfg = _config(dense, 0, "av1")["preset"]
+    assert cfg["name"] == "bench-dense" and cfg["density_scale"] == dense.density_scale
+    assert cfg["radius"] == dense.radius and cfg["net_size"] == "dense"
+    # a preset at the old default leaves the new field out, so folders written before it still resume
+    assert "density_scale" not in _config(bench, 0, "av1")["preset"]
+    assert _config(replace(bench, density_scale=1.5), 0, "av1") != _config(bench, 0, "av1")
+
+
+def test_dense_networks_have_more_lanes_and_an_unknown_size_is_refused():
+    from fimp.data.simtraffic.network import random_net_spec
+
+    dense = [random_net_spec(np.random.default_rng(i), 1, size="dense") for i in range(40)]
+    normal = [random_net_spec(np.random.default_rng(i), 1) for i in range(40)]
+    assert {s.lanes for s in dense} == {2, 3} and 1 in {s.lanes for s in normal}
+    assert [s.kind for s in dense] == [s.kind for s in normal]  # same layout draw, busier roads
+    with pytest.raises(ValueError, match="unknown network size 'huge'"):
+        random_net_spec(np.random.default_rng(0), 1, size="huge")
+
+
+def test_density_scale_raises_the_vehicle_cap(tmp_path):
+    from fimp.data.simtraffic.demand import build_demand
+    from fimp.data.simtraffic.network import build_network, random_net_spec
+
+    spec = random_net_spec(np.random.default_rng(0), 7, size="tiny")
+    net = build_network(spec, tmp_path)
+    km = extract_lanes(net).passenger_lane_km
+    caps = [build_demand(spec, net, km, 30.0, tmp_path, np.random.default_rng(1), 1, density_scale=f).max_vehicles
+            for f in (1.0, 2.0)]
+    assert caps[1] == pytest.approx(2 * caps[0], abs=1)
 
 
 def test_av2_horizon_plans_longer_scenes():

@@ -128,11 +128,16 @@ def build_demand(
     seed: int,
     demand_scale: float = 1.0,
     max_vehicles: int | None = None,
+    density_scale: float = 1.0,
 ) -> Demand:
-    """Vehicle types plus randomTrips car (and bike, pedestrian) trips until ``end_s``."""
+    """Vehicle types plus randomTrips car (and bike, pedestrian) trips until ``end_s``.
+
+    ``density_scale`` multiplies the vehicles per lane-km of :func:`density_rho` (a preset's
+    busier traffic); ``demand_scale`` scales both that and ``max_vehicles`` (the gridlock retry).
+    """
     vtypes = random_vtypes(rng)
     vt_file = write_vtypes(vtypes, (workdir / "vtypes.add.xml").resolve())
-    rho = density_rho(spec, rng) * demand_scale
+    rho = density_rho(spec, rng) * demand_scale * density_scale
     cap = max(5, int(round(rho * lane_km)))
     if max_vehicles is not None:
         cap = min(cap, int(max_vehicles * demand_scale))

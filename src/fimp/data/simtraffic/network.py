@@ -57,7 +57,9 @@ def random_net_spec(rng: np.random.Generator, seed: int, size: str = "normal", p
     Args:
         rng: the shard's generator.
         seed: netgenerate ``--seed``.
-        size: ``normal`` (Argoverse-like neighbourhoods of a few km of road) or ``tiny`` (tests).
+        size: ``normal`` (Argoverse-like neighbourhoods of a few km of road), ``dense`` (busier
+            urban networks for the dense benchmark: 2-3 lanes per direction, mostly signalised,
+            shorter blocks, so that more vehicles share each square metre) or ``tiny`` (tests).
         peds_bikes_share: probability of sidewalks, crossings and bike lanes (and thus
             pedestrians and cyclists in the demand).
     """
@@ -67,9 +69,25 @@ def random_net_spec(rng: np.random.Generator, seed: int, size: str = "normal", p
     control = str(rng.choice(["tls", "mixed"], p=[0.6, 0.4]))
     actuated = bool(rng.random() < 0.4)
     peds = bool(rng.random() < peds_bikes_share)
+    if size not in ("normal", "dense", "tiny"):
+        raise ValueError(f"unknown network size {size!r}; choose normal, dense or tiny")
     if size == "tiny":
         return NetSpec("grid", lanes=min(lanes, 2), speed=speed, control="tls", actuated=actuated, peds_bikes=peds,
                        seed=seed, grid_n=3, grid_length=float(rng.uniform(110, 140)))
+    if size == "dense":
+        # drawn after the common fields, so normal and dense networks of one seed share kind and speed
+        lanes = int(rng.choice([2, 3], p=[0.5, 0.5]))
+        control = str(rng.choice(["tls", "mixed"], p=[0.75, 0.25]))
+        return NetSpec(
+            kind=kind, lanes=lanes, speed=speed, control=control, actuated=actuated, peds_bikes=peds, seed=seed,
+            grid_n=int(rng.integers(4, 7)),
+            grid_length=float(np.round(rng.uniform(100, 150), 1)),
+            spider_arms=int(rng.integers(5, 8)),
+            spider_circles=int(rng.integers(3, 5)),
+            spider_radius=float(np.round(rng.uniform(90, 140), 1)),
+            rand_iterations=int(rng.integers(50, 90)),
+            rand_max_distance=float(np.round(rng.uniform(180, 220), 1)),
+        )
     return NetSpec(
         kind=kind,
         lanes=lanes,

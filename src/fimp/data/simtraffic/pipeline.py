@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import resource
 import shutil
 import sys
 import time
@@ -47,6 +48,9 @@ _WORK = ".sim-work"
 #: bump whenever a change makes the generator write other scenes for the same settings, so that
 #: a folder written by an older version is never resumed (mixed) by a newer one
 GENERATOR_VERSION = 3  # 3: agents selected from the history steps only (issue 12 item 9)
+#: summary.json reports the share of scenes with more than this many agents: the model's top-k
+#: future interaction (k = 10) only has to choose when a scene holds more than k + 1 agents
+TOPK_CHOICE_AGENTS = 11
 
 
 @dataclass(frozen=True)
@@ -97,6 +101,7 @@ def run_shard(job: ShardJob) -> ShardResult:
     yields no scenario comes back ``skipped`` with the reason. Temporary files are removed.
     """
     t0 = time.perf_counter()
+    cpu0 = _cpu_s()
     pr = job.preset
     rng = np.random.default_rng(np.random.SeedSequence([job.seed, _SPLIT_CODE[job.split], job.index]))
     net_seed, demand_seed, sumo_seed, slice_seed = (int(x) for x in rng.integers(1, 2**31 - 1, 4))
@@ -119,7 +124,7 @@ def run_shard(job: ShardJob) -> ShardResult:
             t = time.perf_counter()
             demand = build_demand(spec, net, lanes.passenger_lane_km, end_s, workdir,
                                   np.random.default_rng(demand_seed), demand_seed, demand_scale=scale,
-                                  max_vehicles=pr.max_vehicles)
+                                  max_vehicles=pr.max_vehicles, density_scale=pr.density_scale)
             times["demand"] = times.get("demand", 0.0) + time.perf_counter() - t
             t = time.perf_counter()
             fcd, pfcd, sim_stats = run_sumo(net, demand, workdir, pr.warmup_s, end_s, sumo_seed, what=f"{what}: sumo")
@@ -136,13 +141,15 @@ def run_shard(job: ShardJob) -> ShardResult:
         t = time.perf_counter()
         tracks = read_tracks(fcd, pfcd, demand, pr.warmup_s, int(round(pr.record_s / DT)))
         cfg = SliceConfig(num_history=job.num_history, num_future=job.num_future, stride=job.num_history + job.num_future,
-                          max_focal_per_window=pr.max_focal_per_window, max_scenes=job.max_scenes, radius=pr.radius)
+                          max_focal_per_window=pr.max_focal_per_window, max_scenes=job.max_scenes, radius=pr.radius,
+                          max_agents=pr.max_agents)
         scenes, sl = slice_scenes(tracks, lanes, cfg, np.random.default_rng(slice_seed), f"sumo-{job.key}",
                                   f"sumo-{spec.kind}-{job.key}", what=what)
         times["slice"] = time.perf_counter() - t
     except (GridlockError, NoScenarioError) as e:
         stats["skipped"] = str(e)
         stats["time_s"] = round(time.perf_counter() - t0, 3)
+        stats["cpu_s"] = round(_cpu_s() - cpu0, 3)
         return ShardResult(job.key, job.split, [], stats, skipped=str(e))
     finally:
         shutil.rmtree(workdir, ignore_errors=True)
@@ -155,16 +162,30 @@ def run_shard(job: ShardJob) -> ShardResult:
                                          for s in scenes for t in s.agents.object_type))
     stats["times_s"] = {k: round(v, 3) for k, v in times.items()}
     stats["time_s"] = round(time.perf_counter() - t0, 3)
+    stats["cpu_s"] = round(_cpu_s() - cpu0, 3)
     return ShardResult(job.key, job.split, scenes, stats)
+
+
+def _cpu_s() -> float:
+    """CPU seconds of this process plus its finished children (netgenerate, randomTrips, sumo)."""
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 def _stats_path(out: Path, job: ShardJob) -> Path:
     return out / job.split / f"stats-{job.key}.json"
 
 
+#: preset fields added after folders were written: left out of sim-config.json at these defaults,
+#: so a folder of an older preset (same scenes) still resumes and keeps its data fingerprint
+_LATER_PRESET_DEFAULTS = {"density_scale": 1.0, "max_agents": None}
+
+
 def _config(preset: Preset, seed: int, horizon: str) -> dict:
+    settings = {k: v for k, v in asdict(preset).items()
+                if not (k in _LATER_PRESET_DEFAULTS and v == _LATER_PRESET_DEFAULTS[k])}
     # through JSON, so that a config read back from sim-config.json compares equal (tuples -> lists)
-    return json.loads(json.dumps({"generator_version": GENERATOR_VERSION, "preset": asdict(preset), "seed": int(seed),
+    return json.loads(json.dumps({"generator_version": GENERATOR_VERSION, "preset": settings, "seed": int(seed),
                                   "horizon": horizon}))
 
 
@@ -192,12 +213,19 @@ def _pct(values: list[int]) -> dict:
             "p90": float(np.percentile(a, 90)), "max": int(a.max())}
 
 
+def _agent_stats(values: list[int]) -> dict:
+    """:func:`_pct` plus the share of scenes where top-k has to choose (> TOPK_CHOICE_AGENTS agents)."""
+    share = float(np.mean(np.asarray(values) > TOPK_CHOICE_AGENTS)) if values else 0.0
+    return {**_pct(values), f"share_more_than_{TOPK_CHOICE_AGENTS}": round(share, 4)}
+
+
 def _summary(out: Path, jobs: list[ShardJob], config: dict, wall_s: float, version: str, did_work: bool) -> dict:
     per_split = {s: 0 for s in SPLITS}
     agents, lanes, skipped = [], [], []
+    agents_by_split: dict[str, list[int]] = {s: [] for s in SPLITS}
     cats, prim, otypes, kinds = Counter(), Counter(), Counter(), Counter()
     teleports = dropped = no_av = peds_nets = 0
-    shard_time = 0.0
+    shard_time = shard_cpu = 0.0
     stage = Counter()
     for job in jobs:
         p = _stats_path(out, job)
@@ -205,11 +233,13 @@ def _summary(out: Path, jobs: list[ShardJob], config: dict, wall_s: float, versi
             continue
         st = json.loads(p.read_text())
         shard_time += st.get("time_s", 0.0)
+        shard_cpu += st.get("cpu_s", 0.0)
         if st.get("skipped"):
             skipped.append({"shard": job.key, "reason": st["skipped"]})
             continue
         per_split[job.split] += st["scenes"]
         agents += st["agents_per_scene"]
+        agents_by_split[job.split] += st["agents_per_scene"]
         lanes += st["lanes_per_scene"]
         cats.update(st["slice"]["categories"])
         prim.update(st["slice"]["primary"])
@@ -227,6 +257,8 @@ def _summary(out: Path, jobs: list[ShardJob], config: dict, wall_s: float, versi
         "source": "sumo",
         "sumo_version": version,
         "preset": config["preset"]["name"],
+        "generator_version": config["generator_version"],
+        "preset_settings": config["preset"],
         "seed": config["seed"],
         "horizon": config["horizon"],
         "num_history": HORIZONS[config["horizon"]][0],
@@ -236,7 +268,8 @@ def _summary(out: Path, jobs: list[ShardJob], config: dict, wall_s: float, versi
         "shards": {"planned": len(jobs), "written": len(jobs) - len(skipped), "skipped": skipped},
         "networks": dict(kinds),
         "networks_with_peds_bikes": peds_nets,
-        "agents_per_scene": _pct(agents),
+        "agents_per_scene": _agent_stats(agents),
+        "agents_per_scene_by_split": {s: _agent_stats(agents_by_split[s]) for s in SPLITS},
         "lanes_per_scene": _pct(lanes),
         "focal_categories": {c: round(cats[c] / max(total, 1), 4) for c in CATEGORIES},
         "focal_primary_category": {c: round(prim[c] / max(total, 1), 4) for c in ("queue", "braking", "turning",
@@ -247,6 +280,7 @@ def _summary(out: Path, jobs: list[ShardJob], config: dict, wall_s: float, versi
         "scenes_dropped_for_teleports": dropped,
         "generation_time_s": {"wall": round(_previous_wall(out) + (wall_s if did_work else 0.0), 2),
                               "last_run_wall": round(wall_s, 2), "sum_over_shards": round(shard_time, 2),
+                              "cpu_sum_over_shards": round(shard_cpu, 2),
                               "stages_sum": {k: round(v, 2) for k, v in stage.items()}},
         "disk_mb": round(disk / 1e6, 3),
         "kb_per_scene": round(disk / 1e3 / max(total, 1), 3),

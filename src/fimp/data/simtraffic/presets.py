@@ -22,11 +22,13 @@ class Preset:
     record_s: float
     max_focal_per_window: int = 8
     peds_bikes_share: float = 0.2  # share of networks with sidewalks, crossings, bike lanes
-    net_size: str = "normal"  # "normal" or "tiny" (tests)
+    net_size: str = "normal"  # "normal", "dense" (2-3 lanes, short blocks) or "tiny" (tests)
     split_shares: tuple[float, float, float] = (0.8, 0.1, 0.1)  # train, val, test
     max_segment_length: float = 5.0  # lane centerline resampling (m)
     radius: float = 100.0  # agents and lanes kept around the focal (m)
     max_vehicles: int = 400  # upper bound of the vehicle cap per network (simulation cost)
+    density_scale: float = 1.0  # multiplies the vehicles per lane-km the demand aims at (docs/sumo.md §2)
+    max_agents: int | None = None  # agents kept per scene: the focal, the AV, then the nearest (None: all)
 
     def with_scenes(self, scenes: int | None) -> Preset:
         return self if scenes is None else replace(self, scenes=int(scenes))
@@ -37,6 +39,10 @@ PRESETS: dict[str, Preset] = {
     "demo": Preset("demo", scenes=3000, warmup_s=120.0, record_s=150.0),
     # the ablation benchmark: longer recordings amortise the warm-up
     "bench": Preset("bench", scenes=20000, warmup_s=120.0, record_s=300.0),
+    # the dense ablation benchmark (issue 15): busier networks, more traffic and a larger radius, so
+    # that most scenes hold more than k + 1 = 11 agents and top-k affinity has to choose
+    "bench-dense": Preset("bench-dense", scenes=20000, warmup_s=120.0, record_s=300.0, net_size="dense",
+                          radius=120.0, max_vehicles=900, density_scale=1.4, max_agents=64),
     # for a GPU user: more networks, more scenes
     "large": Preset("large", scenes=100000, warmup_s=150.0, record_s=300.0, max_vehicles=600),
     # tests only (not offered on the command line): 3x3 grids, seconds per shard

@@ -12,7 +12,8 @@ turning) 0.5, plus a random term of up to 0.3; the best-scoring candidates at le
 
 A scene holds every agent that comes within ``radius`` of the focal's current position at
 an observed (history) step, and every lane segment whose midpoint lies within ``radius`` of
-it. Which agents a scene holds, their order (focal, AV, then by their nearest history
+it; with ``max_agents`` set, only that many of them, the focal, the AV and then the nearest
+(by their nearest history distance to the focal). Which agents a scene holds, their order (focal, AV, then by their nearest history
 distance to the focal) and the choice of the AV (the nearest other vehicle observed over the
 whole history, within ``av_radius`` at the current step) use the history steps only: an
 agent's presence or position in the list must not tell the model that it will come near
@@ -56,6 +57,7 @@ class SliceConfig:
     focal_spacing: float = 80.0
     av_radius: float = 50.0
     min_focal_motion: float = 2.0
+    max_agents: int | None = None  # keep at most this many agents per scene (focal, AV, then nearest)
 
     @property
     def window(self) -> int:
@@ -218,8 +220,6 @@ def _make_scene(tracks: Tracks, lanes: NetLanes, lane_tree: cKDTree | None, cfg:
     d = np.where(hvalid, d, np.inf)
     near = (d <= cfg.radius).any(axis=1)
     rows = present[near]
-    if affected[rows].any():
-        return None
     dmin = d[near].min(axis=1)
     # the AV: the nearest other vehicle observed over the whole history, within av_radius now
     dcur = d[near][:, th - 1]
@@ -228,6 +228,10 @@ def _make_scene(tracks: Tracks, lanes: NetLanes, lane_tree: cKDTree | None, cfg:
     av = int(rows[np.argmin(np.where(av_ok, dcur, np.inf))]) if av_ok.any() else -1
     rank = np.where(rows == f, -2.0, np.where(rows == av, -1.0, dmin))
     rows = rows[np.lexsort((rows, rank))]
+    if cfg.max_agents is not None:
+        rows = rows[:cfg.max_agents]
+    if affected[rows].any():
+        return None
     v = tracks.valid[rows, s:e]
     pos = np.where(v[..., None], tracks.position[rows, s:e], 0.0)
     heading = np.where(v, tracks.heading[rows, s:e], np.float32(0)).astype(np.float32)
