@@ -23,7 +23,7 @@ def register(dsub: argparse._SubParsersAction) -> None:
         choices=("demo", "bench", "bench-dense", "large"),
         default="demo",
         help="demo: ~3 000 scenes in a few minutes; bench: ~20 000 (ablation benchmark); bench-dense: ~20 000 "
-             "busy scenes (2-3 lane networks, more traffic, 120 m radius, at most 64 agents: most scenes hold more than 11 agents, "
+             "busy scenes (2-3 lane networks, more traffic, 130 m radius, at most 64 agents: most scenes hold more than 11 agents, "
              "so top-10 interaction has to choose); large: 100 000+",
     )
     p.add_argument("--scenes", type=int, default=None, help="target number of scenes (default: the preset's)")

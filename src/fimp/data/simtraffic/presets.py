@@ -42,7 +42,7 @@ PRESETS: dict[str, Preset] = {
     # the dense ablation benchmark (issue 15): busier networks, more traffic and a larger radius, so
     # that most scenes hold more than k + 1 = 11 agents and top-k affinity has to choose
     "bench-dense": Preset("bench-dense", scenes=20000, warmup_s=120.0, record_s=300.0, net_size="dense",
-                          radius=120.0, max_vehicles=900, density_scale=1.4, max_agents=64),
+                          radius=130.0, max_vehicles=900, density_scale=1.5, max_agents=64),
     # for a GPU user: more networks, more scenes
     "large": Preset("large", scenes=100000, warmup_s=150.0, record_s=300.0, max_vehicles=600),
     # tests only (not offered on the command line): 3x3 grids, seconds per shard
