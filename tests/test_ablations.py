@@ -220,6 +220,21 @@ def test_aggregate_layout_mean_std_and_headline(abl, tmp_path):
     assert "`fimp_aux` 1.325" in md
 
 
+def test_data_info_records_the_generator_settings_and_split_sizes(abl, tmp_path):
+    summ = {"preset": "bench-dense", "seed": 0, "scenes": {"test": 5}, "agents_per_scene": {"p50": 30.0},
+            "generator_version": 3, "preset_settings": {"name": "bench-dense", "radius": 130.0},
+            "agents_per_scene_by_split": {"test": {"p50": 31.0, "share_more_than_11": 0.9}},
+            "generation_time_s": {"last_run_wall": 12.5}}
+    (tmp_path / "summary.json").write_text(json.dumps(summ))
+    info = jobs.data_info(tmp_path)
+    assert info["preset_settings"]["radius"] == 130.0 and info["generator_version"] == 3
+    assert info["agents_per_scene_by_split"]["test"]["share_more_than_11"] == 0.9
+    assert info["generation_wall_s"] == 12.5
+    del summ["preset_settings"], summ["agents_per_scene_by_split"]  # a round-1 summary: still readable
+    (tmp_path / "summary.json").write_text(json.dumps(summ))
+    assert "preset_settings" not in jobs.data_info(tmp_path) and jobs.data_info(tmp_path)["preset"] == "bench-dense"
+
+
 def test_write_docs_keeps_hand_written_text(abl, tmp_path):
     p = tmp_path / "results.md"
     report.write_docs(p, f"{report.BEGIN}\nfirst\n{report.END}\n")

@@ -128,6 +128,10 @@ def data_info(data: Path) -> dict:
     if s.is_file():
         summ = json.loads(s.read_text())
         out.update({k: summ.get(k) for k in ("preset", "seed", "scenes", "agents_per_scene", "focal_primary_category")})
+        # written by newer generators only (issue 15's dense benchmark): which settings, how busy each split is
+        out.update({k: summ[k] for k in ("generator_version", "preset_settings", "agents_per_scene_by_split",
+                                          "focal_categories", "teleports", "scenes_dropped_for_teleports")
+                    if k in summ})
         out["generation_wall_s"] = (summ.get("generation_time_s") or {}).get("last_run_wall")
     return out
 
