@@ -606,3 +606,46 @@ def test_twenty_modes_twelve_steps_without_lanes(zones, lanes_on):
         off = _model(dataclasses.replace(cfg, history_agent_lane=False, future_agent_lane=False))
         off.load_state_dict({k: v for k, v in model.state_dict().items() if k in off.state_dict()})
         _close(_run(off, batch).loc[batch.agent_mask], _run(model, batch).loc[batch.agent_mask], atol=1e-5)
+
+
+@pytest.mark.parametrize("agents", [(1,), (2, 1), (3,), (4, 2), (9, 5)])
+@pytest.mark.parametrize("grad", [False, True])
+def test_listed_future_interaction_equals_dense(agents, grad, monkeypatch):
+    """Future agent-agent over the gathered top-k partner lists computes what the dense [N, N]
+    block computes, outputs and gradients, at N <= k (k = 3 here), N > k and one agent."""
+    from fimp.model.future import FutureDecoder
+
+    batch = _pad(_batch(*(_scene(s, agents=n) for s, n in enumerate(agents))))
+    results = []
+    for listed in (False, True):
+        monkeypatch.setattr(FutureDecoder, "_listed", lambda self, *a, listed=listed: listed)
+        model = _model().set_fast_path(True)
+        model.train(grad)
+        with torch.set_grad_enabled(grad):
+            out = model(batch)
+            grads = {}
+            if grad:
+                model_loss(out, batch, model.cfg)["loss"].backward()
+                grads = _all_grads(model)
+        results.append((out, grads))
+    (dense, g_dense), (lists, g_lists) = results
+    am = batch.agent_mask
+    _close(lists.loc[am], dense.loc[am], atol=1e-5)
+    _close(lists.prob[am], dense.prob[am], atol=1e-5)
+    assert g_dense.keys() == g_lists.keys()
+    for name in g_dense:
+        scale = float(g_dense[name].abs().max()) + 1e-6
+        assert float((g_lists[name] - g_dense[name]).abs().max()) <= 1e-4 * scale + 1e-7, name
+
+
+def test_future_interaction_lists_only_where_cheaper():
+    """Without autograd the dense block runs for small scenes and the lists for large ones (the
+    crossover N = k * C / heads); under autograd always the lists."""
+    model = _model().set_fast_path(True)
+    fut = model.future
+    k, c, h = model.cfg.top_k, model.cfg.hidden, model.cfg.heads
+    n_cross = k * c // h
+    with torch.no_grad():
+        assert not fut._listed(n_cross - 1, k, torch.Size([1, n_cross - 1]))
+        assert fut._listed(n_cross + 1, k, torch.Size([1, n_cross + 1]))
+    assert fut._listed(3, k, torch.Size([1, 3]))

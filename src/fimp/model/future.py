@@ -79,6 +79,7 @@ class FutureDecoder(nn.Module):
         c, blk = cfg.hidden, (cfg.heads, cfg.ffn_ratio, cfg.dropout)
         self.fast = False
         self.num_modes, self.num_zones, self.steps_per_zone = cfg.num_modes, cfg.num_zones, cfg.steps_per_zone
+        self.hidden, self.heads = c, cfg.heads
         self.projection = MultiMLP(cfg.num_modes, c)
         if cfg.future_agent_lane:
             self.lane = nn.ModuleList(CrossAttentionBlock(c, *blk) for _ in range(cfg.future_lane_layers))
@@ -88,6 +89,22 @@ class FutureDecoder(nn.Module):
             self.agent = nn.ModuleList(PairAttentionBlock(c, *blk) for _ in range(cfg.future_agent_layers))
         self.temporal = TemporalAttention(cfg)
         self.gru2 = nn.GRU(c, c, batch_first=True)
+
+    def _listed(self, agents: int, k: int, dense_shape: torch.Size) -> bool:
+        """Future agent-agent over partner lists (True) or dense [N, N] logits (False); same function.
+
+        Under autograd always lists. Without it, per group the dense block touches B * N * N * heads
+        logits and the lists A * k * C gathered key / value channels (both measured at about the same
+        cost per element on a 1-thread CPU), so lists win once N > k * C / heads (160 agents at
+        C = 128, k = 10) and grow linearly in the agents. Export traces the dense block (its shapes
+        stay dynamic).
+        """
+        if torch.jit.is_tracing():
+            return False
+        if torch.is_grad_enabled():
+            return True
+        b, n = dense_shape
+        return agents * k * self.hidden <= b * n * n * self.heads
 
     def forward(
         self, h: torch.Tensor, x: torch.Tensor, batch: Batch, lanes: LaneSet | None, pair_pose: torch.Tensor
@@ -112,14 +129,13 @@ class FutureDecoder(nn.Module):
             # every (m, z) group interacts separately: dense scenes [B, M*Z, N, C]
             fd = to_dense(fz.reshape(a, m * z, c), am).transpose(1, 2).contiguous()
             matches = self.matching(fd, batch)
-            if self.fast and matches.index is not None and torch.is_grad_enabled():
-                # training: the same interaction over the k listed partners of every (agent, group)
-                # row; no padded slot and no [N, N] logits whose backward copies dominate a CPU step
-                # (without autograd the dense logits are cheaper than gathering 2C-wide pair keys)
+            if self.fast and matches.index is not None and self._listed(a, matches.index.shape[-1], am.shape):
+                # the same interaction over the k listed partners of every (agent, group) row: no
+                # padded slot and no [N, N] logits (whose backward copies dominate a CPU training step)
                 partners = partner_list(matches, am, m * z)
                 rows = fz.reshape(a * m * z, c)
                 for layer in self.agent:
-                    rows = layer.forward_listed(rows, pair_pose, partners)
+                    rows = layer(rows, pair_pose, partners=partners)
                 fz = rows.reshape(a * m, z, c)
             else:
                 for layer in self.agent:

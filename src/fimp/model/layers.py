@@ -295,8 +295,13 @@ class PairAttentionBlock(nn.Module):
         self.drop = Dropout(dropout)
 
     def forward(
-        self, x: torch.Tensor, rel: torch.Tensor, mask: torch.Tensor, bias: torch.Tensor | None = None
+        self, x: torch.Tensor, rel: torch.Tensor, mask: torch.Tensor | None = None, bias: torch.Tensor | None = None,
+        partners: PartnerList | None = None,
     ) -> torch.Tensor:
+        """Dense: x [B, G, N, C] with ``mask`` (and ``bias``); listed: rows x [R, C] with ``partners``
+        (:meth:`forward_listed`). Calling the module (not the method) keeps forward hooks working."""
+        if partners is not None:
+            return self.forward_listed(x, rel, partners)
         b, g, n, c = x.shape
         h, d = self.heads, c // self.heads
         q = self.q(self.norm_q(x))  # [B, G, N, C]
@@ -328,7 +333,10 @@ class PairAttentionBlock(nn.Module):
         w, src_out, rel_out = self.kv.weight, self.src.net[-1], self.rel.net[-1]
         kv_src = F.linear(self.src.net[:-1](x), w @ src_out.weight, w @ src_out.bias + self.kv.bias)
         ks, vs = (_split_heads(t, h) for t in kv_src.chunk(2, dim=-1))  # [B, G, h, N, d]
-        kv_rel = F.linear(self.rel.net[:-1](rel), w @ rel_out.weight, w @ rel_out.bias)
+        rel_h = self.rel.net[:-1](rel)  # [B, N, N, C_r] hidden layer of the pair MLP
+        if g * h <= rel_out.in_features:
+            return self._absorbed_pairs(qh, ks, vs, rel_h, allowed, bias)
+        kv_rel = F.linear(rel_h, w @ rel_out.weight, w @ rel_out.bias)
         kr, vr = (t.reshape(b, n, n, h, d) for t in kv_rel.chunk(2, dim=-1))  # [B, N, N, h, d]
         logits = qh @ ks.transpose(-1, -2) + torch.einsum("bghid,bijhd->bghij", qh, kr)
         logits = logits * (1.0 / math.sqrt(d))
@@ -338,14 +346,44 @@ class PairAttentionBlock(nn.Module):
         msg = att @ vs + torch.einsum("bghij,bijhd->bghid", att, vr)  # [B, G, h, N, d]
         return _merge_heads(msg)
 
+    def _absorbed_pairs(
+        self, qh: torch.Tensor, ks: torch.Tensor, vs: torch.Tensor, rel_h: torch.Tensor, allowed: torch.Tensor,
+        bias: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """The per-pair key / value terms with their projections absorbed into queries and outputs.
+
+        Per head ``q.(W_k r_ij + b_k) = (W_k^T q).r_ij + const`` (the constant cancels in the
+        softmax) and ``sum_j a_ij (W_v r_ij + b_v) = W_v (sum_j a_ij r_ij) + b_v`` for the pair
+        MLP's hidden features r_ij (its last Linear folded into W). Per pair this costs
+        2 * G * heads * C_r multiply-adds instead of 2 * C * C_r, so it is used where G * heads <= C_r
+        (history interaction, G = 1): no [B, N, N, 2C] pair key / value tensor is built.
+        """
+        b, g, h, n, d = qh.shape
+        c = h * d
+        w, rel_out = self.kv.weight, self.rel.net[-1]
+        cr = rel_out.in_features
+        wr = w @ rel_out.weight  # [2C, C_r]
+        wk, wv = wr[:c].view(h, d, cr), wr[c:].view(h, d, cr)
+        bv = (w[c:] @ rel_out.bias).view(h, 1, d)
+        hid = rel_h.reshape(b * n, n, cr)  # pair (i, j) hidden features, rows i
+        qt = torch.einsum("bghid,hdk->bighk", qh, wk).reshape(b * n, g * h, cr)
+        rel_logits = torch.bmm(qt, hid.transpose(1, 2)).view(b, n, g, h, n).permute(0, 2, 3, 1, 4)
+        logits = (qh @ ks.transpose(-1, -2) + rel_logits) * (1.0 / math.sqrt(d))  # [B, G, h, N, N]
+        if bias is not None:
+            logits = logits + bias[:, :, None]
+        att = torch.softmax(logits.masked_fill(~allowed[:, :, None], float("-inf")), dim=-1)
+        ctx = torch.bmm(att.permute(0, 3, 1, 2, 4).reshape(b * n, g * h, n), hid)  # [B * N, G * h, C_r]
+        msg_rel = torch.einsum("bighk,hdk->bghid", ctx.view(b, n, g, h, cr), wv)
+        return _merge_heads(att @ vs + msg_rel + bv)
+
     def forward_listed(self, x: torch.Tensor, rel: torch.Tensor, partners: PartnerList) -> torch.Tensor:
         """Fast path over partner lists: the same block for rows [R, C] of real agents.
 
         ``x`` holds one row per (real agent i, group g); ``partners`` lists the k partners of
         every row (:class:`PartnerList`). K/V of pair (i, j) = per-row term of j + per-pair term
         of (i, j) (MLP last layers folded in, as in the dense fast path), gathered for the k
-        listed partners only, so cost and memory grow with R * k instead of B * G * N * N, and
-        padded agent slots cost nothing. Rows without partners are returned unchanged.
+        listed partners only (the pair MLP on the distinct listed pairs only), so cost and
+        memory grow with R * k instead of B * G * N * N, and padded agent slots cost nothing. Rows without partners are returned unchanged.
         """
         r, c = x.shape
         h, d = self.heads, c // self.heads
@@ -353,9 +391,10 @@ class PairAttentionBlock(nn.Module):
         q = self.q(self.norm_q(x))  # [R, C]
         w, src_out, rel_out = self.kv.weight, self.src.net[-1], self.rel.net[-1]
         kv_src = F.linear(self.src.net[:-1](x), w @ src_out.weight, w @ src_out.bias + self.kv.bias)  # [R, 2C]
-        rel_h = self.rel.net[:-1](rel).reshape(-1, rel_out.in_features)  # [B * N * N, C]
-        kv_rel = F.linear(rel_h, w @ rel_out.weight, w @ rel_out.bias)  # [B * N * N, 2C]
-        kv = kv_src.index_select(0, partners.src_rows) + kv_rel.index_select(0, partners.rel_rows)
+        # the pair MLP runs only on the distinct listed pairs, not on all B * N * N
+        rel_h = self.rel.net[:-1](rel.reshape(-1, rel.shape[-1]).index_select(0, partners.pairs))  # [P, C]
+        kv_rel = F.linear(rel_h, w @ rel_out.weight, w @ rel_out.bias)  # [P, 2C]
+        kv = kv_src.index_select(0, partners.src_rows) + kv_rel.index_select(0, partners.pair_of)
         keys, vals = kv.view(r, k, 2 * c).split(c, dim=-1)  # [R, k, C] each
         # per-head dot products q_h . k_h: channel products summed per head by one [C, h] 0/1 matrix
         heads = _head_indicator(c, h, x)
@@ -376,6 +415,8 @@ class PartnerList:
     Attributes:
         src_rows: long [R * k], row of partner j (same group) in the [R, C] row table.
         rel_rows: long [R * k], row of the pair (i, j) in the flattened [B * N * N] pair table.
+        pairs: long [P], the distinct ``rel_rows`` (sorted): the only pairs whose keys are built.
+        pair_of: long [R * k], position of every ``rel_rows`` entry in ``pairs``.
         valid: bool [R, k], the slot holds a partner.
         keep: bool [R, k], slot attended (the valid partners; every slot for rows without any).
         has: bool [R], the row has at least one partner.
@@ -384,6 +425,8 @@ class PartnerList:
 
     src_rows: torch.Tensor
     rel_rows: torch.Tensor
+    pairs: torch.Tensor
+    pair_of: torch.Tensor
     valid: torch.Tensor
     keep: torch.Tensor
     has: torch.Tensor

@@ -146,9 +146,13 @@ def partner_list(matches: Matches, agent_mask: torch.Tensor, groups: int) -> Par
     bias = None
     if matches.bias is not None:
         bias = matches.bias.transpose(1, 2)[am].gather(-1, j).reshape(a * groups, k)  # [A * G, k]
+    rel_rows = rel_rows.reshape(-1)
+    pairs, pair_of = torch.unique(rel_rows, sorted=True, return_inverse=True)
     return PartnerList(
         src_rows=src_rows.reshape(-1),
-        rel_rows=rel_rows.reshape(-1),
+        rel_rows=rel_rows,
+        pairs=pairs,
+        pair_of=pair_of,
         valid=valid.reshape(a * groups, k),
         keep=keep.reshape(a * groups, k),
         has=has.reshape(-1),
