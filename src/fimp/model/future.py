@@ -39,14 +39,14 @@ def zone_gru(gru: nn.GRU, inputs: torch.Tensor, h0: torch.Tensor, repeat: int, f
     w_hh, b_hh = gru.weight_hh_l0, gru.bias_hh_l0
     h = h0
     out = []
+    c = h0.shape[-1]
     for s in range(inputs.shape[1]):
-        i_r, i_z, i_n = gi[:, s].chunk(3, -1)
+        i_rz, i_n = gi[:, s].split([2 * c, c], -1)
         for _ in range(repeat):
-            h_r, h_z, h_n = F.linear(h, w_hh, b_hh).chunk(3, -1)
-            r = torch.sigmoid(i_r + h_r)
-            z = torch.sigmoid(i_z + h_z)
-            n = torch.tanh(i_n + r * h_n)
-            h = n + z * (h - n)
+            h_rz, h_n = F.linear(h, w_hh, b_hh).split([2 * c, c], -1)
+            r, z = torch.sigmoid(i_rz + h_rz).chunk(2, -1)  # r and z gates in one op each
+            n = torch.tanh(torch.addcmul(i_n, r, h_n))
+            h = torch.lerp(n, h, z)  # n + z * (h - n)
             out.append(h)
     return torch.stack(out, 1)
 

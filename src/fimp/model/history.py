@@ -46,7 +46,10 @@ class MotionEncoder(nn.Module):
             tok = tok + self.type_embed(agent_type)[:, None]
         x = torch.cat([x, tok], 1)
         key_mask = torch.cat([mask, mask.new_ones(a, 1)], 1)  # the token is always attendable
-        for layer in self.layers:
+        last = len(self.layers) - 1
+        for i, layer in enumerate(self.layers):
+            if i == last and layer.fast:  # only the token's row of the last layer is used
+                return self.norm(layer.forward_last(x, key_mask, self.pos)[:, 0])
             x = layer(x, key_mask, self.pos)
         return self.norm(x[:, -1])
 

@@ -98,7 +98,8 @@ class LaneEncoder(nn.Module):
             # the lanes of the union first (stable order), cut to the largest count of the batch
             idx = torch.sort(union.to(torch.uint8), dim=-1, descending=True, stable=True).indices[:, :k]
         rows = torch.arange(a, device=start.device)[:, None]
-        feats = torch.cat([start[rows, idx], vec[rows, idx], self.onehot(batch.lane_attr)[bi][rows, idx]], -1)
+        # attributes one-hot for the gathered lanes only (no [A, L, attributes] tensor)
+        feats = torch.cat([start[rows, idx], vec[rows, idx], self.onehot(batch.lane_attr)[bi[:, None], idx]], -1)
         hist = None if hist is None else hist[rows, idx]
         fut = None if fut is None else fut[rows, idx]
         if self.fast:

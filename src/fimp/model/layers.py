@@ -195,6 +195,26 @@ class SelfAttentionBlock(nn.Module):
         x = x + self.drop(self.out(o))
         return x + self.drop(self.ffn(self.norm2(x)))
 
+    def forward_last(self, x: torch.Tensor, key_mask: torch.Tensor | None = None, pos: torch.Tensor | None = None) -> torch.Tensor:
+        """``forward(x, key_mask, pos)[:, -1:]`` ([R, 1, C]) without computing the other positions.
+
+        Only the last position queries (every position is still a key and value), and the output
+        projection and feed-forward run on that row alone: the last motion-encoder layer, whose
+        other rows are discarded (H is the token's output).
+        """
+        if pos is not None:
+            x = x + pos
+        r, n, c = x.shape
+        h = self.heads
+        hx = self.norm1(x)
+        w, b = self.qkv.weight, self.qkv.bias
+        q = F.linear(hx[:, -1:], w[:c], b[:c]).reshape(r, 1, h, c // h).transpose(1, 2)  # [R, h, 1, d]
+        kv = F.linear(hx, w[c:], b[c:]).reshape(r, n, 2, h, c // h).permute(2, 0, 3, 1, 4).contiguous()
+        mask = None if key_mask is None else key_mask[:, None, None, :]
+        o = _merge_heads(_attend(q, kv[0], kv[1], mask))  # [R, 1, C]
+        y = x[:, -1:] + self.drop(self.out(o))
+        return y + self.drop(self.ffn(self.norm2(y)))
+
 
 class CrossAttentionBlock(nn.Module):
     """Queries [R, Q, C] attend to their own key set [R, K, C] (mask [R, K], True = key).
