@@ -145,7 +145,9 @@ def partner_list(matches: Matches, agent_mask: torch.Tensor, groups: int) -> Par
     keep = valid | ~has[..., None]
     bias = None
     if matches.bias is not None:
-        bias = matches.bias.transpose(1, 2)[am].gather(-1, j).reshape(a * groups, k)  # [A * G, k]
+        # gather the k listed biases per row first: no copy of the dense [B, G, N, N] bias
+        picked = matches.bias.expand(b, groups, n, n).gather(-1, idx.clamp_min(0))  # [B, G, N, k]
+        bias = picked.transpose(1, 2)[am].reshape(a * groups, k)  # [A * G, k]
     rel_rows = rel_rows.reshape(-1)
     pairs, pair_of = torch.unique(rel_rows, sorted=True, return_inverse=True)
     return PartnerList(
