@@ -7,6 +7,7 @@ benchmarks/results/latency.md (a short table against the HiVT reference targets)
     python benchmarks/latency.py --quick         # latency only, no training steps
     python benchmarks/latency.py --threads 1     # only the 1-thread rows
     python benchmarks/latency.py --baseline /tmp/base75/src   # this code vs another checkout
+    python benchmarks/latency.py --render        # rewrite that section from latency_vs_baseline.json
 
 ``--baseline SRC`` (the ``src`` folder of another checkout, e.g. ``git worktree add /tmp/base75
 75cbeaf``) times batch-1 forward passes of the paper preset at 30 / 400, 50 / 800, 100 / 2000,
@@ -134,6 +135,17 @@ def compare(baseline: Path, label: str, out_dir: Path, runs: int) -> int:
               "rows": rows, "breakdown": parts}
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "latency_vs_baseline.json").write_text(json.dumps(result, indent=2) + "\n")
+    return render(out_dir)
+
+
+#: issue 13 §3 targets, tracked against 75cbeaf: (agents, lanes) -> largest CPU-time ratio
+RATIO_TARGETS = {(30, 400): 0.6, (200, 2000): 0.83}
+
+
+def render(out_dir: Path) -> int:
+    """(Re)write the comparison section of latency.md from latency_vs_baseline.json."""
+    result = json.loads((out_dir / "latency_vs_baseline.json").read_text())
+    label, rows, parts = result["baseline"], result["rows"], result["breakdown"]
     lines = [
         SECTION,
         f"## This code vs {label} (paper preset, batch 1, 1 thread, back to back)",
@@ -162,6 +174,19 @@ def compare(baseline: Path, label: str, out_dir: Path, runs: int) -> int:
     lines += ["", "The 75cbeaf layout computes the lane frames and the matching inside `FIMP.forward`, not in a module of "
               "its own, so there they count under 'other'. Module times are from hooks on a separate run (not the "
               "median calls of the first table)."]
+    cpu = {(r["agents"], r["lanes"]): r["current"]["latency_cpu_ms"]["median"] for r in rows}
+    base_cpu = {(r["agents"], r["lanes"]): r["baseline"]["latency_cpu_ms"]["median"] for r in rows}
+    lines += ["", "Against issue 13 §3 (CPU-time ratio to the baseline; target in brackets):"]
+    for size, target in RATIO_TARGETS.items():
+        if size in cpu:
+            ratio = cpu[size] / base_cpu[size]
+            lines.append(f"- {size[0]} agents / {size[1]} lanes: {ratio:.2f}x (<= {target}x): "
+                         f"{'met' if ratio <= target else '**not met**'}")
+    by_agents = sorted((a, ms) for (a, la), ms in cpu.items() if la == 2000 or a == 50)
+    growth = ", ".join(f"{a1} -> {a2} agents {m2 / m1:.2f}x" for (a1, m1), (a2, m2) in zip(by_agents, by_agents[1:], strict=False))
+    if growth:
+        lines.append(f"- growth of this code's CPU time with the agents (50 / 800 lanes, then 2000 lanes): {growth} "
+                     "(linear beyond 200 agents would be <= 2.00x for 200 -> 400)")
     section = "\n".join(lines) + "\n"
     md = out_dir / "latency.md"
     text = md.read_text() if md.is_file() else ""
@@ -188,7 +213,11 @@ def main() -> int:
     ap.add_argument("--baseline", type=Path, help="src folder of a baseline checkout: run the comparison instead")
     ap.add_argument("--baseline-label", default="commit 75cbeaf")
     ap.add_argument("--runs", type=int, default=10, help="timed calls per size of the comparison")
+    ap.add_argument("--render", action="store_true", help="only rewrite latency.md's comparison section from "
+                    "latency_vs_baseline.json")
     args = ap.parse_args()
+    if args.render:
+        return render(args.out)
     if args.baseline:
         return compare(args.baseline, args.baseline_label, args.out, args.runs)
     threads = args.threads or sorted({1, os.cpu_count() or 1})

@@ -13,6 +13,10 @@ to back, alternating, so both see the same machine load. Writes
 ``benchmarks/results/train_throughput.{json,md}``::
 
     python benchmarks/train_throughput.py --sim /tmp/model-sim/train --baseline /tmp/base75/src
+    python benchmarks/train_throughput.py --sim ... --baseline ... --breakdown-only   # only the module table
+
+Each run ends with a per-module CPU breakdown of one training step (forward per module,
+backward, optimizer) of both codes at every width.
 
 Only the training step is timed (the batches are built before). The same torch seed is used
 for both codes before every step; the codes draw their dropout masks differently, so the
@@ -96,6 +100,7 @@ def worker(args: argparse.Namespace) -> dict:
         if step >= args.warmup:
             times.append((time.perf_counter() - t0) * 1000.0)
             cpu.append((time.process_time() - c0) * 1000.0)
+    extra = _breakdown(model, loss_fn, opt, batches) if args.breakdown else None
     scenes = [b.num_scenes for b in batches]
     agents = [int(b.agent_mask.sum()) for b in batches]
     padded = [int(b.agent_mask.numel()) for b in batches]
@@ -112,15 +117,59 @@ def worker(args: argparse.Namespace) -> dict:
         "steps": args.steps,
         "malloc_tuned": tuned,
         "torch": torch.__version__,
+        **({"breakdown": extra} if extra else {}),
     }
 
 
+def _breakdown(model: Any, loss_fn: Any, opt: Any, batches: list[Any]) -> dict:
+    """CPU ms per training step: forward per module (forward hooks, autograd on), the whole
+    forward, backward and optimizer step, averaged over one pass through ``batches``."""
+    import torch
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from latency import MODULES  # the module groups of the latency breakdown
+
+    mods = dict(model.named_modules())
+    spent: dict[str, float] = {}
+    started: dict[str, float] = {}
+    handles = []
+    for label, new, old in MODULES:
+        for name in new if "history" in mods or "future" in mods else old:
+            if name not in mods:
+                continue
+            targets = list(mods[name]) if isinstance(mods[name], torch.nn.ModuleList) else [mods[name]]
+            for k, m in enumerate(targets):
+                key = f"{name}.{k}"
+                handles.append(m.register_forward_pre_hook(lambda *_, key=key: started.__setitem__(key, time.process_time())))
+                handles.append(m.register_forward_hook(
+                    lambda *_, key=key, label=label: spent.__setitem__(label, spent.get(label, 0.0) + time.process_time() - started[key])))
+    fwd = bwd = step = 0.0
+    for batch in batches:
+        c0 = time.process_time()
+        loss = loss_fn(model(batch), batch)
+        c1 = time.process_time()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        c2 = time.process_time()
+        opt.step()
+        c3 = time.process_time()
+        fwd, bwd, step = fwd + c1 - c0, bwd + c2 - c1, step + c3 - c2
+    for h in handles:
+        h.remove()
+    n = len(batches)
+    parts = {k: v / n * 1000.0 for k, v in spent.items()}
+    parts["other (glue, pair geometry, loss)"] = fwd / n * 1000.0 - sum(parts.values())
+    return {"forward_modules_cpu_ms": parts, "forward_cpu_ms": fwd / n * 1000.0, "backward_cpu_ms": bwd / n * 1000.0,
+            "optimizer_cpu_ms": step / n * 1000.0}
+
+
 # ------------------------------------------------------------------------------ driver
-def _run_worker(src: Path, width: int, threads: int, kind: str, args: argparse.Namespace, steps: int) -> dict:
+def _run_worker(src: Path, width: int, threads: int, kind: str, args: argparse.Namespace, steps: int,
+                breakdown: bool = False) -> dict:
     env = dict(os.environ, PYTHONPATH=str(src), OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
     cmd = [sys.executable, __file__, "--worker", "--width", str(width), "--threads", str(threads), "--batches", kind,
            "--steps", str(steps), "--warmup", str(args.warmup), "--n-batches", str(args.n_batches),
-           "--batch-size", str(args.batch_size), "--seed", str(args.seed)]
+           "--batch-size", str(args.batch_size), "--seed", str(args.seed)] + (["--breakdown"] if breakdown else [])
     if args.sim:
         cmd += ["--sim", args.sim]
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
@@ -156,7 +205,34 @@ def _markdown(result: dict) -> str:
             f"{cur['scenes_per_s']:.1f} | {cur['agents_per_s']:.0f} |"
         )
     lines += ["", result.get("note", ""), ""]
+    for bd in result.get("breakdown", []):
+        b, c = bd["baseline"], bd["current"]
+        lines += [f"CPU ms per training step by module, {bd['batches']} batches, C = {bd['width']}, 1 thread (forward "
+                  "hooks under autograd; backward and optimizer as a whole; one pass over the batches, separate from "
+                  "the timed steps above):", "", "| part | baseline | this |", "|---|---|---|"]
+        labels = list(dict.fromkeys([*c["forward_modules_cpu_ms"], *b["forward_modules_cpu_ms"]]))
+        for label in labels:
+            lines.append(f"| forward: {label} | {b['forward_modules_cpu_ms'].get(label, 0.0):.1f} | "
+                         f"{c['forward_modules_cpu_ms'].get(label, 0.0):.1f} |")
+        for key, label in (("forward_cpu_ms", "forward total"), ("backward_cpu_ms", "backward"),
+                           ("optimizer_cpu_ms", "AdamW step")):
+            lines.append(f"| {label} | {b[key]:.1f} | {c[key]:.1f} |")
+        lines.append("")
+    if result.get("summary"):
+        lines += [result["summary"], ""]
     return "\n".join(lines)
+
+
+def _add_breakdown(result: dict, args: argparse.Namespace) -> None:
+    """Per-module CPU breakdown (C = each width, the first batch kind) of both codes into ``result``."""
+    kind = "sim" if args.sim else "synthetic"
+    result["breakdown"] = []
+    for w in args.widths.split(","):
+        base = _run_worker(Path(args.baseline), int(w), 1, kind, args, 1, breakdown=True)["breakdown"]
+        cur = _run_worker(HERE_SRC, int(w), 1, kind, args, 1, breakdown=True)["breakdown"]
+        result["breakdown"].append({"batches": kind, "width": int(w), "baseline": base, "current": cur})
+        print(f"breakdown C={w}: baseline fwd {base['forward_cpu_ms']:.0f} bwd {base['backward_cpu_ms']:.0f} ms, "
+              f"this fwd {cur['forward_cpu_ms']:.0f} bwd {cur['backward_cpu_ms']:.0f} ms", flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -177,12 +253,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-2threads", action="store_true")
     ap.add_argument("--out", default=str(RESULTS / "train_throughput"))
+    ap.add_argument("--breakdown", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--breakdown-only", action="store_true",
+                    help="only (re)measure the per-module breakdown into the existing OUT.json and rewrite OUT.md")
+    ap.add_argument("--summary", help="a closing paragraph for OUT.md (kept in OUT.json)")
     args = ap.parse_args(argv)
     if args.worker:
         print(json.dumps(worker(args)))
         return 0
     if not args.baseline:
         ap.error("--baseline SRC is required (the src folder of the baseline checkout)")
+    out = Path(args.out)
+    if args.breakdown_only:
+        result = json.loads(out.with_suffix(".json").read_text())
+        _add_breakdown(result, args)
+        if args.summary:
+            result["summary"] = args.summary
+        out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
+        out.with_suffix(".md").write_text(_markdown(result))
+        print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.md')}")
+        return 0
     kinds = (["sim"] if args.sim else []) + ["synthetic"]
     rows = []
     plan = [(k, int(w), 1, args.steps) for k in kinds for w in args.widths.split(",")]
@@ -208,7 +298,9 @@ def main(argv: list[str] | None = None) -> int:
                 "process and are the fairer comparison. sim = random batches of the SUMO demo preset (300 scenes generated with `fimp data sim --preset demo "
                 "--scenes 300 --workers 1`); synthetic = 40 agents / 800 lanes per scene.",
     }
-    out = Path(args.out)
+    _add_breakdown(result, args)
+    if args.summary:
+        result["summary"] = args.summary
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
     out.with_suffix(".md").write_text(_markdown(result))
