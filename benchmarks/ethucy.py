@@ -292,13 +292,84 @@ def aggregate(results: list[dict], budget: dict) -> dict:
                       for k in ("ADE", "FDE", "collision_rate")}
         avg[model]["num_folds"] = len(have)
         avg[model]["folds"] = have
+        if model in VARIANTS:
+            avg[model].update(seed_spread(folds, model, have))
+        else:
+            gt = [folds[f][model].get("gt_collision_rate") for f in have]
+            avg[model]["gt_collision_rate"] = statistics.fmean(gt) if None not in gt else None
     cpu = {k: round(v, 3) for k, v in cpu.items()}
     return {"folds": folds, "avg": avg, "models": [m for m in models if m in avg],
+            "comparison": compare(folds, avg),
             "seeds": sorted({r["seed"] for r in results}), "budget": budget, "cpu_hours": cpu, "latency_ms": lat,
             "steps_done": {f"{r['fold']}/{r['variant']}/s{r['seed']}": r["train"]["steps"] for r in results},
             "metric_keys": {"ADE": ADE_KEY, "FDE": FDE_KEY, "collision_rate": "collision_rate (0.2 m, most probable world)"},
             "machine": machine(), "published": {k: {f: list(v) for f, v in d.items()} for k, d in PUBLISHED.items()},
             "readme_constant_velocity": {f: list(v) for f, v in README_CV.items()}, "goals": goals(folds, avg)}
+
+
+METRICS = ("ADE", "FDE", "collision_rate")
+
+
+def seed_spread(folds: dict, model: str, have: list[str]) -> dict:
+    """Seed spread of a fold average: the average over ``have`` of each seed, and their std.
+
+    Only seeds present on every fold of ``have`` count (a seed missing on one fold would shift its
+    average by the fold mix, not by the seed). ``*_std`` is None with fewer than two such seeds.
+    """
+    seeds = sorted(set.intersection(*(set(folds[f][model]["per_seed"]) for f in have)), key=int)
+    per_seed: dict[str, dict[str, float | None]] = {}
+    for s in seeds:
+        vals = {k: [folds[f][model]["per_seed"][s].get(k) for f in have] for k in METRICS}
+        per_seed[s] = {k: (statistics.fmean(v) if None not in v else None) for k, v in vals.items()}
+    out: dict[str, Any] = {"per_seed": per_seed, "num_seeds": len(seeds)}
+    for k in METRICS:
+        xs = [per_seed[s][k] for s in seeds if per_seed[s][k] is not None]
+        out[f"{k}_std"] = statistics.stdev(xs) if len(xs) > 1 else None
+    return out
+
+
+def _gap(a: dict, b: dict, key: str) -> dict | None:
+    """``b - a`` for one metric with the seed spread ``std_a + std_b``; None without two seeds of both.
+
+    "Beyond the seed spread" means the gap exceeds the sum of the two seed standard deviations
+    (with two seeds per model, a crude but conservative bar; the verdict quotes both numbers).
+    """
+    va, vb, sa, sb = a.get(key), b.get(key), a.get(f"{key}_std"), b.get(f"{key}_std")
+    if None in (va, vb, sa, sb) or a.get("num_seeds", 1) < 2 or b.get("num_seeds", 1) < 2:
+        return None
+    gap, spread = vb - va, sa + sb
+    return {"gap": gap, "spread": spread, "beyond_spread": bool(abs(gap) > spread)}
+
+
+def compare(folds: dict, avg: dict) -> dict:
+    """Every ablation variant against full FIMP, per fold and on the fold average.
+
+    ``comparison[variant][fold or "avg"][metric] = {"gap": variant - fimp, "spread", "beyond_spread"}``
+    (positive gap: full FIMP is lower, i.e. better, for all three metrics), plus per-fold counts of
+    where FIMP is lower. Folds or averages without two seeds of both models are left out.
+    """
+    out: dict[str, Any] = {}
+    for variant in VARIANTS:
+        if variant == "fimp":
+            continue
+        rows: dict[str, Any] = {}
+        for where, entry in [*((f, folds[f]) for f in FOLDS if f in folds), ("avg", avg)]:
+            a, b = entry.get("fimp"), entry.get(variant)
+            if not a or not b:
+                continue
+            if where == "avg" and (a.get("folds") != b.get("folds")):
+                continue  # averages over different fold sets are not comparable
+            row = {k: _gap(a, b, k) for k in METRICS}
+            if any(row.values()):
+                rows[where] = row
+        if rows:
+            per_fold = [rows[f] for f in FOLDS if f in rows]
+            rows["fimp_lower_on"] = {k: sum(1 for r in per_fold if r[k] and r[k]["gap"] > 0) for k in METRICS}
+            rows["fimp_lower_beyond_spread_on"] = {
+                k: sum(1 for r in per_fold if r[k] and r[k]["gap"] > 0 and r[k]["beyond_spread"]) for k in METRICS}
+            rows["num_folds"] = len(per_fold)
+            out[variant] = rows
+    return out
 
 
 def goals(folds: dict, avg: dict) -> dict:
@@ -320,6 +391,11 @@ def goals(folds: dict, avg: dict) -> dict:
             col[fold] = {"gap": round(gap, 4), "beyond_spread": bool(gap > a["collision_rate_std"] + b["collision_rate_std"])}
     if col:
         out["collision_below_no_future_interaction"] = col
+    gap = compare(folds, avg).get("no_future_interaction", {}).get("avg", {}).get("collision_rate")
+    if gap is not None and avg["fimp"]["num_folds"] == len(FOLDS):
+        # the goal is judged on the five-fold average (the issue's headline figure); per fold above
+        out["collision_goal"] = {"met": bool(gap["gap"] > 0 and gap["beyond_spread"]),
+                                 "avg_gap": round(gap["gap"], 4), "avg_spread": round(gap["spread"], 4)}
     return out
 
 
@@ -332,9 +408,94 @@ def _pair(e: dict | None, spread: bool = False) -> str:
     if not e or e.get("ADE") is None:
         return "–"
     s = f"{e['ADE']:.2f}/{e['FDE']:.2f}"
-    if spread and e.get("num_seeds", 1) > 1:
+    if spread and e.get("num_seeds", 1) > 1 and e.get("ADE_std") is not None:
         s += f" (±{e['ADE_std']:.2f}/{e['FDE_std']:.2f})"
     return s
+
+
+def _pct(x: float | None) -> str:
+    return "n/a" if x is None else f"{100 * x:.1f}%"
+
+
+def _delta(g: dict | None, pct: bool = False) -> str:
+    """``+0.012 (spread 0.008, beyond)`` for a table cell; ``–`` where not measured."""
+    if not g:
+        return "–"
+    v, sp = (100 * g["gap"], 100 * g["spread"]) if pct else (g["gap"], g["spread"])
+    nd = 1 if pct else 3
+    return f"{v:+.{nd}f} ({'beyond' if g['beyond_spread'] else 'within'} ±{sp:.{nd}f})"
+
+
+def _seed_rates(row: dict) -> str:
+    """The collision rate of each seed, in seed order (``4.9%, 5.5%``)."""
+    return ", ".join(_pct(v["collision_rate"]) for _, v in sorted(row["per_seed"].items(), key=lambda kv: int(kv[0])))
+
+
+def verdicts(summary: dict) -> list[str]:
+    """Plain sentences: does future interaction (and the learned affinity) help here, beyond the seed spread?"""
+    comp, avg = summary.get("comparison", {}), summary["avg"]
+    out = []
+    what = {"no_future_interaction": ("future interaction", "without future interaction"),
+            "nearest_10": ("the learned affinity matching", "with nearest-10 matching")}
+    for variant, (thing, other) in what.items():
+        rows = comp.get(variant, {})
+        g = rows.get("avg", {})
+        col = g.get("collision_rate")
+        if not col:
+            continue
+        a, b = avg["fimp"], avg[variant]
+        n, lower, beyond = rows["num_folds"], rows["fimp_lower_on"]["collision_rate"], rows["fimp_lower_beyond_spread_on"]["collision_rate"]
+        rates = (f"{_pct(a['collision_rate'])} vs {_pct(b['collision_rate'])} of scored pedestrians {other}, five-fold "
+                 f"average, gap {100 * col['gap']:+.1f} points, seed spread ±{100 * col['spread']:.1f}")
+        if col["gap"] > 0 and col["beyond_spread"]:
+            head = f"**Yes, {thing} helps here**: full FIMP's most probable joint world collides less often ({rates})"
+        elif not col["beyond_spread"]:
+            head = (f"**No measurable help from {thing} here**: full FIMP's most probable joint world collides "
+                    f"{'slightly less' if col['gap'] > 0 else 'as often or slightly more'} often, within the seed spread ({rates})")
+        else:
+            head = (f"**No, {thing} does not help here**: full FIMP's most probable joint world collides more often, "
+                    f"beyond the seed spread ({rates})")
+        head += f"; per fold FIMP is lower on {lower} of {n}, beyond the seed spread on {beyond}."
+        acc = []
+        for k in ("ADE", "FDE"):
+            d = g.get(k)
+            if d:
+                word = ("lower" if d["gap"] > 0 else "higher") + (" beyond" if d["beyond_spread"] else ", within")
+                acc.append(f"{k} {a[k]:.3f} vs {b[k]:.3f} m ({word} the seed spread ±{d['spread']:.3f})")
+        if acc:
+            head += " Best-of-20 accuracy of full FIMP: " + "; ".join(acc) + "."
+        out.append(head)
+    return out
+
+
+def render_comparison(summary: dict) -> list[str]:
+    """The ablation: each variant minus full FIMP, per fold and on the average, with the seed spread."""
+    comp = summary.get("comparison", {})
+    if not comp:
+        return ["## Ablation", "", "Not measured: needs at least two seeds of `fimp` and of a variant on a fold.", ""]
+    folds, avg = summary["folds"], summary["avg"]
+    lines = ["## Ablation: variant minus full FIMP (positive = FIMP lower, i.e. better)", ""]
+    for variant, rows in comp.items():
+        lines += [f"**{LABELS[variant]}** (`{variant}`)", "",
+                  "| fold | scored pedestrians | collision FIMP (per seed) | collision variant (per seed) | Δ collision (points) | Δ ADE (m) | Δ FDE (m) |",
+                  "|---|---|---|---|---|---|---|"]
+        for where in [*FOLDS, "avg"]:
+            r = rows.get(where)
+            if not r:
+                continue
+            e = avg if where == "avg" else folds[where]
+            n = (f"{sum(folds[f].get('num_scored') or 0 for f in avg['fimp']['folds'])} in all" if where == "avg"
+                 else e.get("num_scored"))
+            lines.append(f"| {where.upper()} | {n} | {_seed_rates(e['fimp'])} | {_seed_rates(e[variant])} | {_delta(r['collision_rate'], pct=True)} | "
+                         f"{_delta(r['ADE'])} | {_delta(r['FDE'])} |")
+        lines.append("")
+    lines += ["Δ = variant − FIMP (seed means); the spread is the sum of the two models' seed standard deviations "
+              "(on AVG: of each seed's five-fold average), and \"beyond\" means |Δ| exceeds it (with two seeds a crude, "
+              "conservative bar). Seeds are independent runs, not pairs; every model of a fold is scored on the same "
+              "test windows, so each row compares the models on identical data. AVG is the unweighted mean of the "
+              "folds, as in the published tables.", ""]
+    lines += [f"- {v}" for v in verdicts(summary)] + [""]
+    return lines
 
 
 def render_markdown(summary: dict) -> str:
@@ -348,7 +509,7 @@ def render_markdown(summary: dict) -> str:
     for model in summary["models"]:
         cells = [_pair(folds.get(c, {}).get(model), spread=True) for c in FOLDS]
         a = avg.get(model)
-        cells.append(_pair(a) + ("" if not a or a["num_folds"] == len(FOLDS) else f" ({a['num_folds']} folds)"))
+        cells.append(_pair(a, spread=True) + ("" if not a or a["num_folds"] == len(FOLDS) else f" ({a['num_folds']} folds)"))
         lines.append(f"| **{LABELS[model]}** | " + " | ".join(cells) + " |")
     lines += ["", "ADE = `all_sepminADE_20` (minimum over the 20 modes of ADE, taken separately from the FDE minimum, "
               "as Trajectron++ / AgentFormer), FDE = `all_minFDE_20`; mean over every scored pedestrian of the test "
@@ -373,12 +534,21 @@ def render_markdown(summary: dict) -> str:
             if m.get("num_seeds", 1) > 1:
                 s += f" ± {_f(m.get('collision_rate_std'), 3)}"
             cells.append(s)
-        a = avg.get(model, {}) if model != "ground truth" else {}
-        cells.append(_f(a.get("collision_rate"), 3) if a else "–")
+        if model == "ground truth":
+            v = (avg.get("constant_velocity") or {}).get("gt_collision_rate")
+            cells.append(_f(v, 3) if v is not None else "–")
+        else:
+            a = avg.get(model, {})
+            c = _f(a.get("collision_rate"), 3) if a else "–"
+            if a and a.get("num_seeds", 1) > 1 and a.get("collision_rate_std") is not None:
+                c += f" ± {_f(a['collision_rate_std'], 3)}"
+            cells.append(c)
         lines.append(f"| {LABELS.get(model, model)} | " + " | ".join(cells) + " |")
     lines += ["", "Share of scored pedestrians whose trajectory in the most probable joint world comes closer than "
               "0.2 m to another predicted pedestrian's at the same future step (`collision_rate` of `fimp eval`); "
-              "the ground-truth row applies the same test to the recorded futures.", ""]
+              "the ground-truth row applies the same test to the recorded futures. ± is the standard deviation "
+              "over seeds; on AVG it is the standard deviation over seeds of each seed's five-fold average.", ""]
+    lines += render_comparison(summary)
     b, cpu = summary["budget"], summary["cpu_hours"]
     lat = summary.get("latency_ms", {})
     lines += ["## Budget, compute, latency", "",
@@ -402,9 +572,14 @@ def render_markdown(summary: dict) -> str:
     verdict = "met" if g.get("every_fold_30pct_below_cv") else ("not met" if "every_fold_30pct_below_cv" in g else "not measured on all folds")
     lines.append(f"- Every fold ≥ 30% lower FDE than constant velocity: **{verdict}** ("
                  + ", ".join(f"{k} {100 * v:.0f}%" for k, v in red.items()) + ").")
+    cg = g.get("collision_goal")
+    if cg:
+        lines.append(f"- Full FIMP's collision rate below no-future-interaction's beyond the seed spread (five-fold average): "
+                     f"**{'met' if cg['met'] else 'not met'}** (gap {100 * cg['avg_gap']:+.1f} points, seed spread "
+                     f"±{100 * cg['avg_spread']:.1f}).")
     col = g.get("collision_below_no_future_interaction")
     if col:
-        lines.append("- FIMP's collision rate below no-future-interaction beyond the seed spread: "
+        lines.append("- Per fold, FIMP's collision rate below no-future-interaction beyond the seed spread: "
                      + ", ".join(f"{k} {'yes' if v['beyond_spread'] else 'no'} (gap {v['gap']:+.3f})" for k, v in col.items()) + ".")
     else:
         lines.append("- FIMP's collision rate vs no-future-interaction beyond the seed spread: not measured "

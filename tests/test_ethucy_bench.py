@@ -106,3 +106,64 @@ def test_goal_check_by_hand():
     assert g["avg_ade_fde_le_0.25_0.45"] is True
     assert g["fde_reduction_vs_cv"]["eth"] == pytest.approx(0.2) and g["every_fold_30pct_below_cv"] is False
     assert all(v["beyond_spread"] for v in g["collision_below_no_future_interaction"].values())
+
+
+def _row(rates: list[float], ade: float = 0.2, fde: float = 0.4) -> dict:
+    """A fold entry of one model as aggregate() writes it, from per-seed collision rates."""
+    per = {str(i): {"ADE": ade + 0.001 * i, "FDE": fde, "collision_rate": r} for i, r in enumerate(rates)}
+    m, s = ethucy._mean_std(rates)
+    return {"ADE": ade + 0.0005 * (len(rates) - 1), "FDE": fde, "collision_rate": m, "ADE_std": 0.001, "FDE_std": 0.0,
+            "collision_rate_std": s, "num_seeds": len(rates), "per_seed": per}
+
+
+def _summary(fimp: dict[str, list[float]], nofut: dict[str, list[float]]) -> dict:
+    folds = {f: {"fimp": _row(fimp[f]), "no_future_interaction": _row(nofut[f]), "num_scored": 100,
+                 "constant_velocity": {"FDE": 1.0, "gt_collision_rate": 0.0}} for f in ethucy.FOLDS}
+    avg = {}
+    for model in ("fimp", "no_future_interaction"):
+        have = list(ethucy.FOLDS)
+        avg[model] = {k: sum(folds[f][model][k] for f in have) / 5 for k in ethucy.METRICS}
+        avg[model].update({"num_folds": 5, "folds": have, **ethucy.seed_spread(folds, model, have)})
+    return {"folds": folds, "avg": avg, "comparison": ethucy.compare(folds, avg)}
+
+
+def test_seed_spread_of_the_fold_average():
+    folds = {f: {"fimp": _row([0.1, 0.3] if f == "eth" else [0.1, 0.1])} for f in ethucy.FOLDS}
+    folds["hotel"]["fimp"]["per_seed"]["2"] = {"ADE": 0.2, "FDE": 0.4, "collision_rate": 0.9}  # seed 2 only on hotel
+    s = ethucy.seed_spread(folds, "fimp", list(ethucy.FOLDS))
+    assert s["num_seeds"] == 2 and set(s["per_seed"]) == {"0", "1"}  # seed 2 is not on every fold
+    assert s["per_seed"]["0"]["collision_rate"] == pytest.approx(0.1)
+    assert s["per_seed"]["1"]["collision_rate"] == pytest.approx(0.14)
+    assert s["collision_rate_std"] == pytest.approx(0.04 / 2 ** 0.5)
+    one = {f: {"fimp": _row([0.1])} for f in ethucy.FOLDS}
+    assert ethucy.seed_spread(one, "fimp", list(ethucy.FOLDS))["collision_rate_std"] is None
+
+
+def test_collision_goal_met_only_beyond_the_spread():
+    lo, hi = [0.050, 0.052], [0.080, 0.082]
+    s = _summary({f: lo for f in ethucy.FOLDS}, {f: hi for f in ethucy.FOLDS})
+    c = s["comparison"]["no_future_interaction"]
+    assert c["avg"]["collision_rate"]["gap"] == pytest.approx(0.03) and c["avg"]["collision_rate"]["beyond_spread"]
+    assert c["fimp_lower_on"]["collision_rate"] == 5 and c["fimp_lower_beyond_spread_on"]["collision_rate"] == 5
+    g = ethucy.goals(s["folds"], s["avg"])
+    assert g["collision_goal"]["met"] is True
+    assert ethucy.verdicts(s)[0].startswith("**Yes, future interaction helps here**")
+    # same means, but one seed of FIMP far off: the gap is inside the spread
+    s = _summary({f: [0.02, 0.08] for f in ethucy.FOLDS}, {f: [0.07, 0.07] for f in ethucy.FOLDS})
+    assert ethucy.goals(s["folds"], s["avg"])["collision_goal"]["met"] is False
+    assert ethucy.verdicts(s)[0].startswith("**No measurable help from future interaction here**")
+    # FIMP collides more often, beyond the spread
+    s = _summary({f: hi for f in ethucy.FOLDS}, {f: lo for f in ethucy.FOLDS})
+    g = ethucy.goals(s["folds"], s["avg"])
+    assert g["collision_goal"]["met"] is False and g["collision_goal"]["avg_gap"] == pytest.approx(-0.03)
+    assert ethucy.verdicts(s)[0].startswith("**No, future interaction does not help here**")
+
+
+def test_comparison_needs_two_seeds_and_renders():
+    s = _summary({f: [0.05] for f in ethucy.FOLDS}, {f: [0.08, 0.08] for f in ethucy.FOLDS})
+    assert s["comparison"] == {} and "collision_goal" not in ethucy.goals(s["folds"], s["avg"])
+    assert "Not measured" in "\n".join(ethucy.render_comparison(s))
+    s = _summary({f: [0.050, 0.052] for f in ethucy.FOLDS}, {f: [0.080, 0.082] for f in ethucy.FOLDS})
+    md = "\n".join(ethucy.render_comparison(s))
+    assert "| ETH | 100 | 5.0%, 5.2% | 8.0%, 8.2% | +3.0 (beyond ±0.3) |" in md
+    assert "| AVG | 500 in all |" in md
