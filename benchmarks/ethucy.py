@@ -28,7 +28,9 @@ Layout of ``ethucy.json``::
 
     {"folds": {fold: {model: {"ADE", "FDE", "collision_rate", "gt_collision_rate",
                               "ADE_std", "FDE_std", "collision_rate_std", "num_seeds", "per_seed"}}},
-     "avg": {model: {"ADE", "FDE", "collision_rate", "num_folds"}},
+     "avg": {model: {"ADE", "FDE", "collision_rate", "num_folds", "ADE_std", "FDE_std", "collision_rate_std",
+                     "num_seeds", "per_seed"}},   # *_std: over seeds of each seed's fold average
+     "comparison": {variant: {fold or "avg": {metric: {"gap", "spread", "beyond_spread"}}, "fimp_lower_on", ...}},
      "models": [...], "seeds": [...], "budget": {...}, "cpu_hours": {...}, "latency_ms": {...},
      "machine": "...", "published": {...}, "goals": {...}}
 """
