@@ -24,13 +24,15 @@ Measures on a validation split (never the test split: the numbers choose the nex
 * **lane embedding**: how much the Eq. 7 embedding of a segment changes with its direction, its
   attributes and its distance, by distance from the agent (:func:`fimp.analysis.mapuse.
   embedding_sensitivity`; cosine similarity, 1 = indistinguishable), trained and untrained;
+* **turn approach**: for turning focal agents, how far ahead (and how soon) their true path first
+  touches a turn-marked lane piece (:func:`fimp.analysis.mapuse.turn_lane_approach`);
 * **inference ablations**: no lanes, only the lanes of the history region for the future attention
   too, only lanes within 20 m, all lane attributes constant: focal minFDE_6 / minFDE_1, offroad
   rate, turning minFDE_6, against the unmodified model and constant velocity on the same scenes.
 
 Writes ``OUT/<name>.json`` and ``OUT/<name>.md``. One torch thread. ``--from-json`` takes the
 scene measurements from an earlier run's JSON (same checkpoint) and recomputes only the cheap
-embedding probe, so the report can be re-rendered without another half-hour pass.
+embedding probe and turn approach, so the report can be re-rendered without another half-hour pass.
 """
 
 from __future__ import annotations
@@ -249,6 +251,19 @@ def run(ckpt: str, data: Path, scenes: int, batch_size: int, ablations: bool, un
     return res
 
 
+def approach_section(data: Path, scenes: int, batch_size: int) -> dict[str, Any]:
+    """:func:`fimp.analysis.mapuse.turn_lane_approach` over the scenes (no model; a minute)."""
+    from fimp.analysis.mapuse import quantiles, turn_lane_approach
+    from fimp.data.loader import SceneDataset, make_loader
+
+    rows: list[tuple[float, float, float]] = []
+    for batch in make_loader(SceneDataset(data, limit=scenes), batch_size, shuffle=False, num_workers=0):
+        rows += turn_lane_approach(batch)
+    arr = np.asarray(rows, np.float64).reshape(-1, 3)
+    return {"num_turning_focal_reaching_a_turn_lane": len(rows), "distance_m": quantiles(arr[:, 0]),
+            "time_s": quantiles(arr[:, 1]), "speed_mps": quantiles(arr[:, 2])}
+
+
 def embedding_section(ckpt: str) -> dict[str, Any]:
     """:func:`fimp.analysis.mapuse.embedding_sensitivity` of the trained and an untrained encoder."""
     from fimp.analysis.mapuse import embedding_sensitivity
@@ -307,6 +322,15 @@ def markdown(res: dict[str, Any], machine: str) -> str:
                   "|---|---|---|---|"]
         for r, v in sens.items():
             lines.append(f"| {r} | {_f(v['direction'])} | {_f(v['attributes'])} | {_f(v['distance'])} |")
+    ap = res.get("turn_approach")
+    if ap:
+        lines += ["", "## Turning focal agents: the first turn-marked lane piece on the true path", "",
+                  f"{ap['num_turning_focal_reaching_a_turn_lane']} turning focal agents (heading change > 30 deg) "
+                  "whose path comes within 1 m of a turn-marked segment.", "",
+                  "| quantity | p10 | p25 | p50 | p75 | p90 |", "|---|---|---|---|---|---|"]
+        for k in ("distance_m", "time_s", "speed_mps"):
+            q = ap[k]
+            lines.append(f"| {k} | {_f(q['p10'], 1)} | {_f(q['p25'], 1)} | {_f(q['p50'], 1)} | {_f(q['p75'], 1)} | {_f(q['p90'], 1)} |")
     lines += ["", "## Inference ablations", "",
               "| variant | focal minFDE_6 | minFDE_1 | brier-minFDE_6 | all minFDE_6 | offroad (GT) | turning minFDE_6 (n) |",
               "|---|---|---|---|---|---|---|"]
@@ -343,6 +367,7 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"map_use: no cache at {args.data} (fimp data sim --out data/sim-bench --preset bench)")
         res = run(args.ckpt, args.data, args.scenes, args.batch_size, not args.no_ablations, not args.no_untrained)
     res["embedding"] = embedding_section(args.ckpt)
+    res["turn_approach"] = approach_section(Path(res["data"]), int(res["num_scenes"]), args.batch_size)
     machine = res.get("machine") or f"{machine_description()}, 1 torch thread, shared with other jobs"
     res["machine"] = machine
     args.out.mkdir(parents=True, exist_ok=True)

@@ -24,6 +24,7 @@ from fimp.analysis.mapuse import (
     quantiles,
     segment_distance,
     strip_lanes,
+    turn_lane_approach,
 )
 from fimp.data.features import collate, scene_to_features
 from fimp.data.synthetic import make_synthetic_scene
@@ -219,3 +220,24 @@ def test_embedding_sensitivity_shows_the_layernorm_washing_out_far_lanes():
         assert s["10000"][k] > 0.999
     assert s["1"]["direction"] < s["10000"]["direction"]
     assert s["1"]["attributes"] < 0.999
+
+
+def test_turn_lane_approach_of_a_hand_made_turn():
+    # one scene, focal agent at the origin heading +x at 5 m/s, turning right 90 degrees after 3 m;
+    # a straight lane (no turn) under it and a right-turn piece starting at x = 3
+    t = torch.arange(1, 31, dtype=torch.float32) * 0.5
+    fut = torch.where(t[:, None] <= 3.0, torch.stack([t, torch.zeros_like(t)], -1),
+                      torch.stack([torch.full_like(t, 3.0), -(t - 3.0)], -1))
+    batch = SimpleNamespace(
+        num_scenes=1, focal_index=torch.tensor([0]), pos=torch.zeros(1, 1, 2), heading=torch.zeros(1, 1),
+        fut=fut[None, None], fut_mask=torch.ones(1, 1, 30, dtype=torch.bool),
+        hist_disp=torch.tensor([[[[0.5, 0.0]] * 20]]),
+        lane_start=torch.tensor([[[-10.0, 0.0], [3.0, 0.0]]]), lane_end=torch.tensor([[[10.0, 0.0], [3.0, -5.0]]]),
+        lane_mask=torch.ones(1, 2, dtype=torch.bool), lane_attr=torch.tensor([[[0, 0, 0, 0], [1, 1, 2, 0]]]),
+    )
+    (dist, time, speed), = turn_lane_approach(batch)
+    assert dist == pytest.approx(2.0) and time == pytest.approx(0.4) and speed == pytest.approx(5.0)
+    # no turn-marked piece: nothing to report; a straight agent is not a turning one
+    assert turn_lane_approach(SimpleNamespace(**{**vars(batch), "lane_attr": torch.zeros(1, 2, 4, dtype=torch.long)})) == []
+    straight = torch.stack([t, torch.zeros_like(t)], -1)[None, None]
+    assert turn_lane_approach(SimpleNamespace(**{**vars(batch), "fut": straight})) == []

@@ -13,6 +13,8 @@ Everything here observes a model without changing what it computes:
   lanes, top-1 weight and the attention mass on lane groups against the uniform share.
 * :func:`embedding_sensitivity` asks the Eq. 7 lane MLP how much a segment's embedding changes
   when its direction, its attributes or its distance change, as a function of its distance.
+* :func:`turn_lane_approach`: how far ahead the first turn-marked lane piece on a turning focal
+  agent's true path is (does the turn have to be anticipated from far away, or is it at hand?).
 * :func:`lane_regions` and :func:`strip_lanes` / :func:`constant_lane_attributes` are the inference
   ablations (restricted lane regions, no lanes, no attributes) used by ``benchmarks/map_use.py``.
 
@@ -59,6 +61,7 @@ __all__ = [
     "constant_lane_attributes",
     "quantiles",
     "embedding_sensitivity",
+    "turn_lane_approach",
     "GROUPS",
 ]
 
@@ -386,4 +389,36 @@ def embedding_sensitivity(encoder: nn.Module, radii: tuple[float, ...] = (2.0, 5
                 acc["attributes"] += float(cos(base, emb(p, fwd, marked), dim=0))
                 acc["distance"] += float(cos(base, emb(1.25 * p, fwd, plain), dim=0))
             out[f"{r:g}"] = {k: v / angles for k, v in acc.items()}
+    return out
+
+
+def turn_lane_approach(batch: Batch, turn_deg: float = 30.0, radius: float = 1.0) -> list[tuple[float, float, float]]:
+    """For every focal agent that turns (heading change > ``turn_deg`` over the future, as the
+    turning metric), where its true path first touches a turn-marked lane segment.
+
+    Returns one ``(distance_m, time_s, speed_mps)`` per such agent whose path comes within
+    ``radius`` of a segment with ``turn_direction != NONE``: the straight-line distance from the
+    current position to that first future point, its time (0.1 s steps) and the agent's current
+    speed (last history displacement x 10). Needs no model.
+    """
+    from fimp.data.scene import TurnDirection
+    from fimp.metrics import heading_change
+
+    hc = heading_change(batch.fut, batch.fut_mask)
+    out: list[tuple[float, float, float]] = []
+    for s in range(batch.num_scenes):
+        f = int(batch.focal_index[s])
+        if not (math.isfinite(float(hc[s, f])) and float(hc[s, f]) > math.radians(turn_deg)):
+            continue
+        turn = batch.lane_mask[s] & (batch.lane_attr[s, :, 2] != int(TurnDirection.NONE))
+        if not bool(turn.any()):
+            continue
+        st, ve = lanes_in_agent_frames(batch.pos[s:s + 1, f:f + 1], batch.heading[s:s + 1, f:f + 1],
+                                       batch.lane_start[s:s + 1, turn], batch.lane_end[s:s + 1, turn])
+        fut, fm = batch.fut[s, f], batch.fut_mask[s, f]
+        d = segment_distance(fut, st[0, 0], ve[0, 0]).min(-1).values
+        hit = torch.nonzero((d <= radius) & fm).flatten()
+        if len(hit):
+            t = int(hit[0])
+            out.append((float(fut[t].norm()), (t + 1) * 0.1, float(batch.hist_disp[s, f, -1].norm()) * 10.0))
     return out
