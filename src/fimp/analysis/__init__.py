@@ -4,6 +4,8 @@
   nearest-k vs random) against the agents that are nearest in the ground truth.
 * :mod:`fimp.analysis.compare`: a scene-by-scene comparison of two models (prediction change,
   focal minFDE, overlap of the most probable world, paired statistics).
+* :mod:`fimp.analysis.mapuse`: how a model uses the map (lane sets, lane attention by forward hooks,
+  lane-embedding sensitivity, inference ablations); used by ``benchmarks/map_use.py``.
 * :func:`analyse_models` / :func:`hit_rates_of_models`: both over an iterable of batches.
 * :func:`scene_size_stats`: agents per scene and the share of scenes where top-k has a choice.
 
