@@ -257,13 +257,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--breakdown-only", action="store_true",
                     help="only (re)measure the per-module breakdown into the existing OUT.json and rewrite OUT.md")
     ap.add_argument("--summary", help="a closing paragraph for OUT.md (kept in OUT.json)")
+    ap.add_argument("--render", action="store_true", help="only rewrite OUT.md from OUT.json (with --summary)")
     args = ap.parse_args(argv)
     if args.worker:
         print(json.dumps(worker(args)))
         return 0
+    out = Path(args.out)
+    if args.render:
+        result = json.loads(out.with_suffix(".json").read_text())
+        if args.summary:
+            result["summary"] = args.summary
+            out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
+        out.with_suffix(".md").write_text(_markdown(result))
+        print(f"wrote {out.with_suffix('.md')}")
+        return 0
     if not args.baseline:
         ap.error("--baseline SRC is required (the src folder of the baseline checkout)")
-    out = Path(args.out)
     if args.breakdown_only:
         result = json.loads(out.with_suffix(".json").read_text())
         _add_breakdown(result, args)
