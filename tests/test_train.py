@@ -312,7 +312,9 @@ def test_ema_weights_are_validated_saved_and_resumed(tmp_path, caches):
     fit(tiny_config(*caches, run, *decay), resume=True)
     resumed = load_checkpoint(run / "checkpoints" / "last.ckpt")
     assert resumed["global_step"] == 6
-    fit(tiny_config(*caches, tmp_path / "ema-full", *decay))
+    summary = fit(tiny_config(*caches, tmp_path / "ema-full", *decay))
+    # the summary names best.ckpt and its score also when the EMA callback comes first in the list
+    assert summary["best_checkpoint"].endswith("best.ckpt") and math.isfinite(summary["best_val_score"])
     full = load_checkpoint(tmp_path / "ema-full" / "checkpoints" / "last.ckpt")
     for key in floats:
         torch.testing.assert_close(resumed["state_dict"][key], full["state_dict"][key], atol=1e-6, rtol=0)

@@ -171,18 +171,18 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
             enable_version_counter=False,
         )
     ]
+    best_cb = None
     if has_val:
-        callbacks.append(
-            ModelCheckpoint(
-                dirpath=ckpt_dir,
-                filename="best",
-                monitor=monitor,
-                mode="min",
-                save_top_k=1,
-                save_last=True,
-                enable_version_counter=False,
-            )
+        best_cb = ModelCheckpoint(
+            dirpath=ckpt_dir,
+            filename="best",
+            monitor=monitor,
+            mode="min",
+            save_top_k=1,
+            save_last=True,
+            enable_version_counter=False,
         )
+        callbacks.append(best_cb)
     else:
         callbacks.append(ModelCheckpoint(dirpath=ckpt_dir, filename="last", monitor=None, save_top_k=1, enable_version_counter=False))
     if ema is not None:
@@ -238,7 +238,6 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
         trainer.fit(module, datamodule=dm, ckpt_path=str(last) if resume else None, weights_only=True)
 
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
-    best_cb = callbacks[1] if has_val else None
     best_score = float(best_cb.best_model_score) if best_cb and best_cb.best_model_score is not None else None
     summary = {
         "out": str(out),
