@@ -346,6 +346,17 @@ def test_init_weights_starts_from_a_checkpoint_with_a_fresh_schedule(tmp_path, c
                     "optim.lr=0.0", "optim.weight_decay=0.0"))
     c = load_checkpoint(tmp_path / "c" / "checkpoints" / "last.ckpt")["state_dict"]
     assert any(not torch.equal(w0[k], c[k]) for k in w0)
+    # regions and loss weights may change (no weight shape or meaning depends on them)
+    fit(tiny_config(caches[0], None, tmp_path / "r", f"trainer.init_weights={first}", "trainer.max_steps=1",
+                    "trainer.max_epochs=-1", "optim.lr=0.0", "optim.weight_decay=0.0", "model.lane_radius=20.0",
+                    "model.cls_weight=1.0"))
+    r = load_checkpoint(tmp_path / "r" / "checkpoints" / "last.ckpt")
+    assert r["fimp"]["model_config"]["lane_radius"] == 20.0
+    assert all(torch.equal(w0[k], r["state_dict"][k]) for k in w0)
+    other = {"position": "delta", "delta": "position"}[r["fimp"]["model_config"]["loc_parametrization"]]
+    with pytest.raises(TrainError, match="loc_parametrization"):
+        fit(tiny_config(caches[0], None, tmp_path / "p", f"trainer.init_weights={first}",
+                        f"model.loc_parametrization={other}"))
     with pytest.raises(TrainError, match="hidden"):
         fit(tiny_config(caches[0], None, tmp_path / "d", f"trainer.init_weights={first}", "model.hidden=8"))
     with pytest.raises(TrainError, match="init_weights.*does not exist"):

@@ -68,16 +68,27 @@ def _max_time(minutes: Any) -> timedelta | None:
     return timedelta(minutes=value)
 
 
+#: model-config fields a run started from other weights may change: regions, matching width and loss
+#: weights change no weight's shape or meaning (fine-tuning with smaller lane regions or another
+#: confidence weight); every other field must equal the checkpoint's
+RETUNABLE = frozenset({
+    "agent_radius", "lane_radius", "future_lane_radius", "future_lane_shift", "match_radius", "top_k",
+    "dropout", "cls_weight", "reg_weight", "affinity_aux_weight", "affinity_aux_temperature",
+})
+
+
 def init_weights(module, ckpt: str) -> None:
     """Load the network weights of ``ckpt`` (a file or a shipped name) into ``module``.
 
     Only the weights: the optimiser, the schedule and the step counter start afresh, so a run can
     fine-tune a shipped model or restart a finished cosine (a warm restart). The weights are the
     checkpoint's ``state_dict``, i.e. the exponential moving average where the run kept one
-    (what evaluation of that checkpoint uses).
+    (what evaluation of that checkpoint uses). The run's model config may differ from the
+    checkpoint's only in the fields of :data:`RETUNABLE` (regions, top-k, dropout, loss weights).
 
     Raises:
-        TrainError: the checkpoint cannot be read or its model config differs from the run's.
+        TrainError: the checkpoint cannot be read or its model config differs from the run's in a
+            structural field (width, heads, layers, modes, zones, horizons, switches, parametrisation).
     """
     from fimp.predict import CheckpointError, load_checkpoint
 
@@ -87,7 +98,7 @@ def init_weights(module, ckpt: str) -> None:
         raise TrainError(f"trainer.init_weights: {e}") from None
     theirs = loaded["fimp"].get("model_config") or {}
     ours = module.model_config
-    diff = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
+    diff = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k) and k not in RETUNABLE)
     if diff:
         shown = ", ".join(f"{k}: {theirs.get(k)!r} there, {ours.get(k)!r} here" for k in diff[:6])
         raise TrainError(f"trainer.init_weights: {ckpt} has another model config ({shown})")
