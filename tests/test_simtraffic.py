@@ -271,6 +271,8 @@ def test_generate_writes_splits_summary_and_resumes(tmp_path):
     # the settings are recorded: generator version and every preset field (the data fingerprint reads them)
     assert summary["generator_version"] == 3 and summary["preset_settings"]["radius"] == TINY.radius
     assert summary["generation_time_s"]["cpu_sum_over_shards"] > 0
+    for split in ("train", "val", "test"):  # every focal has exactly one primary category
+        assert sum(summary["focal_primary_category_by_split"][split].values()) == pytest.approx(1.0, abs=1e-3)
     assert not (out / ".sim-work").exists()
     shard = next((out / "train").glob("shard-*.npz"))
     mtime = shard.stat().st_mtime_ns

@@ -219,10 +219,14 @@ def _agent_stats(values: list[int]) -> dict:
     return {**_pct(values), f"share_more_than_{TOPK_CHOICE_AGENTS}": round(share, 4)}
 
 
+_PRIMARY = ("queue", "braking", "turning", "junction", "following")
+
+
 def _summary(out: Path, jobs: list[ShardJob], config: dict, wall_s: float, version: str, did_work: bool) -> dict:
     per_split = {s: 0 for s in SPLITS}
     agents, lanes, skipped = [], [], []
     agents_by_split: dict[str, list[int]] = {s: [] for s in SPLITS}
+    prim_by_split: dict[str, Counter] = {s: Counter() for s in SPLITS}
     cats, prim, otypes, kinds = Counter(), Counter(), Counter(), Counter()
     teleports = dropped = no_av = peds_nets = 0
     shard_time = shard_cpu = 0.0
@@ -243,6 +247,7 @@ def _summary(out: Path, jobs: list[ShardJob], config: dict, wall_s: float, versi
         lanes += st["lanes_per_scene"]
         cats.update(st["slice"]["categories"])
         prim.update(st["slice"]["primary"])
+        prim_by_split[job.split].update(st["slice"]["primary"])
         otypes.update(st["object_types"])
         kinds[st["network"]["kind"]] += 1
         peds_nets += bool(st["network"]["peds_bikes"])
@@ -272,8 +277,9 @@ def _summary(out: Path, jobs: list[ShardJob], config: dict, wall_s: float, versi
         "agents_per_scene_by_split": {s: _agent_stats(agents_by_split[s]) for s in SPLITS},
         "lanes_per_scene": _pct(lanes),
         "focal_categories": {c: round(cats[c] / max(total, 1), 4) for c in CATEGORIES},
-        "focal_primary_category": {c: round(prim[c] / max(total, 1), 4) for c in ("queue", "braking", "turning",
-                                                                                 "junction", "following")},
+        "focal_primary_category": {c: round(prim[c] / max(total, 1), 4) for c in _PRIMARY},
+        "focal_primary_category_by_split": {s: {c: round(prim_by_split[s][c] / max(per_split[s], 1), 4)
+                                                for c in _PRIMARY} for s in SPLITS},
         "object_types": {k: round(v / max(n_agents, 1), 4) for k, v in sorted(otypes.items())},
         "scenes_without_av": round(no_av / max(total, 1), 4),
         "teleports": teleports,
