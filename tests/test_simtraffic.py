@@ -355,6 +355,14 @@ def test_missing_or_broken_sumo_is_a_clear_error(tmp_path, monkeypatch):
     assert not list((tmp_path / "out").glob("*/shard-*.npz"))
 
 
+def test_sumo_programs_are_limited_by_cpu_time_not_wall_time():
+    # a busy loop is stopped after its CPU seconds; a sleeping child (a niced job waiting for a core
+    # looks the same to a wall clock) is not
+    with pytest.raises(SimError, match="spin: sh used more than 1 CPU seconds and was stopped"):
+        run(["/bin/sh", "-c", "while :; do :; done"], "spin", timeout=1)
+    assert run(["/bin/sh", "-c", "sleep 2; echo done"], "sleep", timeout=1).strip() == "done"
+
+
 def test_gridlock_detection(tmp_path):
     xml = tmp_path / "stats.xml"
     xml.write_text('<statistics><vehicles loaded="300" inserted="200" running="150" waiting="90"/>'

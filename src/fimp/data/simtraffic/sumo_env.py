@@ -7,9 +7,13 @@ simulate a broken installation).
 
 from __future__ import annotations
 
+import math
 import os
+import resource
+import signal
 import subprocess
 import sys
+from collections.abc import Callable
 from functools import lru_cache
 from pathlib import Path
 
@@ -89,13 +93,33 @@ def _die_with_parent() -> None:
         _PRCTL(1, 9)  # PR_SET_PDEATHSIG, SIGKILL
 
 
+#: wall-clock backstop of :func:`run` for a child that hangs without using CPU (a busy shared
+#: machine can stretch a few CPU minutes into an hour of wall time, so this is far above the CPU limit)
+WALL_BACKSTOP_S = 6 * 3600.0
+
+
+def _child_limits(cpu_s: float) -> Callable[[], None]:
+    def setup() -> None:
+        _die_with_parent()
+        # SIGXCPU at cpu_s CPU seconds, SIGKILL 5 s later: a runaway simulation is stopped by the work
+        # it did, not by the wall time, which under a niced job on a loaded machine says nothing
+        limit = max(1, int(math.ceil(cpu_s)))
+        resource.setrlimit(resource.RLIMIT_CPU, (limit, limit + 5))
+
+    return setup
+
+
 def run(args: list[str | Path], what: str, cwd: Path | None = None, timeout: float = 900) -> str:
-    """Run a SUMO program; on failure raise :class:`SimError` with its last output lines."""
+    """Run a SUMO program; on failure raise :class:`SimError` with its last output lines.
+
+    ``timeout`` is in CPU seconds of the child (``RLIMIT_CPU``), not wall seconds, so a niced run on
+    a busy machine is not killed for waiting; :data:`WALL_BACKSTOP_S` catches a child that hangs idle.
+    """
     cmd = [str(a) for a in args]
     try:
         proc = subprocess.run(
-            cmd, cwd=cwd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=timeout,
-            preexec_fn=_die_with_parent if _PRCTL is not None else None,
+            cmd, cwd=cwd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            timeout=max(WALL_BACKSTOP_S, timeout), preexec_fn=_child_limits(timeout),
         )
     except FileNotFoundError:
         raise SimError(f"{what}: cannot execute {cmd[0]} (missing SUMO binary?)") from None
@@ -104,7 +128,10 @@ def run(args: list[str | Path], what: str, cwd: Path | None = None, timeout: flo
     except OSError as e:
         raise SimError(f"{what}: cannot execute {cmd[0]} ({e}); the SUMO installation looks broken") from None
     except subprocess.TimeoutExpired:
-        raise SimError(f"{what}: {Path(cmd[0]).name} did not finish within {timeout:.0f} s") from None
+        raise SimError(f"{what}: {Path(cmd[0]).name} did not finish within {max(WALL_BACKSTOP_S, timeout):.0f} s "
+                       "of wall time (hung?)") from None
+    if proc.returncode == -signal.SIGXCPU:
+        raise SimError(f"{what}: {Path(cmd[0]).name} used more than {timeout:.0f} CPU seconds and was stopped")
     if proc.returncode != 0:
         tail = "; ".join(line.strip() for line in proc.stdout.strip().splitlines()[-4:])
         raise SimError(f"{what}: {Path(cmd[0]).name} failed with exit code {proc.returncode}: {tail or 'no output'}")
