@@ -170,7 +170,9 @@ def test_signal_to_data_sim_takes_down_workers_and_sumo(tmp_path, sig):
     proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     seen: dict[int, tuple[str, int]] = {}
     try:
-        deadline = time.monotonic() + 180
+        # generous: on a loaded 2-core machine network + demand generation before the first
+        # simulation once took longer than 180 s (the test then failed with "no simulation ran")
+        deadline = time.monotonic() + 420
         while time.monotonic() < deadline and proc.poll() is None:
             seen.update(_descendants(proc.pid))
             # a simulation inside a worker (not the parent's own `sumo --version` check)
