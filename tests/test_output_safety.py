@@ -170,13 +170,13 @@ def test_signal_to_data_sim_takes_down_workers_and_sumo(tmp_path, sig):
     proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     seen: dict[int, tuple[str, int]] = {}
     try:
-        # generous: on a loaded 2-core machine network + demand generation before the first
-        # simulation once took longer than 180 s (the test then failed with "no simulation ran")
-        deadline = time.monotonic() + 420
+        deadline = time.monotonic() + 180
         while time.monotonic() < deadline and proc.poll() is None:
-            seen.update(_descendants(proc.pid))
-            # a simulation inside a worker (not the parent's own `sumo --version` check)
+            # one snapshot per round, recorded before the check: a sumo that appears between two
+            # snapshots must be in `seen` when the loop stops (it once was not: "no simulation ran")
             kids = _descendants(proc.pid)
+            seen.update(kids)
+            # a simulation inside a worker (not the parent's own `sumo --version` check)
             if any(n == "sumo" and pp in kids for n, pp in kids.values()):  # sumo under a worker
                 break
             time.sleep(0.05)
