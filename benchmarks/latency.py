@@ -61,6 +61,27 @@ def _bench(args: list[str], timeout: float) -> dict:
         return json.loads(out.read_text())
 
 
+def time_modules(model, spent: dict[str, float]) -> list:
+    """Forward hooks adding each :data:`MODULES` group's process CPU seconds into ``spent``
+    (either module layout: the current one or 75cbeaf's); returns the hook handles."""
+    import torch
+
+    mods = dict(model.named_modules())
+    started: dict[str, float] = {}
+    handles = []
+    for label, new, old in MODULES:
+        for name in new if "history" in mods or "future" in mods else old:
+            if name not in mods:
+                continue
+            targets = list(mods[name]) if isinstance(mods[name], torch.nn.ModuleList) else [mods[name]]
+            for k, m in enumerate(targets):
+                key = f"{name}.{k}"
+                handles.append(m.register_forward_pre_hook(lambda *_, key=key: started.__setitem__(key, time.process_time())))
+                handles.append(m.register_forward_hook(
+                    lambda *_, key=key, label=label: spent.__setitem__(label, spent.get(label, 0.0) + time.process_time() - started[key])))
+    return handles
+
+
 def breakdown_worker(agents: int, lanes: int, runs: int) -> dict:
     """Per-module forward CPU ms at batch 1 (paper preset, no grad) of the code on sys.path."""
     import torch
@@ -78,21 +99,8 @@ def breakdown_worker(agents: int, lanes: int, runs: int) -> dict:
         model = FIMP(cfg)
     model.eval()
     batch = collate([scene_to_features(make_synthetic_scene(num_agents=agents, num_lanes=lanes, seed=0))])
-    mods = dict(model.named_modules())
     spent: dict[str, float] = {}
-    started: dict[str, float] = {}
-
-    def hook(label: str, name: str, module: torch.nn.Module) -> None:
-        module.register_forward_pre_hook(lambda *_: started.__setitem__(name, time.process_time()))
-        module.register_forward_hook(lambda *_: spent.__setitem__(label, spent.get(label, 0.0) + time.process_time() - started[name]))
-
-    for label, new, old in MODULES:
-        for name in new if "history" in mods or "future" in mods else old:
-            if name not in mods:
-                continue
-            targets = list(mods[name]) if isinstance(mods[name], torch.nn.ModuleList) else [mods[name]]
-            for k, m in enumerate(targets):
-                hook(label, f"{name}.{k}", m)
+    time_modules(model, spent)
     with torch.no_grad():
         for _ in range(2):
             model(batch)

@@ -124,25 +124,12 @@ def worker(args: argparse.Namespace) -> dict:
 def _breakdown(model: Any, loss_fn: Any, opt: Any, batches: list[Any]) -> dict:
     """CPU ms per training step: forward per module (forward hooks, autograd on), the whole
     forward, backward and optimizer step, averaged over one pass through ``batches``."""
-    import torch
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from latency import MODULES  # the module groups of the latency breakdown
+    from latency import time_modules  # the module groups of the latency breakdown
 
-    mods = dict(model.named_modules())
     spent: dict[str, float] = {}
-    started: dict[str, float] = {}
-    handles = []
-    for label, new, old in MODULES:
-        for name in new if "history" in mods or "future" in mods else old:
-            if name not in mods:
-                continue
-            targets = list(mods[name]) if isinstance(mods[name], torch.nn.ModuleList) else [mods[name]]
-            for k, m in enumerate(targets):
-                key = f"{name}.{k}"
-                handles.append(m.register_forward_pre_hook(lambda *_, key=key: started.__setitem__(key, time.process_time())))
-                handles.append(m.register_forward_hook(
-                    lambda *_, key=key, label=label: spent.__setitem__(label, spent.get(label, 0.0) + time.process_time() - started[key])))
+    handles = time_modules(model, spent)
     fwd = bwd = step = 0.0
     for batch in batches:
         c0 = time.process_time()

@@ -44,7 +44,7 @@ import torch
 from torch import nn
 
 from fimp.data.features import Batch
-from fimp.data.geometry import lane_neighbours, lanes_in_agent_frames
+from fimp.data.geometry import lanes_in_agent_frames
 
 __all__ = [
     "GatheredLanes",
@@ -101,24 +101,11 @@ def gather_lanes(encoder: nn.Module, batch: Batch) -> GatheredLanes | None:
     stable order, cut to the largest count of the batch. Returns None where the encoder returns
     None (no agent or no lane in the batch).
     """
-    am = batch.agent_mask
-    bi, slot = am.nonzero(as_tuple=True)
-    a = int(bi.shape[0])
-    if a == 0 or batch.lane_mask.shape[1] == 0:
+    bi, slot = batch.agent_mask.nonzero(as_tuple=True)
+    if int(bi.shape[0]) == 0 or batch.lane_mask.shape[1] == 0:
         return None
-    start, vec = lanes_in_agent_frames(batch.pos[am][:, None], batch.heading[am][:, None],
-                                       batch.lane_start[bi], batch.lane_end[bi])
-    start, vec = start[:, 0], vec[:, 0]
-    lane_ok = batch.lane_mask[bi]
-    ones = lane_ok.new_ones(a, 1)
-
-    def near(region: tuple[float, float] | None) -> torch.Tensor | None:
-        if region is None:
-            return None
-        return lane_neighbours(start[:, None], vec[:, None], ones, lane_ok, *region)[:, 0]
-
-    hist, fut = near(encoder.history_region), near(encoder.future_region)
-    union = hist if fut is None else fut if hist is None else hist | fut
+    _, start, vec, hist, fut, union = encoder.regions(batch)
+    a = int(bi.shape[0])
     k = int(union.sum(-1).max())
     if k == 0:
         return None

@@ -60,20 +60,23 @@ class LaneEncoder(nn.Module):
         out = lane_attr.new_zeros(*lane_attr.shape[:-1], sum(LANE_ATTR_CARDINALITY), dtype=torch.float32)
         return out.scatter_(-1, idx, 1.0)
 
-    def forward(self, batch: Batch) -> LaneSet | None:
-        """The lane sets of the real agents (``batch.agent_mask`` order), or None without lanes."""
+    def regions(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None,
+                                             torch.Tensor | None, torch.Tensor]:
+        """Every lane of each real agent's scene in that agent's frame, and which lie in its regions.
+
+        Returns ``(bi, start, vec, history, future, union)``: the scene of every real agent [A],
+        segment start and direction [A, L, 2] in the agent's own frame, bool [A, L] masks of the
+        history and future regions (None for a module that is off) and their union.
+        (:func:`fimp.analysis.mapuse.gather_lanes` reads the same sets.)
+        """
         am = batch.agent_mask
         bi = am.nonzero(as_tuple=True)[0]  # scene of every real agent
-        tracing = torch.jit.is_tracing()  # fimp.export: one traced path for every scene size
-        a = bi.shape[0] if tracing else int(bi.shape[0])
-        if not tracing and (a == 0 or batch.lane_mask.shape[1] == 0):
-            return None
         start, vec = lanes_in_agent_frames(
             batch.pos[am][:, None], batch.heading[am][:, None], batch.lane_start[bi], batch.lane_end[bi]
         )
         start, vec = start[:, 0], vec[:, 0]  # [A, L, 2] in every agent's own frame
         lane_ok = batch.lane_mask[bi]
-        ones = lane_ok.new_ones(a, 1)
+        ones = lane_ok.new_ones(lane_ok.shape[0], 1)
 
         def near(region: tuple[float, float] | None) -> torch.Tensor | None:
             if region is None:
@@ -82,6 +85,15 @@ class LaneEncoder(nn.Module):
 
         hist, fut = near(self.history_region), near(self.future_region)
         union = hist if fut is None else fut if hist is None else hist | fut
+        return bi, start, vec, hist, fut, union
+
+    def forward(self, batch: Batch) -> LaneSet | None:
+        """The lane sets of the real agents (``batch.agent_mask`` order), or None without lanes."""
+        tracing = torch.jit.is_tracing()  # fimp.export: one traced path for every scene size
+        if not tracing and (int(batch.agent_mask.sum()) == 0 or batch.lane_mask.shape[1] == 0):
+            return None
+        bi, start, vec, hist, fut, union = self.regions(batch)
+        a = bi.shape[0] if tracing else int(bi.shape[0])
         if tracing:
             # k stays a tensor (dynamic lane count); without any lane one masked lane is gathered,
             # which the attention blocks ignore (queries without keys stay unchanged)
