@@ -101,7 +101,8 @@ def test_onnx_dynamic_batch_of_scenes_of_different_sizes(tmp_path):
 
 
 @pytest.mark.parametrize("over", [{"matching": "radius"}, {"matching": "none"}, {"matching": "nearest", "agent_type_embedding": True},
-                                  {"history_agent_lane": False, "future_agent_lane": False}])
+                                  {"history_agent_lane": False, "future_agent_lane": False},
+                                  {"lane_features": "scaled", "lane_distance_bias": True, "future_lane_shift": 20.0}])
 def test_ablation_variants_export(over, tmp_path):
     model = tiny_model(**over)
     report = export_model(model, "onnx", tmp_path / "m.onnx")
@@ -161,6 +162,8 @@ def test_clear_errors_for_unsupported_requests(tmp_path):
         from fimp.export import _trace
 
         _trace(model.train(), "onnx", 17)
+    with pytest.raises(ExportError, match="lane_context=True cannot be exported"):
+        export_model(tiny_model(lane_context=True), "onnx", tmp_path / "m.onnx")
     with pytest.raises(ExportError, match="only FIMP models"):
         export_model(torch.nn.Linear(2, 2), "onnx", tmp_path / "m.onnx")
     with pytest.raises(ExportError, match="neither a prepared fimp cache"):

@@ -162,11 +162,16 @@ def _transform_scene(scene, angle: float, shift: tuple[float, float]):
     return dataclasses.replace(scene, agents=agents, lanes=lanes)
 
 
+#: every opt-in lane option on (tests/test_lane_options.py tests them one by one)
+LANE_OPTIONS = {"lane_features": "scaled", "lane_distance_bias": True, "lane_context": True}
+
+
+@pytest.mark.parametrize("lane_options", [{}, LANE_OPTIONS], ids=["eq7", "lane-options"])
 @pytest.mark.parametrize("with_heading", [False, True])
-def test_se2_invariance_of_whole_scene(with_heading):
+def test_se2_invariance_of_whole_scene(with_heading, lane_options):
     scene = _scene(3, agents=8, with_heading=with_heading)
     moved = _transform_scene(scene, angle=2.1, shift=(1234.5, -987.25))
-    model = _model()
+    model = _model(dataclasses.replace(TINY, **lane_options))
     b0, b1 = _batch(scene), _batch(moved)
     o0, o1 = _run(model, b0), _run(model, b1)
     _close(o0.loc, o1.loc, atol=2e-3)
@@ -195,8 +200,8 @@ def test_se2_invariance_at_batch_level():
         lane_start=tf(batch.lane_start),
         lane_end=tf(batch.lane_end),
     )
-    for matching in ("affinity", "nearest", "radius"):
-        model = _model(dataclasses.replace(TINY, matching=matching))
+    for matching, lane_options in (("affinity", {}), ("nearest", {}), ("radius", {}), ("affinity", LANE_OPTIONS)):
+        model = _model(dataclasses.replace(TINY, matching=matching, **lane_options))
         o0, o1 = _run(model, batch), _run(model, moved)
         m = batch.agent_mask
         _close(o0.loc[m], o1.loc[m], atol=1e-3)
@@ -528,7 +533,8 @@ def _all_grads(model: torch.nn.Module) -> dict[str, torch.Tensor]:
 
 @pytest.mark.parametrize(
     "overrides",
-    [{}, {"matching": "nearest"}, {"matching": "radius", "match_radius": 20.0}, {"history_agent_lane": False}],
+    [{}, {"matching": "nearest"}, {"matching": "radius", "match_radius": 20.0}, {"history_agent_lane": False},
+     LANE_OPTIONS, {**LANE_OPTIONS, "future_lane_shift": 30.0}],
 )
 def test_fast_path_equals_plain_paper_maths(overrides):
     """One switch, same function: outputs and every parameter gradient of the plain path and the

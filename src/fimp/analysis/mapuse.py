@@ -162,11 +162,12 @@ def mode_path_groups(lanes: GatheredLanes, loc: torch.Tensor, radius: float = 2.
 
 
 def cross_attention_weights(block: nn.Module, x: torch.Tensor, keys: torch.Tensor, key_mask: torch.Tensor,
-                            key_proj: nn.Linear | None = None) -> torch.Tensor:
+                            key_proj: nn.Linear | None = None, key_dist: torch.Tensor | None = None) -> torch.Tensor:
     """Softmax weights [R, H, Q, K] of a :class:`fimp.model.layers.CrossAttentionBlock` call.
 
-    Same arguments as the block's forward; plain maths (the block's fast path computes the same
-    attention). Masked keys get weight 0; a row without keys gets all zeros.
+    Same arguments as the block's forward (``key_dist`` feeds the block's distance bias, if it has
+    one); plain maths (the block's fast path computes the same attention). Masked keys get weight 0;
+    a row without keys gets all zeros.
     """
     r, nq, c = x.shape
     h = block.heads
@@ -175,6 +176,9 @@ def cross_attention_weights(block: nn.Module, x: torch.Tensor, keys: torch.Tenso
     emb = keys if key_proj is None else key_proj(keys)
     k = block.kv(emb)[..., :c].reshape(r, -1, h, d).transpose(1, 2)  # [R, H, K, d]
     logits = (q @ k.transpose(-1, -2)) / math.sqrt(d)
+    bias = block.logit_bias(key_dist)
+    if bias is not None:
+        logits = logits + bias[:, :, None, :]
     logits = logits.masked_fill(~key_mask[:, None, None, :], -math.inf)
     w = torch.softmax(logits, dim=-1)
     return torch.nan_to_num(w, nan=0.0)
@@ -207,8 +211,9 @@ class LaneAttentionRecorder:
         def hook(block: nn.Module, args: tuple, _out: Any) -> None:
             x, keys, key_mask = args[:3]
             key_proj = args[3] if len(args) > 3 else None
+            key_dist = args[4] if len(args) > 4 else None
             with torch.no_grad():
-                self.records[name] = cross_attention_weights(block, x, keys, key_mask, key_proj)
+                self.records[name] = cross_attention_weights(block, x, keys, key_mask, key_proj, key_dist)
             self.masks[name] = key_mask
         return hook
 
@@ -369,7 +374,11 @@ def embedding_sensitivity(encoder: nn.Module, radii: tuple[float, ...] = (2.0, 5
                 p = torch.tensor([[r * math.cos(a), r * math.sin(a)]])
 
                 def emb(pos: torch.Tensor, vec: torch.Tensor, attr: torch.Tensor) -> torch.Tensor:
-                    return encoder.mlp(torch.cat([pos, vec, attr], -1))[0]
+                    # a lone straight piece: no successor, its chain ends with it
+                    ctx = None
+                    if getattr(encoder, "context", False):
+                        ctx = torch.tensor([[math.log1p(seg_len / encoder.scale), 1.0, 0.0, 0.0, 0.0, 0.0]])
+                    return encoder.mlp(encoder.inputs(pos, vec, attr, ctx))[0]
 
                 base = emb(p, fwd, plain)
                 acc["direction"] += float(cos(base, emb(p, side, plain), dim=0))

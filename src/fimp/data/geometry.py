@@ -10,7 +10,8 @@ import math
 
 import torch
 
-__all__ = ["relative_poses", "wrap_angle", "agent_pairs", "agent_neighbours", "lanes_in_agent_frames", "lane_neighbours"]
+__all__ = ["relative_poses", "wrap_angle", "agent_pairs", "agent_neighbours", "lanes_in_agent_frames", "lane_distance",
+           "lane_neighbours"]
 
 
 def relative_poses(pos: torch.Tensor, heading: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -84,10 +85,17 @@ def lane_neighbours(
     The distance is from the point ``(forward_shift, 0)`` of frame i (a disc shifted along
     the agent's heading, for the future region) to the nearest point of the segment.
     """
+    dist = lane_distance(start_i, vec_i, forward_shift)
+    return agent_mask[:, :, None] & lane_mask[:, None, :] & (dist <= radius)
+
+
+def lane_distance(start_i: torch.Tensor, vec_i: torch.Tensor, forward_shift: float = 0.0) -> torch.Tensor:
+    """Distance [...] from the point ``(forward_shift, 0)`` of frame i to the nearest point of each
+    segment (``start_i``, ``vec_i`` [..., 2] in that frame): the distance :func:`lane_neighbours`
+    compares with the region radius."""
     q = start_i.new_tensor([forward_shift, 0.0])
     rel = q - start_i
     ln2 = (vec_i * vec_i).sum(-1).clamp_min(1e-9)
     u = ((rel * vec_i).sum(-1) / ln2).clamp(0.0, 1.0)
     closest = start_i + u[..., None] * vec_i
-    dist = torch.linalg.vector_norm(closest - q, dim=-1)
-    return agent_mask[:, :, None] & lane_mask[:, None, :] & (dist <= radius)
+    return torch.linalg.vector_norm(closest - q, dim=-1)

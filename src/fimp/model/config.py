@@ -15,10 +15,12 @@ import dataclasses
 from dataclasses import dataclass, fields
 from typing import Any
 
-__all__ = ["FIMPConfig", "MATCHING_STRATEGIES", "PRESETS", "zone_end_steps"]
+__all__ = ["FIMPConfig", "LANE_FEATURES", "MATCHING_STRATEGIES", "PRESETS", "zone_end_steps"]
 
 #: future agent-agent matching strategies (paper Table II)
 MATCHING_STRATEGIES = ("affinity", "nearest", "radius", "none")
+#: lane embedding inputs (``FIMPConfig.lane_features``): Eq. 7 on raw metres, or distance-scaled
+LANE_FEATURES = ("raw", "scaled")
 
 
 def _divisors(n: int) -> list[int]:
@@ -86,6 +88,23 @@ class FIMPConfig:
     affinity_aux_weight: float = 0.0
     #: metres: the target distribution over partners j is softmax(-distance_ij / temperature)
     affinity_aux_temperature: float = 5.0
+    # lane representation (opt-in; the defaults are the paper's Eq. 7 and plain agent-lane attention,
+    # so they add no parameter and change no function; docs/model.md "Lane options")
+    #: "raw": Eq. 7, MLP([l_start, l_end - l_start, attr]) on metres in the agent frame; "scaled": the
+    #: segment's bearing and heading as unit vectors plus log-scaled distances and length, so that
+    #: direction and attributes stay distinguishable far from the agent
+    lane_features: str = "raw"
+    #: add -softplus(w_h) * distance / lane_distance_scale to the agent-lane attention logits (one
+    #: learned w_h per head and block; history and future agent-lane), so near lanes get attention
+    #: without the model having to learn it from coordinates
+    lane_distance_bias: bool = False
+    #: metres: the distance unit of the scaled lane features and of the distance bias
+    lane_distance_scale: float = 10.0
+    #: append to every segment's features where its lane leads, from the segment chains of the scene
+    #: (consecutive segments joined end to start with equal attributes): the log-scaled distance to
+    #: the chain's end, the chain's end heading relative to the segment, and which turn directions
+    #: the chains starting at that end point carry (fimp.model.lanes.lane_context_features)
+    lane_context: bool = False
     # inputs
     #: add a learned embedding of the agent's object type to its motion token (paper: no)
     agent_type_embedding: bool = False
@@ -126,6 +145,14 @@ class FIMPConfig:
                 f"future_agent_agent=True and matching='affinity' (got future_agent_agent={self.future_agent_agent}, "
                 f"matching={self.matching!r}); set affinity_aux_weight=0"
             )
+        if self.lane_features not in LANE_FEATURES:
+            raise ValueError(f"lane_features={self.lane_features!r} is not one of {LANE_FEATURES}")
+        for name in ("lane_distance_bias", "lane_context"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        scale = self.lane_distance_scale
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 0 < scale < float("inf"):
+            raise ValueError(f"lane_distance_scale must be a finite number of metres > 0, got {scale!r}")
         if self.num_modes < 1:
             raise ValueError(f"num_modes must be >= 1, got {self.num_modes}")
         if not 0.0 <= self.dropout < 1.0:

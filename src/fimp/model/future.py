@@ -82,7 +82,8 @@ class FutureDecoder(nn.Module):
         self.hidden, self.heads = c, cfg.heads
         self.projection = MultiMLP(cfg.num_modes, c)
         if cfg.future_agent_lane:
-            self.lane = nn.ModuleList(CrossAttentionBlock(c, *blk) for _ in range(cfg.future_lane_layers))
+            lane_bias = (cfg.lane_distance_bias, cfg.lane_distance_scale)
+            self.lane = nn.ModuleList(CrossAttentionBlock(c, *blk, *lane_bias) for _ in range(cfg.future_lane_layers))
         self.gru1 = nn.GRU(c, c, batch_first=True)
         if cfg.uses_future_agent_agent:
             self.matching = FutureMatching(cfg)
@@ -120,7 +121,7 @@ class FutureDecoder(nn.Module):
         fm = self.projection(x)  # F^m [A, M, C]
         if hasattr(self, "lane") and lanes is not None:
             for layer in self.lane:
-                fm = layer(fm, lanes.keys, lanes.future, lanes.proj)
+                fm = layer(fm, lanes.keys, lanes.future, lanes.proj, lanes.future_dist)
         fm_rows = fm.reshape(a * m, c)
         h0 = h[:, None].expand(a, m, c).reshape(a * m, c)
         fz = zone_gru(self.gru1, fm_rows[:, None], h0, z, self.fast)  # F^{m,z} [A*M, Z, C]

@@ -68,7 +68,8 @@ class HistoryEncoder(nn.Module):
         self.agent_radius = cfg.agent_radius
         self.motion = MotionEncoder(cfg)
         if cfg.history_agent_lane:
-            self.lane = nn.ModuleList(CrossAttentionBlock(c, *blk) for _ in range(cfg.history_lane_layers))
+            lane_bias = (cfg.lane_distance_bias, cfg.lane_distance_scale)
+            self.lane = nn.ModuleList(CrossAttentionBlock(c, *blk, *lane_bias) for _ in range(cfg.history_lane_layers))
         if cfg.history_agent_agent:
             self.agent = nn.ModuleList(PairAttentionBlock(c, *blk) for _ in range(cfg.history_agent_layers))
 
@@ -83,7 +84,7 @@ class HistoryEncoder(nn.Module):
         if hasattr(self, "lane") and lanes is not None:
             xq = x[:, None]  # one query per agent
             for layer in self.lane:
-                xq = layer(xq, lanes.keys, lanes.history, lanes.proj)
+                xq = layer(xq, lanes.keys, lanes.history, lanes.proj, lanes.history_dist)
             x = xq[:, 0]
         if hasattr(self, "agent"):
             neighbours = agent_neighbours(batch.pos, am, self.agent_radius)[:, None]  # [B, 1, N, N]

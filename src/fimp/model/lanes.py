@@ -1,4 +1,11 @@
-"""Lane embedding (Eq. 7) and the per-agent lane sets of the history and future regions."""
+"""Lane embedding (Eq. 7) and the per-agent lane sets of the history and future regions.
+
+Opt-in lane options (``FIMPConfig.lane_features``, ``lane_distance_bias``, ``lane_context``; all off
+by default, which is Eq. 7 exactly): distance-scaled embedding inputs
+(:func:`scaled_lane_features`), per-agent lane distances for the attention's distance bias
+(``LaneSet.history_dist`` / ``future_dist``), and where each segment's lane leads
+(:func:`lane_context_features`).
+"""
 
 from __future__ import annotations
 
@@ -8,13 +15,102 @@ import torch
 from torch import nn
 
 from fimp.data.features import LANE_ATTR_CARDINALITY, Batch
-from fimp.data.geometry import lane_neighbours, lanes_in_agent_frames
+from fimp.data.geometry import lane_distance, lane_neighbours, lanes_in_agent_frames
 from fimp.model.config import FIMPConfig
 from fimp.model.layers import MLP
 
-__all__ = ["LaneSet", "LaneEncoder"]
+__all__ = ["LaneSet", "LaneEncoder", "scaled_lane_features", "lane_context_features", "CONTEXT_FEATURES"]
 
 _LANE_IN = 4 + sum(LANE_ATTR_CARDINALITY)  # start (2), end - start (2), one-hot attributes
+_SCALED_IN = 7 + sum(LANE_ATTR_CARDINALITY)  # scaled_lane_features (7), one-hot attributes
+#: columns of :func:`lane_context_features`
+CONTEXT_FEATURES = ("log_to_chain_end", "end_heading_cos", "end_heading_sin", "leads_none", "leads_left", "leads_right")
+#: metres: two segment end points closer than this are the same point (chains and successors);
+#: the data's own joints coincide exactly, this only absorbs float32 rounding of the scene frame
+_JOIN_TOL = 1e-2
+
+
+def scaled_lane_features(start: torch.Tensor, vec: torch.Tensor, dist: torch.Tensor, scale: float) -> torch.Tensor:
+    """Embedding inputs [..., 7] that keep a segment's direction visible at any distance.
+
+    ``[start / sqrt(|start|^2 + 1), log1p(|start| / scale), log1p(dist / scale), vec / sqrt(|vec|^2 +
+    0.01), log1p(|vec| / scale)]`` for the segment start and direction ``vec`` [..., 2] in the agent
+    frame and its distance ``dist`` [...] from the agent: the bearing of the start and the heading of the
+    segment as (softened) unit vectors, magnitudes on a log scale. Eq. 7's raw metres let a far start
+    point dominate the first layer (its LayerNorm then removes the scale), so far segments of any
+    direction or attributes embed alike (benchmarks/results/map_use.md); here every input stays O(1).
+    """
+    r2 = (start * start).sum(-1, keepdim=True)
+    l2 = (vec * vec).sum(-1, keepdim=True)
+    return torch.cat([
+        start * torch.rsqrt(r2 + 1.0),  # ~ start / 1 m near the agent, the unit bearing beyond
+        torch.log1p(r2.sqrt() / scale),
+        torch.log1p(dist[..., None] / scale),
+        vec * torch.rsqrt(l2 + 1e-2),
+        torch.log1p(l2.sqrt() / scale),
+    ], -1)
+
+
+def lane_context_features(lane_start: torch.Tensor, lane_end: torch.Tensor, lane_attr: torch.Tensor,
+                          lane_mask: torch.Tensor, scale: float) -> torch.Tensor:
+    """Where every segment's lane leads, from the segments of its scene alone: [B, L, 6].
+
+    A *chain* is a maximal run of consecutive segments (index order) of one scene where each starts
+    where the previous one ends (within 1 cm) and has the same attributes: the pieces of one source
+    lane (polylines are cut into consecutive segments in order, :class:`fimp.data.scene.LaneSegments`).
+    Per segment (columns :data:`CONTEXT_FEATURES`):
+
+    * ``log1p(d / scale)``, d = length along the chain from the segment's start to the chain's end;
+    * cos / sin of the chain's last-segment heading minus this segment's heading (the lane's end heading);
+    * three 0/1 flags: some chain of the scene *starting* at this chain's end point carries turn
+      direction none / left / right: the successors, e.g. the junction pieces an approach lane feeds.
+
+    All rotation and translation invariant. Padded segments get finite values (they are masked).
+    Cost: O(B * L) plus one [B, R, R] distance matrix of the R chains per scene.
+    """
+    b, nl = lane_mask.shape
+    out = lane_start.new_zeros(b, nl, len(CONTEXT_FEATURES))
+    if nl == 0 or b == 0:
+        return out
+    s, e = lane_start.reshape(-1, 2).float(), lane_end.reshape(-1, 2).float()
+    attr, m = lane_attr.reshape(-1, lane_attr.shape[-1]), lane_mask.reshape(-1)
+    n = b * nl
+    idx = torch.arange(n, device=s.device)
+    link = torch.zeros(n, dtype=torch.bool, device=s.device)
+    link[1:] = (
+        (torch.linalg.vector_norm(e[:-1] - s[1:], dim=-1) <= _JOIN_TOL) & (attr[:-1] == attr[1:]).all(-1)
+        & m[:-1] & m[1:]
+    )
+    link &= idx % nl != 0  # chains never cross scenes
+    chain = torch.cumsum((~link).long(), 0) - 1  # chain of every segment
+    nc = int(chain[-1]) + 1
+    vec = e - s
+    length = torch.linalg.vector_norm(vec, dim=-1)
+    cs = torch.cumsum(length.double(), 0)
+    last = torch.zeros(nc, dtype=torch.long, device=s.device).scatter_reduce_(0, chain, idx, "amax", include_self=False)
+    first = torch.zeros(nc, dtype=torch.long, device=s.device).scatter_reduce_(0, chain, idx, "amin", include_self=False)
+    to_end = (cs[last][chain] - cs).float() + length  # this segment and the rest of its chain
+    v_end = vec[last][chain]
+    norm = (length * length[last][chain]).clamp_min(1e-6)
+    cos = (vec * v_end).sum(-1) / norm
+    sin = (vec[:, 0] * v_end[:, 1] - vec[:, 1] * v_end[:, 0]) / norm
+    # successors: chains of the same scene whose first point is this chain's last point
+    scene = first // nl
+    local = idx[:nc] - torch.searchsorted(scene, scene, right=False)  # rank of the chain in its scene
+    r = int(local.max()) + 1
+    ok = m[first]
+    start_pt = s.new_full((b, r, 2), float("nan"))
+    end_pt = s.new_full((b, r, 2), float("nan"))
+    turn = s.new_zeros(b, r, 3)
+    start_pt[scene[ok], local[ok]] = s[first[ok]]
+    end_pt[scene[ok], local[ok]] = e[last[ok]]
+    turn[scene[ok], local[ok]] = nn.functional.one_hot(attr[first[ok], 2].clamp(0, 2), 3).float()
+    joins = torch.cdist(end_pt.nan_to_num(1e9), start_pt.nan_to_num(-1e9)) <= _JOIN_TOL  # [B, R(end), R(start)]
+    leads = (joins.float() @ turn).clamp_max(1.0)  # [B, R, 3]
+    out = torch.cat([
+        torch.log1p(to_end / scale)[:, None], cos[:, None], sin[:, None], leads[scene, local][chain],
+    ], -1)
+    return out.reshape(b, nl, -1).to(lane_start.dtype)
 
 
 @dataclass(eq=False)
@@ -28,12 +124,17 @@ class LaneSet:
         history: bool [A, K], lane within the history region (``lane_radius``); None when the
             history agent-lane module is off.
         future: bool [A, K], lane within the future region; None when future agent-lane is off.
+        history_dist, future_dist: [A, K] metres from the agent (history) or from the future
+            region's centre (future) to each segment, for the attention's distance bias; None
+            unless ``lane_distance_bias`` is on (and the module exists).
     """
 
     keys: torch.Tensor
     proj: nn.Linear | None
     history: torch.Tensor | None
     future: torch.Tensor | None
+    history_dist: torch.Tensor | None = None
+    future_dist: torch.Tensor | None = None
 
 
 class LaneEncoder(nn.Module):
@@ -43,6 +144,10 @@ class LaneEncoder(nn.Module):
     the cost is sum over agents of (lanes in region), not N x L. The history and future regions
     share one gathered set (their union) and one embedding (the paper "borrows" the Eq. 7
     embedding for the future interaction); each attention gets its own mask over it.
+
+    With ``lane_features = "scaled"`` the MLP's inputs are :func:`scaled_lane_features` instead of
+    raw metres, with ``lane_context`` the :func:`lane_context_features` of the segment are appended,
+    and with ``lane_distance_bias`` the lane set carries the distances the attention bias needs.
     """
 
     def __init__(self, cfg: FIMPConfig) -> None:
@@ -50,7 +155,12 @@ class LaneEncoder(nn.Module):
         self.fast = False
         self.history_region = (cfg.lane_radius, 0.0) if cfg.history_agent_lane else None
         self.future_region = (cfg.future_lane_radius, cfg.future_lane_shift) if cfg.future_agent_lane else None
-        self.mlp = MLP(_LANE_IN, cfg.hidden)
+        self.scaled = cfg.lane_features == "scaled"
+        self.context = cfg.lane_context
+        self.distance_bias = cfg.lane_distance_bias
+        self.scale = float(cfg.lane_distance_scale)
+        d_in = (_SCALED_IN if self.scaled else _LANE_IN) + (len(CONTEXT_FEATURES) if self.context else 0)
+        self.mlp = MLP(d_in, cfg.hidden)
         offsets = torch.tensor([0, *torch.tensor(LANE_ATTR_CARDINALITY).cumsum(0)[:-1].tolist()])
         self.register_buffer("attr_offset", offsets, persistent=False)
 
@@ -59,6 +169,24 @@ class LaneEncoder(nn.Module):
         idx = lane_attr + self.attr_offset
         out = lane_attr.new_zeros(*lane_attr.shape[:-1], sum(LANE_ATTR_CARDINALITY), dtype=torch.float32)
         return out.scatter_(-1, idx, 1.0)
+
+    def inputs(self, start: torch.Tensor, vec: torch.Tensor, attr_onehot: torch.Tensor,
+               context: torch.Tensor | None = None) -> torch.Tensor:
+        """The lane MLP's input [..., d_in] for segments (``start``, ``vec`` [..., 2] in the agent frame).
+
+        Eq. 7's ``[start, vec, attr]`` by default; the scaled features instead with ``lane_features =
+        "scaled"``; ``context`` ([..., 6], :func:`lane_context_features`) appended with ``lane_context``.
+        """
+        if self.scaled:
+            geo = scaled_lane_features(start, vec, lane_distance(start, vec), self.scale)
+        else:
+            geo = torch.cat([start, vec], -1)
+        parts = [geo, attr_onehot]
+        if self.context:
+            if context is None:
+                raise ValueError("lane_context is on: the lane inputs need the segments' context features")
+            parts.append(context)
+        return torch.cat(parts, -1)
 
     def regions(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None,
                                              torch.Tensor | None, torch.Tensor]:
@@ -110,11 +238,23 @@ class LaneEncoder(nn.Module):
             # the lanes of the union first (stable order), cut to the largest count of the batch
             idx = torch.sort(union.to(torch.uint8), dim=-1, descending=True, stable=True).indices[:, :k]
         rows = torch.arange(a, device=start.device)[:, None]
-        # attributes one-hot for the gathered lanes only (no [A, L, attributes] tensor)
-        feats = torch.cat([start[rows, idx], vec[rows, idx], self.onehot(batch.lane_attr)[bi[:, None], idx]], -1)
+        s_g, v_g = start[rows, idx], vec[rows, idx]
+        # attributes one-hot (and context) for the gathered lanes only (no [A, L, features] tensor)
+        context = None
+        if self.context:
+            ctx = lane_context_features(batch.lane_start, batch.lane_end, batch.lane_attr, batch.lane_mask, self.scale)
+            context = ctx[bi[:, None], idx]
+        feats = self.inputs(s_g, v_g, self.onehot(batch.lane_attr)[bi[:, None], idx], context)
+        hist_dist = fut_dist = None
+        if self.distance_bias:
+            if hist is not None:
+                hist_dist = lane_distance(s_g, v_g)
+            if fut is not None:
+                shift = self.future_region[1]
+                fut_dist = hist_dist if shift == 0.0 and hist_dist is not None else lane_distance(s_g, v_g, shift)
         hist = None if hist is None else hist[rows, idx]
         fut = None if fut is None else fut[rows, idx]
         if self.fast:
             # the last Linear of the MLP is folded into each attention's K/V projection
-            return LaneSet(self.mlp.net[:-1](feats), self.mlp.net[-1], hist, fut)
-        return LaneSet(self.mlp(feats), None, hist, fut)
+            return LaneSet(self.mlp.net[:-1](feats), self.mlp.net[-1], hist, fut, hist_dist, fut_dist)
+        return LaneSet(self.mlp(feats), None, hist, fut, hist_dist, fut_dist)

@@ -223,9 +223,15 @@ class CrossAttentionBlock(nn.Module):
     modes of an agent share its lane set), K the agent's gathered lane embeddings. The keys
     are embeddings produced by an MLP and enter the K/V projections directly (no extra norm).
     A query without any key keeps its input unchanged.
+
+    ``distance_bias`` (``FIMPConfig.lane_distance_bias``): the logits of head h get
+    ``-softplus(w_h) * d / distance_scale`` for a key at distance d (``key_dist``), one learned w_h
+    per head, initialised to slopes from 2 down to 1/8 per ``distance_scale`` (geometric over the
+    heads, as ALiBi spreads its slopes): some heads start local, others broad.
     """
 
-    def __init__(self, dim: int, heads: int, ffn_ratio: int, dropout: float) -> None:
+    def __init__(self, dim: int, heads: int, ffn_ratio: int, dropout: float, distance_bias: bool = False,
+                 distance_scale: float = 10.0) -> None:
         super().__init__()
         self.heads = heads
         self.fast = False
@@ -236,20 +242,38 @@ class CrossAttentionBlock(nn.Module):
         self.norm2 = nn.LayerNorm(dim)
         self.ffn = FeedForward(dim, ffn_ratio, dropout)
         self.drop = Dropout(dropout)
+        self.distance_scale = float(distance_scale)
+        if distance_bias:
+            frac = torch.arange(heads, dtype=torch.float32) / max(heads - 1, 1)
+            slopes = 2.0 * (1.0 / 16.0) ** frac  # 2 ... 1/8
+            self.distance_slope = nn.Parameter(torch.log(torch.expm1(slopes)))  # softplus^-1
+
+    def logit_bias(self, key_dist: torch.Tensor | None) -> torch.Tensor | None:
+        """Additive logit bias [R, heads, K] for keys at distances ``key_dist`` [R, K] (metres), or
+        None without the distance bias (or without distances)."""
+        if key_dist is None or not hasattr(self, "distance_slope"):
+            return None
+        slope = F.softplus(self.distance_slope)  # [heads], > 0: a farther key never gains
+        return key_dist[:, None, :] * (slope[:, None] * (-1.0 / self.distance_scale))
 
     def forward(
-        self, x: torch.Tensor, keys: torch.Tensor, key_mask: torch.Tensor, key_proj: nn.Linear | None = None
+        self, x: torch.Tensor, keys: torch.Tensor, key_mask: torch.Tensor, key_proj: nn.Linear | None = None,
+        key_dist: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Args: x [R, Q, C] queries, keys [R, K, C_k] key inputs, key_mask [R, K].
 
         ``key_proj``: when given, ``keys`` are the hidden layer of the key MLP and ``key_proj``
-        its last Linear (the key embedding is ``key_proj(keys)``).
+        its last Linear (the key embedding is ``key_proj(keys)``). ``key_dist`` [R, K]: distance of
+        every key, used by the distance bias (ignored without it).
         """
         r, nq, c = x.shape
         h = self.heads
         has = key_mask.any(-1)  # [R]
         # rows without keys attend to everything (finite result) and are then discarded
         mask = (key_mask | ~has[:, None])[:, None, None, :]
+        bias = self.logit_bias(key_dist)
+        if bias is not None:  # float mask: the bias on the keys, -inf on the masked ones
+            mask = bias[:, :, None, :].masked_fill(~mask, float("-inf"))  # [R, heads, 1, K]
         q = self.q(self.norm_q(x))
         if self.fast:
             o = self._absorbed(q, keys, mask, key_proj)
@@ -279,6 +303,8 @@ class CrossAttentionBlock(nn.Module):
         wk, wv = w[:c].reshape(h, d, ck), w[c:].reshape(h, d, ck)
         qt = torch.einsum("rqhd,hdk->rhqk", q.reshape(r, nq, h, d), wk).reshape(r, 1, h * nq, ck)
         kk = keys[:, None]
+        if mask.dtype != torch.bool:  # per-head float mask [R, h, 1, K] -> the [R, 1, h * Q, K] rows of qt
+            mask = mask.expand(r, h, nq, mask.shape[-1]).reshape(r, 1, h * nq, mask.shape[-1])
         ctx = F.scaled_dot_product_attention(qt, kk, kk, attn_mask=mask, scale=1.0 / math.sqrt(d))
         return torch.einsum("rhqk,hdk->rqhd", ctx.reshape(r, h, nq, ck), wv).reshape(r, nq, c) + bias[c:]
 
