@@ -359,5 +359,17 @@ def test_init_weights_starts_from_a_checkpoint_with_a_fresh_schedule(tmp_path, c
                         f"model.loc_parametrization={other}"))
     with pytest.raises(TrainError, match="hidden"):
         fit(tiny_config(caches[0], None, tmp_path / "d", f"trainer.init_weights={first}", "model.hidden=8"))
+    # a checkpoint written before the lane options existed (the shipped ones): their defaults apply
+    old = torch.load(first, weights_only=False)
+    for k in ("lane_features", "lane_distance_bias", "lane_distance_scale", "lane_context"):
+        del old["fimp"]["model_config"][k]
+    torch.save(old, tmp_path / "old.ckpt")
+    fit(tiny_config(caches[0], None, tmp_path / "o", f"trainer.init_weights={tmp_path / 'old.ckpt'}",
+                    "trainer.max_steps=1", "trainer.max_epochs=-1", "optim.lr=0.0", "optim.weight_decay=0.0"))
+    o = load_checkpoint(tmp_path / "o" / "checkpoints" / "last.ckpt")["state_dict"]
+    assert all(torch.equal(w0[k], o[k]) for k in w0)
+    with pytest.raises(TrainError, match="lane_context: False there, True here"):
+        fit(tiny_config(caches[0], None, tmp_path / "q", f"trainer.init_weights={tmp_path / 'old.ckpt'}",
+                        "model.lane_context=true"))
     with pytest.raises(TrainError, match="init_weights.*does not exist"):
         fit(tiny_config(caches[0], None, tmp_path / "e", f"trainer.init_weights={tmp_path / 'none.ckpt'}"))

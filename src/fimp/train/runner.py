@@ -96,8 +96,12 @@ def init_weights(module, ckpt: str) -> None:
         loaded = load_checkpoint(ckpt)
     except CheckpointError as e:
         raise TrainError(f"trainer.init_weights: {e}") from None
-    theirs = loaded["fimp"].get("model_config") or {}
-    ours = module.model_config
+    # a field added after the checkpoint was written has its default there (new options default off)
+    from fimp.model import FIMPConfig
+
+    defaults = FIMPConfig().to_dict()
+    theirs = {**defaults, **(loaded["fimp"].get("model_config") or {})}
+    ours = {**defaults, **module.model_config}
     diff = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k) and k not in RETUNABLE)
     if diff:
         shown = ", ".join(f"{k}: {theirs.get(k)!r} there, {ours.get(k)!r} here" for k in diff[:6])
