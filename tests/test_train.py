@@ -309,6 +309,11 @@ def test_ema_weights_are_validated_saved_and_resumed(tmp_path, caches):
     assert diff  # averaged != raw weights
     pred = Predictor.from_checkpoint(run / "checkpoints" / "last.ckpt")
     assert torch.equal(pred.model.state_dict()[diff[0][len("model."):]], avg[diff[0]])  # loads the average
+    # a run folder written before the lane options existed resumes (their defaults apply)
+    raw_ckpt = torch.load(run / "checkpoints" / "last.ckpt", weights_only=False)
+    for k in ("lane_features", "lane_distance_bias", "lane_distance_scale", "lane_context"):
+        del raw_ckpt["fimp"]["model_config"][k]
+    torch.save(raw_ckpt, run / "checkpoints" / "last.ckpt")
     fit(tiny_config(*caches, run, *decay), resume=True)
     resumed = load_checkpoint(run / "checkpoints" / "last.ckpt")
     assert resumed["global_step"] == 6

@@ -321,9 +321,12 @@ class FimpLightningModule(L.LightningModule):
                 f"checkpoint format {meta.get('format_version')} (fimp {meta.get('fimp_version')}) cannot be resumed "
                 f"by fimp {__version__} (format {CHECKPOINT_FORMAT_VERSION}); `fimp eval` / `fimp predict` still read it"
             )
-        if meta.get("model_config") != self.model_config:
-            diff = sorted(
-                k for k in set(meta["model_config"]) | set(self.model_config)
-                if meta["model_config"].get(k) != self.model_config.get(k)
-            )
+        # fields added after the checkpoint was written (the lane options) count at their defaults
+        from fimp.model import FIMPConfig
+
+        defaults = FIMPConfig().to_dict()
+        theirs = {**defaults, **(meta.get("model_config") or {})}
+        ours = {**defaults, **self.model_config}
+        if theirs != ours:
+            diff = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
             raise ValueError(f"the checkpoint's model config differs from this run's in {diff}")
