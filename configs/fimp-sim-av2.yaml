@@ -1,0 +1,42 @@
+# Recipe of the shipped `sim-av2` checkpoint (issue 10): the round-2 sim-av1 recipe (C = 64, cosine over a
+# fixed step budget, EMA kept beside the raw weights) with Argoverse 2 horizons (50 history + 60 future
+# steps at 10 Hz; Z = 5 zones of 12 steps) and lane regions grown with the 6 s horizon (history 25 m;
+# future disc of 50 m shifted 40 m forward, reaching 90 m ahead). Radii not tuned (no CPU budget for it).
+#
+#   fimp data sim --out data/sim-bench-av2 --preset bench --horizon av2
+#   fimp train --config configs/fimp-sim-av2.yaml
+seed: 0
+out: outputs/sim-av2
+model:
+  preset: small-av2
+  hidden: 64
+  heads: 4
+  dropout: 0.0
+  cls_weight: 1.0
+  num_zones: 5
+  top_k: 10
+  loc_parametrization: delta
+  lane_radius: 25.0
+  future_lane_radius: 50.0
+  future_lane_shift: 40.0
+data:
+  train: data/sim-bench-av2/train
+  val: data/sim-bench-av2/val
+  test: data/sim-bench-av2/test
+  batch_size: 16
+  num_workers: 0
+  limit_val_scenes: 400
+optim:
+  lr: 2.0e-3
+  weight_decay: 1.0e-4
+  warmup_steps: 200
+  grad_clip: 5.0
+trainer:
+  max_epochs: 100
+  max_steps: 3000
+  accelerator: cpu
+  threads: 1
+  val_check_interval: 500
+  checkpoint_every_n_steps: 100
+  log_every_n_steps: 50
+  ema_decay: 0.999
