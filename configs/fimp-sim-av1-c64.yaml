@@ -33,7 +33,7 @@ optim:
   grad_clip: 5.0
 trainer:
   max_epochs: 100
-  max_steps: 3000
+  max_steps: 4200
   accelerator: cpu
   threads: 1
   val_check_interval: 500
