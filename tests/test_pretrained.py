@@ -123,3 +123,49 @@ def test_shipped_registry_is_consistent_and_packaged():
         assert name in pretrained.KNOWN_NAMES
         assert e["size_bytes"] <= pretrained.MAX_CHECKPOINT_BYTES
         assert pretrained.path(name, root) == root / e["file"]  # checksum matches
+
+
+def test_raw_or_averaged_weights_of_an_ema_checkpoint(train_ckpt, tmp_path, capsys):
+    """With trainer.ema_decay the saved state_dict is the average; --weights raw exports the step's own weights."""
+    ckpt = torch.load(train_ckpt[0], weights_only=False)
+    raw = {k: v + 1.0 if v.is_floating_point() else v for k, v in ckpt["state_dict"].items()}
+    ema_path = tmp_path / "ema.ckpt"
+    torch.save({**ckpt, "current_model_state": raw, "averaging_state": {}}, ema_path)
+
+    saved = torch.load(pretrained.export_checkpoint(ema_path, tmp_path / "saved.ckpt"), weights_only=True)
+    assert main(["pretrained", "export", "--ckpt", str(ema_path), "--out", str(tmp_path / "raw.ckpt"),
+                 "--weights", "raw"]) == 0
+    rawfile = torch.load(tmp_path / "raw.ckpt", weights_only=True)
+    assert saved["fimp"]["weights"] == "saved" and rawfile["fimp"]["weights"] == "raw"
+    key = next(k for k, v in raw.items() if k.startswith("model.") and v.is_floating_point())
+    torch.testing.assert_close(saved["state_dict"][key], ckpt["state_dict"][key])
+    torch.testing.assert_close(rawfile["state_dict"][key], raw[key])
+    assert set(rawfile["state_dict"]) == {k for k in raw if k.startswith("model.")}
+    # the two exports load as models and differ in function
+    from fimp.data.cache import SceneCache
+
+    scene = SceneCache(train_ckpt[1])[0]
+    a = Predictor.from_checkpoint(tmp_path / "saved.ckpt").predict(scene).trajectories
+    b = Predictor.from_checkpoint(tmp_path / "raw.ckpt").predict(scene).trajectories
+    assert not np.allclose(a, b)
+
+    # a checkpoint without weight averaging has no raw weights: one clear line, no file written
+    capsys.readouterr()
+    assert main(["pretrained", "export", "--ckpt", str(train_ckpt[0]), "--out", str(tmp_path / "x.ckpt"),
+                 "--weights", "raw"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "not trained with trainer.ema_decay" in err
+    assert not (tmp_path / "x.ckpt").exists()
+    with pytest.raises(pretrained.PretrainedError, match="weights must be one of saved, raw"):
+        pretrained.export_checkpoint(ema_path, tmp_path / "y.ckpt", weights="average")
+
+
+def test_register_raw_weights(zoo, train_ckpt, tmp_path):
+    ckpt = torch.load(train_ckpt[0], weights_only=False)
+    raw = {k: torch.zeros_like(v) if v.is_floating_point() else v for k, v in ckpt["state_dict"].items()}
+    ema_path = tmp_path / "ema.ckpt"
+    torch.save({**ckpt, "current_model_state": raw, "averaging_state": {}}, ema_path)
+    assert main(["pretrained", "add", "ethucy-hotel", "--ckpt", str(ema_path), "--weights", "raw"]) == 0
+    shipped = torch.load(zoo / "ethucy-hotel.ckpt", weights_only=True)
+    assert shipped["fimp"]["weights"] == "raw"
+    assert all(float(v.abs().sum()) == 0.0 for v in shipped["state_dict"].values() if v.is_floating_point())

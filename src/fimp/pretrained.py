@@ -170,36 +170,60 @@ def resolve(arg: str | Path) -> Path:
     raise FileNotFoundError(f"checkpoint {p} does not exist")
 
 
-def export_checkpoint(src: str | Path, dst: str | Path, extra_meta: dict | None = None) -> Path:
+WEIGHT_CHOICES = ("saved", "raw")
+
+
+def export_checkpoint(src: str | Path, dst: str | Path, extra_meta: dict | None = None,
+                      weights: str = "saved") -> Path:
     """Write the inference part of a training checkpoint (``fimp`` header + weights) to ``dst``.
 
     The Lightning optimizer / loop state is dropped (a shipped model is not resumed), which
     makes a checkpoint about a third of its training size. ``extra_meta`` is merged into the
     header under ``"pretrained"``.
+
+    ``weights``: ``"saved"`` takes the checkpoint's ``state_dict`` (with ``trainer.ema_decay``
+    that is the moving average); ``"raw"`` takes the optimiser's own weights of that step, which
+    Lightning's weight averaging keeps under ``current_model_state`` (at short budgets the raw
+    weights can be the better model, so both must be exportable and comparable).
+
+    Raises:
+        PretrainedError: ``weights="raw"`` on a checkpoint trained without weight averaging, or
+            an unknown ``weights`` value.
     """
     import torch
 
     from fimp.checkpoint import read_checkpoint
 
+    if weights not in WEIGHT_CHOICES:
+        raise PretrainedError(f"weights must be one of {', '.join(WEIGHT_CHOICES)}, got {weights!r}")
     ckpt = read_checkpoint(src)
     meta = dict(ckpt["fimp"])
     if extra_meta:
         meta["pretrained"] = dict(extra_meta)
-    weights = {k: v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
+    state = ckpt["state_dict"]
+    if weights == "raw":
+        state = ckpt.get("current_model_state")
+        if not isinstance(state, dict):
+            raise PretrainedError(
+                f"{src} has no raw weights beside its saved ones (it was not trained with trainer.ema_decay); "
+                "use weights='saved'")
+    meta["weights"] = weights if "current_model_state" in ckpt else "saved"
+    weights_ = {k: v for k, v in state.items() if k.startswith("model.")}
     dst = Path(dst)
     dst.parent.mkdir(parents=True, exist_ok=True)
     tmp = dst.with_name(f".{dst.name}.tmp")
-    torch.save({"fimp": meta, "state_dict": weights}, tmp)
+    torch.save({"fimp": meta, "state_dict": weights_}, tmp)
     tmp.replace(dst)
     return dst
 
 
 def register(name: str, src: str | Path, metadata: dict[str, Any] | None = None,
-             root: str | Path | None = None) -> dict[str, Any]:
+             root: str | Path | None = None, weights: str = "saved") -> dict[str, Any]:
     """Add (or replace) ``name`` in the registry of ``root``: export ``src`` and record its metadata.
 
     ``metadata`` should say what a model card says: ``data``, ``command``, ``steps``,
-    ``cpu_hours``, ``machine``, ``metrics``. Returns the new registry entry.
+    ``cpu_hours``, ``machine``, ``metrics``. ``weights`` as in :func:`export_checkpoint`.
+    Returns the new registry entry.
 
     Raises:
         PretrainedError: a bad name, or the exported file exceeds :data:`MAX_CHECKPOINT_BYTES`.
@@ -209,7 +233,7 @@ def register(name: str, src: str | Path, metadata: dict[str, Any] | None = None,
         raise PretrainedError(f"{name!r} is not a valid model name (letters, digits, '-', '_')")
     reg = load_registry(root)
     dst = root / f"{name}.ckpt"
-    export_checkpoint(src, dst, {"name": name})
+    export_checkpoint(src, dst, {"name": name}, weights=weights)
     size = dst.stat().st_size
     if size > MAX_CHECKPOINT_BYTES:
         dst.unlink()
