@@ -655,3 +655,142 @@ def test_future_interaction_lists_only_where_cheaper():
         assert not fut._listed(n_cross - 1, k, torch.Size([1, n_cross - 1]))
         assert fut._listed(n_cross + 1, k, torch.Size([1, n_cross + 1]))
     assert fut._listed(3, k, torch.Size([1, 3]))
+
+
+def _grad_run(model: FIMP, batch: Batch, grad: bool):
+    model.train(grad)
+    with torch.set_grad_enabled(grad):
+        out = model(batch)
+        grads = {}
+        if grad:
+            model_loss(out, batch, model.cfg)["loss"].backward()
+            grads = _all_grads(model)
+    return out, grads
+
+
+#: a history radius that leaves some agents of the synthetic scenes out of each other's reach
+NEAR = dataclasses.replace(TINY, agent_radius=12.0)
+
+
+@pytest.mark.parametrize("agents", [(1,), (2, 1), (3,), (4, 2), (9, 5), (24,)])
+@pytest.mark.parametrize("grad", [False, True])
+@pytest.mark.parametrize("absorb", [False, True])
+def test_listed_history_interaction_equals_dense(agents, grad, absorb, monkeypatch):
+    """History agent-agent over each agent's neighbour list (radius-limited, padded to the largest
+    count) computes what the dense masked [N, N] block computes, outputs and gradients, with the
+    per-pair K/V or the absorbed projections, at one agent, few and many, including agents
+    beyond the radius and padded slots."""
+    from fimp.data.geometry import agent_neighbours
+    from fimp.model.history import HistoryEncoder
+
+    batch = _pad(_batch(*(_scene(s, agents=n) for s, n in enumerate(agents))))
+    am = batch.agent_mask
+    near = agent_neighbours(batch.pos, am, NEAR.agent_radius)
+    if max(agents) >= 9:  # the radius must matter: some real pairs in reach and some beyond it
+        far = agent_neighbours(batch.pos, am, None) & ~near
+        assert near.any() and far.any()
+    monkeypatch.setattr(PairAttentionBlock, "_absorb_listed", lambda self, *a: absorb)
+    results = []
+    for listed in (False, True):
+        monkeypatch.setattr(HistoryEncoder, "_listed", lambda self, *a, listed=listed: listed)
+        results.append(_grad_run(_model(NEAR).set_fast_path(True), batch, grad))
+    (dense, g_dense), (lists, g_lists) = results
+    _close(lists.loc[am], dense.loc[am], atol=1e-5)
+    _close(lists.prob[am], dense.prob[am], atol=1e-5)
+    assert g_dense.keys() == g_lists.keys()
+    for name in g_dense:
+        scale = float(g_dense[name].abs().max()) + 1e-6
+        assert float((g_lists[name] - g_dense[name]).abs().max()) <= 1e-4 * scale + 1e-7, name
+
+
+def test_neighbour_list_holds_exactly_the_neighbours():
+    """Every real agent's list holds its neighbours within the radius (in slot order) and nothing
+    else; empty slots point at the agent itself; an agent without neighbours has none."""
+    from fimp.data.geometry import agent_neighbours
+    from fimp.model.history import neighbour_list
+
+    batch = _pad(_batch(_scene(0, agents=9), _scene(1, agents=1)))
+    am = batch.agent_mask
+    nb = agent_neighbours(batch.pos, am, NEAR.agent_radius)
+    lst = neighbour_list(nb, am)
+    n = am.shape[1]
+    scene, slot = am.nonzero(as_tuple=True)
+    k = lst.valid.shape[1]
+    assert k == int(nb.sum(-1).max())
+    rel = lst.rel_rows.view(-1, k)
+    for a in range(int(am.sum())):
+        i_b, i_n = int(scene[a]), int(slot[a])
+        want = nb[i_b, i_n].nonzero().flatten().tolist()
+        got = rel[a][lst.valid[a]]
+        assert (got // (n * n)).eq(i_b).all() and (got // n % n).eq(i_n).all()
+        assert (got % n).tolist() == want
+        assert (rel[a][~lst.valid[a]] == (i_b * n + i_n) * n + i_n).all()
+        assert bool(lst.has[a]) == bool(want)
+    assert not lst.has[-1]  # the lone agent of scene 1
+
+
+def test_history_interaction_lists_only_without_autograd_and_where_sparse():
+    """The neighbour lists run without autograd where they hold at most half the dense pairs;
+    under autograd and in crowded scenes the dense block runs."""
+    from fimp.data.geometry import agent_neighbours
+
+    hist = _model(NEAR).set_fast_path(True).history
+    batch = _batch(_scene(0, agents=24))
+    am = batch.agent_mask
+    sparse = agent_neighbours(batch.pos, am, 6.0)
+    crowded = agent_neighbours(batch.pos, am, None)
+    assert 2 * int(sparse.sum(-1).max()) <= am.shape[1]
+    with torch.no_grad():
+        assert hist._listed(sparse, am)
+        assert not hist._listed(crowded, am)
+    assert not hist._listed(sparse, am)
+
+
+@pytest.mark.parametrize("agents", [(1,), (4, 2), (9, 5)])
+@pytest.mark.parametrize("grad", [False, True])
+def test_absorbed_listed_future_interaction_equals_per_pair_keys(agents, grad, monkeypatch):
+    """Future agent-agent over partner lists with the pair projections absorbed into queries and
+    outputs equals the per-pair K/V form, outputs and gradients."""
+    from fimp.model.future import FutureDecoder
+
+    batch = _pad(_batch(*(_scene(s, agents=n) for s, n in enumerate(agents))))
+    monkeypatch.setattr(FutureDecoder, "_listed", lambda self, *a: True)
+    results = []
+    for absorb in (False, True):
+        monkeypatch.setattr(PairAttentionBlock, "_absorb_listed", lambda self, *a, absorb=absorb: absorb)
+        results.append(_grad_run(_model().set_fast_path(True), batch, grad))
+    (full, g_full), (absorbed, g_abs) = results
+    am = batch.agent_mask
+    _close(absorbed.loc[am], full.loc[am], atol=1e-5)
+    _close(absorbed.prob[am], full.prob[am], atol=1e-5)
+    assert g_full.keys() == g_abs.keys()
+    for name in g_full:
+        scale = float(g_full[name].abs().max()) + 1e-6
+        assert float((g_abs[name] - g_full[name]).abs().max()) <= 1e-4 * scale + 1e-7, name
+
+
+def test_absorbed_lists_only_without_autograd_and_where_pairs_are_shared_by_few_rows():
+    block = PairAttentionBlock(32, 4, 2, 0.0)
+    with torch.no_grad():
+        assert block._absorb_listed(100, 10, 1000)  # every pair listed once (history)
+        assert not block._absorb_listed(100, 10, 100)  # pairs shared by ten rows each
+    assert not block._absorb_listed(100, 10, 1000)
+
+
+@pytest.mark.parametrize("masked_steps", [1, 6, 20])
+def test_motion_encoder_skipping_steps_masked_for_every_agent_is_exact(masked_steps):
+    """Without autograd the fast motion encoder drops the history steps masked for every agent
+    (never keys, so they cannot reach the token); H equals the plain encoder's on all steps,
+    also with gaps of single agents and with no observed step at all."""
+    model = _model()
+    enc = model.history.motion
+    g = torch.Generator().manual_seed(0)
+    disp = torch.randn(5, TINY.num_history, 2, generator=g)
+    mask = torch.rand(5, TINY.num_history, generator=g) > 0.3
+    mask[:, :masked_steps] = False
+    agent_type = torch.zeros(5, dtype=torch.long)
+    with torch.no_grad():
+        plain = enc(disp, mask, agent_type)
+        model.set_fast_path(True)
+        fast = enc(disp, mask, agent_type)
+    _close(fast, plain, atol=1e-5)

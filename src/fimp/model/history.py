@@ -9,9 +9,9 @@ from fimp.data.features import Batch
 from fimp.data.geometry import agent_neighbours
 from fimp.model.config import FIMPConfig
 from fimp.model.lanes import LaneSet
-from fimp.model.layers import MLP, CrossAttentionBlock, PairAttentionBlock, SelfAttentionBlock
+from fimp.model.layers import MLP, CrossAttentionBlock, PairAttentionBlock, PartnerList, SelfAttentionBlock
 
-__all__ = ["MotionEncoder", "HistoryEncoder", "to_dense"]
+__all__ = ["MotionEncoder", "HistoryEncoder", "to_dense", "neighbour_list"]
 
 
 def to_dense(flat: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -19,6 +19,41 @@ def to_dense(flat: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     out = flat.new_zeros(*mask.shape, *flat.shape[1:])
     out[mask] = flat
     return out
+
+
+def neighbour_list(neighbours: torch.Tensor, agent_mask: torch.Tensor) -> PartnerList:
+    """The neighbours of every real agent as a list padded to the largest count, row = real agent.
+
+    For history agent-agent interaction over lists (``PairAttentionBlock.forward_listed``):
+    ``neighbours`` is the bool [B, N, N] mask of the dense path (i attends to j); rows are the
+    real agents in ``agent_mask`` order, pairs index the flattened [B * N * N] pair table. Empty
+    slots point at the agent itself (a finite pair, masked out), so no padded slot is read.
+    """
+    am = agent_mask
+    b, n = am.shape
+    dev = am.device
+    nb = neighbours[am]  # [A, N] neighbour slots of every real agent
+    a = nb.shape[0]
+    k = max(int(nb.sum(-1).max()) if a else 0, 1)
+    # the neighbours first, in slot order (stable), cut to the largest count
+    j = torch.sort(nb.to(torch.uint8), dim=-1, descending=True, stable=True).indices[:, :k]  # [A, k]
+    valid = nb.gather(1, j)
+    scene, slot = am.nonzero(as_tuple=True)
+    j = torch.where(valid, j, slot[:, None])
+    flat = torch.zeros(b, n, dtype=torch.long, device=dev)
+    flat[am] = torch.arange(a, device=dev)
+    has = valid.any(-1)
+    rel_rows = ((scene[:, None] * n + slot[:, None]) * n + j).reshape(-1)
+    return PartnerList(
+        src_rows=flat[scene[:, None], j].reshape(-1),
+        rel_rows=rel_rows,
+        pairs=rel_rows,
+        pair_of=None,
+        valid=valid,
+        keep=valid | ~has[:, None],
+        has=has,
+        agent_mask=am,
+    )
 
 
 class MotionEncoder(nn.Module):
@@ -40,6 +75,15 @@ class MotionEncoder(nn.Module):
     def forward(self, disp: torch.Tensor, mask: torch.Tensor, agent_type: torch.Tensor) -> torch.Tensor:
         """Args: disp [A, T_h, 2] motion vectors, mask [A, T_h], agent_type [A]. Returns H [A, C]."""
         a = disp.shape[0]
+        pos = self.pos
+        if a and self.layers and self.layers[0].fast and not torch.is_grad_enabled() and not torch.jit.is_tracing():
+            # a step masked for every agent is never a key, so nothing it computes reaches the
+            # token: drop it (step 0, which has no displacement, always is)
+            steps = mask.any(0)
+            if not bool(steps.all()):
+                keep = steps.nonzero().flatten()
+                disp, mask = disp[:, keep], mask[:, keep]
+                pos = torch.cat([pos[:-1][keep], pos[-1:]])
         x = self.embed(disp)  # [A, T_h, C]
         tok = self.token.expand(a, 1, -1)
         if self.type_embed is not None:
@@ -49,8 +93,8 @@ class MotionEncoder(nn.Module):
         last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
             if i == last and layer.fast:  # only the token's row of the last layer is used
-                return self.norm(layer.forward_last(x, key_mask, self.pos)[:, 0])
-            x = layer(x, key_mask, self.pos)
+                return self.norm(layer.forward_last(x, key_mask, pos)[:, 0])
+            x = layer(x, key_mask, pos)
         return self.norm(x[:, -1])
 
 
@@ -65,6 +109,7 @@ class HistoryEncoder(nn.Module):
     def __init__(self, cfg: FIMPConfig) -> None:
         super().__init__()
         c, blk = cfg.hidden, (cfg.heads, cfg.ffn_ratio, cfg.dropout)
+        self.fast = False
         self.agent_radius = cfg.agent_radius
         self.motion = MotionEncoder(cfg)
         if cfg.history_agent_lane:
@@ -87,9 +132,29 @@ class HistoryEncoder(nn.Module):
                 xq = layer(xq, lanes.keys, lanes.history, lanes.proj, lanes.history_dist)
             x = xq[:, 0]
         if hasattr(self, "agent"):
-            neighbours = agent_neighbours(batch.pos, am, self.agent_radius)[:, None]  # [B, 1, N, N]
-            xd = to_dense(x, am)[:, None]
-            for layer in self.agent:
-                xd = layer(xd, pair_pose, neighbours)
-            x = xd[:, 0][am]
+            neighbours = agent_neighbours(batch.pos, am, self.agent_radius)  # [B, N, N]
+            listed = neighbour_list(neighbours, am) if self.fast and self._listed(neighbours, am) else None
+            if listed is not None:
+                # the same interaction over each agent's neighbours within the radius only: the
+                # dense block's cost grows with N^2, this one with the neighbour pairs
+                for layer in self.agent:
+                    x = layer(x, pair_pose, partners=listed)
+            else:
+                xd = to_dense(x, am)[:, None]
+                for layer in self.agent:
+                    xd = layer(xd, pair_pose, neighbours[:, None])
+                x = xd[:, 0][am]
         return h, x
+
+    def _listed(self, neighbours: torch.Tensor, agent_mask: torch.Tensor) -> bool:
+        """History agent-agent over neighbour lists (True) or the dense [B, N, N] block (False).
+
+        Same function. Lists only without autograd (the training path stays dense) and where the
+        padded lists (A rows x the largest neighbour count) hold at most half the dense pairs.
+        Export traces the dense block (its shapes stay dynamic).
+        """
+        if torch.jit.is_tracing() or torch.is_grad_enabled():
+            return False
+        b, n = agent_mask.shape
+        k = int(neighbours.sum(-1).max()) if neighbours.numel() else 0
+        return 2 * int(agent_mask.sum()) * max(k, 1) <= b * n * n

@@ -429,7 +429,10 @@ class PairAttentionBlock(nn.Module):
         every row (:class:`PartnerList`). K/V of pair (i, j) = per-row term of j + per-pair term
         of (i, j) (MLP last layers folded in, as in the dense fast path), gathered for the k
         listed partners only (the pair MLP on the distinct listed pairs only), so cost and
-        memory grow with R * k instead of B * G * N * N, and padded agent slots cost nothing. Rows without partners are returned unchanged.
+        memory grow with R * k instead of B * G * N * N, and padded agent slots cost nothing.
+        Without autograd, where the listed pairs are shared by few rows (:meth:`_absorb_listed`),
+        the per-pair K/V projection is absorbed into the queries and outputs instead (as in
+        :meth:`_absorbed_pairs`). Rows without partners are returned unchanged.
         """
         r, c = x.shape
         h, d = self.heads, c // self.heads
@@ -438,20 +441,84 @@ class PairAttentionBlock(nn.Module):
         w, src_out, rel_out = self.kv.weight, self.src.net[-1], self.rel.net[-1]
         kv_src = F.linear(self.src.net[:-1](x), w @ src_out.weight, w @ src_out.bias + self.kv.bias)  # [R, 2C]
         # the pair MLP runs only on the distinct listed pairs, not on all B * N * N
-        rel_h = self.rel.net[:-1](rel.reshape(-1, rel.shape[-1]).index_select(0, partners.pairs))  # [P, C]
-        kv_rel = F.linear(rel_h, w @ rel_out.weight, w @ rel_out.bias)  # [P, 2C]
-        kv = kv_src.index_select(0, partners.src_rows) + kv_rel.index_select(0, partners.pair_of)
-        keys, vals = kv.view(r, k, 2 * c).split(c, dim=-1)  # [R, k, C] each
-        # per-head dot products q_h . k_h: channel products summed per head by one [C, h] 0/1 matrix
+        rel_h = self.rel.net[:-1](rel.reshape(-1, rel.shape[-1]).index_select(0, partners.pairs))  # [P, C_r]
         heads = _head_indicator(c, h, x)
-        logits = ((keys * q[:, None, :]).view(r * k, c) @ heads).view(r, k, h) * (1.0 / math.sqrt(d))
-        if partners.bias is not None:
-            logits = logits + partners.bias[..., None]
-        att = torch.softmax(logits.masked_fill(~partners.keep[..., None], float("-inf")), dim=1)  # [R, k, h]
-        msg = ((att.view(r * k, h) @ heads.t()).view(r, k, c) * vals).sum(1)  # each channel weighted by its head
+        if self._absorb_listed(r, k, rel_h.shape[0]):
+            msg = self._listed_absorbed(q, kv_src, rel_h, partners, heads)
+        else:
+            kv_rel = F.linear(rel_h, w @ rel_out.weight, w @ rel_out.bias)  # [P, 2C]
+            if partners.pair_of is not None:
+                kv_rel = kv_rel.index_select(0, partners.pair_of)
+            kv = kv_src.index_select(0, partners.src_rows) + kv_rel
+            keys, vals = kv.view(r, k, 2 * c).split(c, dim=-1)  # [R, k, C] each
+            # per-head dot products q_h . k_h: channel products summed per head by one [C, h] 0/1 matrix
+            logits = ((keys * q[:, None, :]).view(r * k, c) @ heads).view(r, k, h) * (1.0 / math.sqrt(d))
+            if partners.bias is not None:
+                logits = logits + partners.bias[..., None]
+            att = torch.softmax(logits.masked_fill(~partners.keep[..., None], float("-inf")), dim=1)  # [R, k, h]
+            msg = ((att.view(r * k, h) @ heads.t()).view(r, k, c) * vals).sum(1)  # each channel weighted by its head
         y = x + self.drop(self.out(msg))
         y = y + self.drop(self.ffn(self.norm2(y)))
         return torch.where(partners.has[:, None], y, x)
+
+    def _absorb_listed(self, rows: int, k: int, pairs: int) -> bool:
+        """Listed attention with absorbed per-pair projections (True) or per-pair K/V (False).
+
+        Per-pair K/V cost 2C * C_r multiply-adds per distinct pair; absorbed, 2C * C_r per row
+        (query and output maps) plus 2 * heads * C_r per listed slot. Only without autograd: the
+        training path keeps the per-pair K/V (its backward is the measured fast one).
+        """
+        if torch.is_grad_enabled():
+            return False
+        c = self.q.out_features
+        return rows * (c + self.heads * k) < pairs * c
+
+    def _listed_absorbed(
+        self, q: torch.Tensor, kv_src: torch.Tensor, rel_h: torch.Tensor, partners: PartnerList, heads: torch.Tensor
+    ) -> torch.Tensor:
+        """Listed attention message [R, C] with the pair MLP's last Linear and the K/V projection
+        absorbed: ``q_h . (W_k r + b_k) = (W_k^T q_h) . r + const`` and ``sum_j a_j (W_v r_j + b_v)
+        = W_v (sum_j a_j r_j) + b_v`` over the pair hidden features r (see :meth:`_absorbed_pairs`)."""
+        r, c = q.shape
+        h, d = self.heads, c // self.heads
+        k = partners.valid.shape[1]
+        w, rel_out = self.kv.weight, self.rel.net[-1]
+        cr = rel_out.in_features
+        wr = w @ rel_out.weight  # [2C, C_r]
+        wk, wv = wr[:c].view(h, d, cr), wr[c:].view(h, d, cr)
+        hid = rel_h if partners.pair_of is None else rel_h.index_select(0, partners.pair_of)
+        hid = hid.view(r, k, cr)  # pair hidden features of every listed slot
+        qt = torch.einsum("rhd,hdk->rhk", q.view(r, h, d), wk)  # [R, h, C_r]
+        logits = torch.bmm(hid, qt.transpose(1, 2))  # [R, k, h]
+        am = partners.agent_mask
+        if am is None:
+            src = kv_src.index_select(0, partners.src_rows).view(r, k, 2 * c)
+            keys, vals = src[..., :c], src[..., c:]
+            logits = logits + ((keys * q[:, None, :]).view(r * k, c) @ heads).view(r, k, h)
+        else:
+            # one group per row: the per-agent key term as one [N, N] matmul per scene and head,
+            # read at the listed slots (8 numbers per pair instead of gathering 2C per slot)
+            b, n = am.shape
+            qs, kvs = (t.new_zeros(b, n, t.shape[-1]).index_put_((am,), t) for t in (q, kv_src))
+            ks, vs = (_split_heads(t, h) for t in kvs.split(c, dim=-1))  # [B, h, N, d]
+            at = partners.rel_rows + (partners.rel_rows // (n * n)) * ((h - 1) * n * n)  # slot (b, 0, i, j)
+            at = (at[:, None] + torch.arange(h, device=at.device) * (n * n)).view(-1)  # [R * k * h] of (b, h, i, j)
+            scene_logits = _split_heads(qs, h) @ ks.transpose(-1, -2)  # [B, h, N, N]
+            logits = logits + scene_logits.reshape(-1).index_select(0, at).view(r, k, h)
+        logits = logits * (1.0 / math.sqrt(d))
+        if partners.bias is not None:
+            logits = logits + partners.bias[..., None]
+        att = torch.softmax(logits.masked_fill(~partners.keep[..., None], float("-inf")), dim=1)  # [R, k, h]
+        if am is None:
+            msg = ((att.view(r * k, h) @ heads.t()).view(r, k, c) * vals).sum(1)
+        else:
+            # the weights scattered into the scene's [N, N] pattern (empty slots point at (i, i)
+            # and carry weight 0 there, or belong to rows returned unchanged), one matmul per head
+            dense = att.new_zeros(b * h * n * n).index_add_(0, at, att.reshape(-1))
+            msg = _merge_heads(dense.view(b, h, n, n) @ vs)[am]
+        ctx = torch.bmm(att.transpose(1, 2), hid)  # [R, h, C_r]
+        msg_rel = torch.einsum("rhk,hdk->rhd", ctx, wv).reshape(r, c)
+        return msg + msg_rel + w[c:] @ rel_out.bias
 
 
 @dataclass(eq=False)
@@ -462,18 +529,23 @@ class PartnerList:
         src_rows: long [R * k], row of partner j (same group) in the [R, C] row table.
         rel_rows: long [R * k], row of the pair (i, j) in the flattened [B * N * N] pair table.
         pairs: long [P], the distinct ``rel_rows`` (sorted): the only pairs whose keys are built.
-        pair_of: long [R * k], position of every ``rel_rows`` entry in ``pairs``.
+        pair_of: long [R * k], position of every ``rel_rows`` entry in ``pairs``; None when
+            ``pairs`` is ``rel_rows`` itself (every pair listed once, as in history interaction).
         valid: bool [R, k], the slot holds a partner.
         keep: bool [R, k], slot attended (the valid partners; every slot for rows without any).
         has: bool [R], the row has at least one partner.
         bias: [R, k] additive logit bias of every listed pair, or None.
+        agent_mask: bool [B, N] when every row is one real agent (``agent_mask`` order, one
+            group: history interaction) and ``rel_rows`` its (scene, i, j) pairs; lets the
+            no-autograd path compute the per-agent key term per scene. None otherwise.
     """
 
     src_rows: torch.Tensor
     rel_rows: torch.Tensor
     pairs: torch.Tensor
-    pair_of: torch.Tensor
+    pair_of: torch.Tensor | None
     valid: torch.Tensor
     keep: torch.Tensor
     has: torch.Tensor
     bias: torch.Tensor | None = None
+    agent_mask: torch.Tensor | None = None

@@ -67,15 +67,25 @@ class Matches:
 
     Attributes:
         mask: bool [B, G or 1, N, N], i attends to j.
-        bias: [B, G, N, N] additive attention-logit bias or None.
         index: long [B, G or 1, N, k] partners j of i (-1 = none), or None (``radius``).
         affinity: [B, G, N, N] A_ij (``affinity`` matching only).
+        bias_scale: scalar temperature of the affinity logit bias (``affinity_bias``), or None.
     """
 
     mask: torch.Tensor
-    bias: torch.Tensor | None = None
     index: torch.Tensor | None = None
     affinity: torch.Tensor | None = None
+    bias_scale: torch.Tensor | None = None
+
+    @property
+    def bias(self) -> torch.Tensor | None:
+        """[B, G, N, N] additive attention-logit bias ``affinity * bias_scale``, or None.
+
+        Built on demand: the listed path reads only its k partners' biases (:func:`partner_list`).
+        """
+        if self.bias_scale is None or self.affinity is None:
+            return None
+        return self.affinity * self.bias_scale
 
 
 class FutureMatching(nn.Module):
@@ -116,8 +126,8 @@ class FutureMatching(nn.Module):
         fa = self.feat(fz) + self.pose(pose)[:, None]  # [B, G, N, C] (padded rows are never candidates)
         aff = pairwise_affinity(fa)
         mask, idx = select_topk(aff, allowed, k)
-        bias = aff * self.log_scale.exp() if hasattr(self, "log_scale") else None
-        return Matches(mask, bias, idx, aff)
+        scale = self.log_scale.exp() if hasattr(self, "log_scale") else None
+        return Matches(mask, idx, aff, scale)
 
 
 def partner_list(matches: Matches, agent_mask: torch.Tensor, groups: int) -> PartnerList:
@@ -144,10 +154,10 @@ def partner_list(matches: Matches, agent_mask: torch.Tensor, groups: int) -> Par
     has = valid.any(-1)  # [A, G]
     keep = valid | ~has[..., None]
     bias = None
-    if matches.bias is not None:
-        # gather the k listed biases per row first: no copy of the dense [B, G, N, N] bias
-        picked = matches.bias.expand(b, groups, n, n).gather(-1, idx.clamp_min(0))  # [B, G, N, k]
-        bias = picked.transpose(1, 2)[am].reshape(a * groups, k)  # [A * G, k]
+    if matches.bias_scale is not None and matches.affinity is not None:
+        # the k listed affinities per row, then scaled: the dense [B, G, N, N] bias is never built
+        picked = matches.affinity.expand(b, groups, n, n).gather(-1, idx.clamp_min(0))  # [B, G, N, k]
+        bias = picked.transpose(1, 2)[am].reshape(a * groups, k) * matches.bias_scale  # [A * G, k]
     rel_rows = rel_rows.reshape(-1)
     pairs, pair_of = torch.unique(rel_rows, sorted=True, return_inverse=True)
     return PartnerList(
