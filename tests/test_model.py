@@ -794,3 +794,25 @@ def test_motion_encoder_skipping_steps_masked_for_every_agent_is_exact(masked_st
         model.set_fast_path(True)
         fast = enc(disp, mask, agent_type)
     _close(fast, plain, atol=1e-5)
+
+
+def test_inference_weight_folds_are_refolded_when_weights_change():
+    """Without autograd the fast path keeps its folded projection weights between calls; an
+    in-place change (an optimizer step) or ``load_state_dict`` refolds, so the outputs always
+    equal those of a fresh model with the same weights."""
+    batch = _batch(_scene(0, agents=6))
+    model = _model().set_fast_path(True)
+    first = _run(model, batch).loc
+    saved = {k: v.clone() for k, v in model.state_dict().items()}
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name.endswith(("kv.weight", "rel.net.3.bias", "src.net.3.weight", "lanes.mlp.net.3.weight")):
+                p.add_(0.05)
+    changed = _run(model, batch).loc
+    fresh = _model().set_fast_path(True)
+    fresh.load_state_dict(model.state_dict())
+    _close(changed, _run(fresh, batch).loc, atol=1e-6)
+    assert float((changed - first).abs().max()) > 1e-3
+    model.load_state_dict(saved)
+    _close(_run(model, batch).loc, first, atol=1e-6)
+    assert model.history.agent[0].__dict__.get("_folds")  # the fold cache was in use

@@ -156,6 +156,23 @@ def _short_attention(qkv: torch.Tensor, heads: int) -> torch.Tensor:
     return ((att.reshape(-1, heads) @ ind.t()).view(r, s, s, c) * v[:, None, :, :]).sum(2)
 
 
+def _folded(owner: nn.Module, name: str, params: tuple[torch.Tensor, ...], make):
+    """``make()``, the weights folded from ``params``, cached on ``owner`` while no gradient is
+    recorded (inference calls fold the same weights every time). The cache is keyed by each
+    parameter's identity, storage and in-place version counter, so an optimizer step, a
+    ``load_state_dict`` or a move to another device refolds; under autograd or tracing it is
+    never used."""
+    if torch.is_grad_enabled() or torch.jit.is_tracing():
+        return make()
+    key = tuple((id(p), p.data_ptr(), p._version) for p in params)
+    cache = owner.__dict__.setdefault("_folds", {})
+    hit = cache.get(name)
+    if hit is None or hit[0] != key:
+        hit = (key, make(), params)  # params kept alive so their ids cannot be reused
+        cache[name] = hit
+    return hit[1]
+
+
 class SelfAttentionBlock(nn.Module):
     """Pre-norm transformer layer over sequences [R, S, C] with an optional key mask [R, S].
 
@@ -298,7 +315,9 @@ class CrossAttentionBlock(nn.Module):
         h, d = self.heads, c // self.heads
         w, bias = self.kv.weight, self.kv.bias
         if key_proj is not None:
-            w, bias = w @ key_proj.weight, w @ key_proj.bias + bias
+            kp = key_proj
+            w, bias = _folded(self, "kv", (w, bias, kp.weight, kp.bias),
+                              lambda: (w @ kp.weight, w @ kp.bias + bias))
         ck = w.shape[1]
         wk, wv = w[:c].reshape(h, d, ck), w[c:].reshape(h, d, ck)
         qt = torch.einsum("rqhd,hdk->rhqk", q.reshape(r, nq, h, d), wk).reshape(r, 1, h * nq, ck)
@@ -340,6 +359,16 @@ class PairAttentionBlock(nn.Module):
         self.ffn = FeedForward(dim, ffn_ratio, dropout)
         self.drop = Dropout(dropout)
 
+    def _src_kv(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """K/V projection with the source MLP's last Linear folded in: weight [2C, C], bias [2C]."""
+        w, out, b = self.kv.weight, self.src.net[-1], self.kv.bias
+        return _folded(self, "src", (w, b, out.weight, out.bias), lambda: (w @ out.weight, w @ out.bias + b))
+
+    def _rel_kv(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """K/V projection of the pair MLP's hidden features (its last Linear folded in, no K/V bias)."""
+        w, out = self.kv.weight, self.rel.net[-1]
+        return _folded(self, "rel", (w, out.weight, out.bias), lambda: (w @ out.weight, w @ out.bias))
+
     def forward(
         self, x: torch.Tensor, rel: torch.Tensor, mask: torch.Tensor | None = None, bias: torch.Tensor | None = None,
         partners: PartnerList | None = None,
@@ -376,13 +405,12 @@ class PairAttentionBlock(nn.Module):
         b, g, n, c = x.shape
         h, d = self.heads, c // self.heads
         qh = _split_heads(q, h)  # [B, G, h, N, d]
-        w, src_out, rel_out = self.kv.weight, self.src.net[-1], self.rel.net[-1]
-        kv_src = F.linear(self.src.net[:-1](x), w @ src_out.weight, w @ src_out.bias + self.kv.bias)
+        kv_src = F.linear(self.src.net[:-1](x), *self._src_kv())
         ks, vs = (_split_heads(t, h) for t in kv_src.chunk(2, dim=-1))  # [B, G, h, N, d]
         rel_h = self.rel.net[:-1](rel)  # [B, N, N, C_r] hidden layer of the pair MLP
-        if g * h <= rel_out.in_features:
+        if g * h <= self.rel.net[-1].in_features:
             return self._absorbed_pairs(qh, ks, vs, rel_h, allowed, bias)
-        kv_rel = F.linear(rel_h, w @ rel_out.weight, w @ rel_out.bias)
+        kv_rel = F.linear(rel_h, *self._rel_kv())
         kr, vr = (t.reshape(b, n, n, h, d) for t in kv_rel.chunk(2, dim=-1))  # [B, N, N, h, d]
         logits = qh @ ks.transpose(-1, -2) + torch.einsum("bghid,bijhd->bghij", qh, kr)
         logits = logits * (1.0 / math.sqrt(d))
@@ -406,11 +434,10 @@ class PairAttentionBlock(nn.Module):
         """
         b, g, h, n, d = qh.shape
         c = h * d
-        w, rel_out = self.kv.weight, self.rel.net[-1]
-        cr = rel_out.in_features
-        wr = w @ rel_out.weight  # [2C, C_r]
+        wr, br = self._rel_kv()  # [2C, C_r], [2C]
+        cr = wr.shape[1]
         wk, wv = wr[:c].view(h, d, cr), wr[c:].view(h, d, cr)
-        bv = (w[c:] @ rel_out.bias).view(h, 1, d)
+        bv = br[c:].view(h, 1, d)
         hid = rel_h.reshape(b * n, n, cr)  # pair (i, j) hidden features, rows i
         qt = torch.einsum("bghid,hdk->bighk", qh, wk).reshape(b * n, g * h, cr)
         rel_logits = torch.bmm(qt, hid.transpose(1, 2)).view(b, n, g, h, n).permute(0, 2, 3, 1, 4)
@@ -438,15 +465,14 @@ class PairAttentionBlock(nn.Module):
         h, d = self.heads, c // self.heads
         k = partners.valid.shape[1]
         q = self.q(self.norm_q(x))  # [R, C]
-        w, src_out, rel_out = self.kv.weight, self.src.net[-1], self.rel.net[-1]
-        kv_src = F.linear(self.src.net[:-1](x), w @ src_out.weight, w @ src_out.bias + self.kv.bias)  # [R, 2C]
+        kv_src = F.linear(self.src.net[:-1](x), *self._src_kv())  # [R, 2C]
         # the pair MLP runs only on the distinct listed pairs, not on all B * N * N
         rel_h = self.rel.net[:-1](rel.reshape(-1, rel.shape[-1]).index_select(0, partners.pairs))  # [P, C_r]
         heads = _head_indicator(c, h, x)
         if self._absorb_listed(r, k, rel_h.shape[0]):
             msg = self._listed_absorbed(q, kv_src, rel_h, partners, heads)
         else:
-            kv_rel = F.linear(rel_h, w @ rel_out.weight, w @ rel_out.bias)  # [P, 2C]
+            kv_rel = F.linear(rel_h, *self._rel_kv())  # [P, 2C]
             if partners.pair_of is not None:
                 kv_rel = kv_rel.index_select(0, partners.pair_of)
             kv = kv_src.index_select(0, partners.src_rows) + kv_rel
@@ -482,9 +508,8 @@ class PairAttentionBlock(nn.Module):
         r, c = q.shape
         h, d = self.heads, c // self.heads
         k = partners.valid.shape[1]
-        w, rel_out = self.kv.weight, self.rel.net[-1]
-        cr = rel_out.in_features
-        wr = w @ rel_out.weight  # [2C, C_r]
+        wr, br = self._rel_kv()  # [2C, C_r], [2C]
+        cr = wr.shape[1]
         wk, wv = wr[:c].view(h, d, cr), wr[c:].view(h, d, cr)
         hid = rel_h if partners.pair_of is None else rel_h.index_select(0, partners.pair_of)
         hid = hid.view(r, k, cr)  # pair hidden features of every listed slot
@@ -518,7 +543,7 @@ class PairAttentionBlock(nn.Module):
             msg = _merge_heads(dense.view(b, h, n, n) @ vs)[am]
         ctx = torch.bmm(att.transpose(1, 2), hid)  # [R, h, C_r]
         msg_rel = torch.einsum("rhk,hdk->rhd", ctx, wv).reshape(r, c)
-        return msg + msg_rel + w[c:] @ rel_out.bias
+        return msg + msg_rel + br[c:]
 
 
 @dataclass(eq=False)
