@@ -122,15 +122,36 @@ def _sub(src: Path, args: list[str], timeout: float) -> dict:
         return json.loads(out.read_text())
 
 
-def compare(baseline: Path, label: str, out_dir: Path, runs: int) -> int:
-    """This code vs ``baseline``, back to back (see the module docstring)."""
+def _median_of_rounds(results: list[dict]) -> dict:
+    """The first round's ``fimp bench`` result with each latency median replaced by the median
+    of the rounds' medians (``rounds`` keeps every round's figures)."""
+    import statistics
+
+    out = dict(results[0])
+    for key in ("latency_ms", "latency_cpu_ms"):
+        out[key] = dict(out[key], median=statistics.median(r[key]["median"] for r in results))
+    out["rounds"] = [{k: r[k]["median"] for k in ("latency_ms", "latency_cpu_ms")} for r in results]
+    return out
+
+
+def compare(baseline: Path, label: str, out_dir: Path, runs: int, rounds: int = 1) -> int:
+    """This code vs ``baseline``, back to back (see the module docstring); with ``rounds`` > 1
+    the two alternate (which goes first too) and each figure is the median over the rounds, which
+    on a shared machine evens out the slow and fast periods of the other jobs."""
     sizes = [(30, 400), (50, 800), (100, 2000), (200, 2000), (400, 2000)]
     rows = []
     for agents, lanes in sizes:
         cli = ["-m", "fimp", "bench", "--preset", "paper", "--agents", str(agents), "--lanes", str(lanes), "--batch", "1",
                "--threads", "1", "--runs", str(runs if agents < 400 else max(3, runs // 3)), "--quiet"]
-        base = _sub(baseline, cli, 3600)
-        cur = _sub(HERE_SRC, cli, 3600)
+        bases, curs = [], []
+        for r in range(rounds):
+            if r % 2 == 0:
+                bases.append(_sub(baseline, cli, 3600))
+                curs.append(_sub(HERE_SRC, cli, 3600))
+            else:
+                curs.append(_sub(HERE_SRC, cli, 3600))
+                bases.append(_sub(baseline, cli, 3600))
+        base, cur = _median_of_rounds(bases), _median_of_rounds(curs)
         rows.append({"agents": agents, "lanes": lanes, "baseline": base, "current": cur})
         print(f"{agents:4d} agents / {lanes:4d} lanes: baseline {base['latency_ms']['median']:8.1f} ms "
               f"(cpu {base['latency_cpu_ms']['median']:.1f}), this {cur['latency_ms']['median']:8.1f} ms "
@@ -140,7 +161,7 @@ def compare(baseline: Path, label: str, out_dir: Path, runs: int) -> int:
         w = [str(Path(__file__).resolve()), "--breakdown-worker", str(agents), str(lanes), str(runs)]
         parts.append({"baseline": _sub(baseline, w, 3600), "current": _sub(HERE_SRC, w, 3600)})
     result = {"baseline": label, "machine": rows[0]["current"]["machine"], "loadavg_end": os.getloadavg(),
-              "rows": rows, "breakdown": parts}
+              "rounds": rounds, "rows": rows, "breakdown": parts}
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "latency_vs_baseline.json").write_text(json.dumps(result, indent=2) + "\n")
     return render(out_dir)
@@ -160,7 +181,9 @@ def render(out_dir: Path) -> int:
         "",
         f"Written by `python benchmarks/latency.py --baseline SRC`; machine: {result['machine']}; load average (1 min) at "
         f"the end {result['loadavg_end'][0]:.1f} (shared machine: the CPU-time columns are the fairer comparison).",
-        "Synthetic AV1-sized scenes (20 + 30 steps, 6 modes), median of the timed calls.",
+        "Synthetic AV1-sized scenes (20 + 30 steps, 6 modes), median of the timed calls"
+        + (f"; {result['rounds']} alternating rounds per size, median over the rounds." if result.get("rounds", 1) > 1
+           else "."),
         "",
         "| agents | lanes | baseline ms | this ms | ratio (wall) | baseline CPU ms | this CPU ms | ratio (CPU) |",
         "|---|---|---|---|---|---|---|---|",
@@ -195,6 +218,11 @@ def render(out_dir: Path) -> int:
     if growth:
         lines.append(f"- growth of this code's CPU time with the agents (50 / 800 lanes, then 2000 lanes): {growth} "
                      "(linear beyond 200 agents would be <= 2.00x for 200 -> 400)")
+    if (200, 2000) in cpu and (400, 2000) in cpu:
+        g = cpu[(400, 2000)] / cpu[(200, 2000)]
+        gb = base_cpu[(400, 2000)] / base_cpu[(200, 2000)]
+        lines.append(f"- 200 -> 400 agents (2000 lanes): {g:.2f}x (<= 2.00x, linear): "
+                     f"{'met' if g <= 2.0 else '**not met**'} (baseline {gb:.2f}x)")
     section = "\n".join(lines) + "\n"
     md = out_dir / "latency.md"
     text = md.read_text() if md.is_file() else ""
@@ -221,13 +249,15 @@ def main() -> int:
     ap.add_argument("--baseline", type=Path, help="src folder of a baseline checkout: run the comparison instead")
     ap.add_argument("--baseline-label", default="commit 75cbeaf")
     ap.add_argument("--runs", type=int, default=10, help="timed calls per size of the comparison")
+    ap.add_argument("--rounds", type=int, default=1, help="alternating baseline / this-code rounds per size of the "
+                    "comparison (figures: median over the rounds)")
     ap.add_argument("--render", action="store_true", help="only rewrite latency.md's comparison section from "
                     "latency_vs_baseline.json")
     args = ap.parse_args()
     if args.render:
         return render(args.out)
     if args.baseline:
-        return compare(args.baseline, args.baseline_label, args.out, args.runs)
+        return compare(args.baseline, args.baseline_label, args.out, args.runs, args.rounds)
     threads = args.threads or sorted({1, os.cpu_count() or 1})
     rows = []
     t_start = time.time()
