@@ -111,7 +111,13 @@ def breakdown_worker(agents: int, lanes: int, runs: int) -> dict:
         total = (time.process_time() - t0) / runs * 1000.0
     parts = {k: v / runs * 1000.0 for k, v in spent.items()}
     parts["other (GRU_1 / GRU_2 loops without autograd, glue, pair geometry, outputs)"] = total - sum(parts.values())
-    return {"agents": agents, "lanes": lanes, "total_cpu_ms": total, "modules_cpu_ms": parts}
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with torch.no_grad(), counter:
+        model(batch)
+    return {"agents": agents, "lanes": lanes, "total_cpu_ms": total, "modules_cpu_ms": parts,
+            "gflop": counter.get_total_flops() / 1e9}
 
 
 def _sub(src: Path, args: list[str], timeout: float) -> dict:
@@ -202,6 +208,10 @@ def render(out_dir: Path) -> int:
         for label in [m[0] for m in MODULES] + ["other (GRU_1 / GRU_2 loops without autograd, glue, pair geometry, outputs)"]:
             lines.append(f"| {label} | {b['modules_cpu_ms'].get(label, 0.0):.1f} | {c['modules_cpu_ms'].get(label, 0.0):.1f} |")
         lines.append(f"| total | {b['total_cpu_ms']:.1f} | {c['total_cpu_ms']:.1f} |")
+        if "gflop" in b and "gflop" in c:
+            lines.append(f"| GFLOP per forward (torch.utils.flop_counter) | {b['gflop']:.2f} | {c['gflop']:.2f} |")
+            lines.append(f"| effective GFLOP/s (GFLOP / total CPU s) | {b['gflop'] / b['total_cpu_ms'] * 1e3:.0f} | "
+                         f"{c['gflop'] / c['total_cpu_ms'] * 1e3:.0f} |")
     lines += ["", "The 75cbeaf layout computes the lane frames and the matching inside `FIMP.forward`, not in a module of "
               "its own, so there they count under 'other'. Module times are from hooks on a separate run (not the "
               "median calls of the first table)."]

@@ -38,3 +38,44 @@ def test_bench_cli_writes_promised_json(tmp_path):
 def test_bench_cli_refuses_bad_input(args, capsys):
     assert main(["bench", "--runs", "1", *args]) == 2
     assert "fimp bench: error:" in capsys.readouterr().err
+
+
+def _latency_script():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "latency.py"
+    spec = importlib.util.spec_from_file_location("latency_bench", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _bench_result(ms: float, cpu: float) -> dict:
+    return {"latency_ms": {"median": ms, "p90": ms * 1.1}, "latency_cpu_ms": {"median": cpu, "p90": cpu}, "machine": "m"}
+
+
+def test_latency_comparison_takes_medians_over_rounds_and_states_the_targets(tmp_path):
+    """benchmarks/latency.py --baseline --rounds: medians over the rounds; the rendered section
+    says for each issue-13 target whether it is met, growth 200 -> 400 included."""
+    lat = _latency_script()
+    med = lat._median_of_rounds([_bench_result(10, 5), _bench_result(30, 1), _bench_result(20, 3)])
+    assert med["latency_ms"]["median"] == 20 and med["latency_cpu_ms"]["median"] == 3
+    assert med["latency_ms"]["p90"] == 11  # the other figures are the first round's
+    assert [r["latency_cpu_ms"] for r in med["rounds"]] == [5, 1, 3]
+    cpu = {(30, 400): (100, 70), (200, 2000): (1000, 800), (400, 2000): (3000, 1700)}
+    rows = [{"agents": a, "lanes": la, "baseline": _bench_result(b, b), "current": _bench_result(c, c)}
+            for (a, la), (b, c) in cpu.items()]
+    part = {"agents": 30, "lanes": 400, "total_cpu_ms": 100.0, "modules_cpu_ms": {}, "gflop": 4.0}
+    (tmp_path / "latency_vs_baseline.json").write_text(json.dumps(
+        {"baseline": "commit x", "machine": "m", "loadavg_end": [1, 1, 1], "rounds": 3, "rows": rows,
+         "breakdown": [{"baseline": part, "current": part}]}))
+    (tmp_path / "latency.md").write_text("# head\n")
+    assert lat.render(tmp_path) == 0
+    md = (tmp_path / "latency.md").read_text()
+    assert md.startswith("# head\n") and "3 alternating rounds per size" in md
+    assert "30 agents / 400 lanes: 0.70x (<= 0.6x): **not met**" in md
+    assert "200 agents / 2000 lanes: 0.80x (<= 0.83x): met" in md
+    assert "| GFLOP per forward (torch.utils.flop_counter) | 4.00 | 4.00 |" in md
+    assert "| effective GFLOP/s (GFLOP / total CPU s) | 40 | 40 |" in md
+    assert "200 -> 400 agents (2000 lanes): 2.12x (<= 2.00x, linear): **not met** (baseline 3.00x)" in md
