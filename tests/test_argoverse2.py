@@ -253,3 +253,24 @@ def test_prepare_cli_reader_av2(tmp_path: Path, scene) -> None:
         assert len(cache) == 1 and cache[0].equals(scene)
         assert cache.manifest["extra"]["reader"] == reader  # "fast" is the default
         assert json.loads((out / "summary.json").read_text())["reader"] == reader
+
+
+@pytest.mark.parametrize("where", ["folder_of_scenarios", "scenario_folder"])
+def test_prepare_from_a_folder_without_split_subfolders(tmp_path, where, capsys) -> None:
+    """A downloaded scenario (or a folder of them) prepares as it lies; --split only names the output."""
+    from fimp.cli import main
+    from fimp.data.cache import SceneCache
+
+    root = SAMPLE.parent if where == "folder_of_scenarios" else SAMPLE
+    out = tmp_path / "av2"
+    assert main(["data", "prepare", "--dataset", "av2", "--root", str(root), "--split", "val", "--out", str(out),
+                 "--no-progress"]) == 0
+    cache = SceneCache(out)
+    assert len(cache) == 1 and cache[0].scene_id == SID and cache[0].num_future == 60
+    # a root whose split folders lack the requested one still fails in one line, naming the layouts
+    (tmp_path / "ds" / "train").mkdir(parents=True)
+    capsys.readouterr()
+    assert main(["data", "prepare", "--dataset", "av2", "--root", str(tmp_path / "ds"), "--split", "val",
+                 "--out", str(tmp_path / "o2"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no Argoverse 2 scenarios for split 'val'" in err[0]

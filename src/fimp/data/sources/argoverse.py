@@ -130,7 +130,11 @@ class Argoverse2Source(Source):
         return _a2().NUM_HISTORY, _a2().NUM_FUTURE
 
     def list_files(self, root: Path, split: str | None, options: dict) -> list[Path]:
-        cands = ([root / split] if split else []) + ([root] if not split or root.name == split else [])
+        # ROOT/SPLIT (the dataset layout) first; else ROOT itself when it holds the scenario folders (a
+        # folder of downloaded scenarios, e.g. ../shared/data/argoverse2), or is one scenario folder
+        if any(root.glob("scenario_*.parquet")) and not (split and (root / split).is_dir()):
+            return [root]
+        cands = ([root / split] if split else []) + [root]
         for d in cands:
             if d.is_dir():
                 # one stat per scenario (a glob per folder is slow over 200 000 folders)
@@ -147,7 +151,8 @@ class Argoverse2Source(Source):
                     return sorted((Path(e.path) for e in subs), key=lambda p: p.name)
         raise PrepareError(
             f"no Argoverse 2 scenarios for split {split!r} under {root} "
-            f"(expected {root}/{split or 'train'}/<scenario_id>/scenario_<scenario_id>.parquet)"
+            f"(expected {root}/{split or 'train'}/<scenario_id>/scenario_<scenario_id>.parquet, "
+            f"{root}/<scenario_id>/scenario_<scenario_id>.parquet or {root}/scenario_<id>.parquet)"
         )
 
     def load(self, path: Path, options: dict) -> list[Scene]:
