@@ -1,4 +1,5 @@
-# Candidate recipe for the shipped `sim-av1` checkpoint (round 2, issue 10): C = 64 with the smaller lane
+# Candidate recipe for `sim-av1` (round 2, issue 10; NOT shipped: it overfits after ~1 000 steps, see
+# docs/training.md "C = 64 from scratch"): C = 64 with the smaller lane
 # regions that docs/training.md "Why the map is used weakly" found sufficient (lanes beyond 20 m contributed
 # nothing; 3x fewer keys), the confidence weight back at 1, a cosine schedule annealed over a fixed step
 # budget, and EMA weights kept beside the raw ones (the better of the two on 1 000 val scenes is shipped).

@@ -33,7 +33,7 @@ optim:
   grad_clip: 5.0
 trainer:
   max_epochs: 100
-  max_steps: 4200
+  max_steps: 2300  # the shipped run: 2 500, stopped at 800 and resumed with trainer.max_steps=2300
   accelerator: cpu
   threads: 1
   val_check_interval: 500

@@ -274,3 +274,22 @@ def test_prepare_from_a_folder_without_split_subfolders(tmp_path, where, capsys)
                  "--out", str(tmp_path / "o2"), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no Argoverse 2 scenarios for split 'val'" in err[0]
+
+
+def test_shipped_sim_av2_scores_the_real_sample_as_its_model_card_says(tmp_path) -> None:
+    """`fimp eval --ckpt sim-av2` on the real AV2 scenario reproduces the figures of its registry entry."""
+    from fimp import pretrained
+    from fimp.cli import main
+
+    if "sim-av2" not in pretrained.available():
+        pytest.skip("sim-av2 is not shipped in this checkout")
+    card = pretrained.info("sim-av2")["metrics_real_av2_sample"]
+    out = tmp_path / "av2"
+    assert main(["data", "prepare", "--dataset", "av2", "--root", str(SAMPLE.parent), "--split", "val",
+                 "--out", str(out), "--no-progress"]) == 0
+    assert main(["eval", "--ckpt", "sim-av2", "--data", str(out), "--json", str(tmp_path / "m.json")]) == 0
+    got = json.loads((tmp_path / "m.json").read_text())
+    assert got["num_scenes"] == card["num_scenes"] == 1
+    for model in ("fimp", "constant_velocity"):
+        for key in ("minFDE_6", "minFDE_1", "brierFDE_6", "all_minFDE_6"):
+            assert got["models"][model][key] == pytest.approx(card[model][key], abs=1e-3), (model, key)
