@@ -22,6 +22,16 @@ from fimp.data.prepare.runner import LOCK_FILE, OutputLock
 SRC = Path(__file__).resolve().parents[1] / "src"
 
 
+def _default_sigint() -> None:
+    """The child gets SIGINT's default action even when this run was started in the background
+    (`cmd &` makes the shell ignore SIGINT, and an ignored signal is inherited)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+
+
 def _env() -> dict:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(SRC) + os.pathsep + env.get("PYTHONPATH", "")
@@ -167,7 +177,8 @@ def test_signal_to_data_sim_takes_down_workers_and_sumo(tmp_path, sig):
     out = tmp_path / "sim"
     cmd = [sys.executable, "-m", "fimp", "data", "sim", "--out", str(out), "--scenes", "60", "--workers", "2",
            "--no-progress"]
-    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_default_sigint)
     seen: dict[int, tuple[str, int]] = {}
     try:
         deadline = time.monotonic() + 180

@@ -18,7 +18,17 @@ from fimp.data.prepare.runner import run_shards
 TESTS = Path(__file__).resolve().parent
 
 
+def _default_sigint() -> None:
+    """The child gets SIGINT's default action even when this run was started in the background
+    (`cmd &` makes the shell ignore SIGINT, and an ignored signal is inherited)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+
 @pytest.mark.parametrize("workers", [1, 2])
+
 def test_results_reach_the_parent_and_done_tasks_are_skipped(workers):
     got: list[int] = []
     n = run_shards(rt.square, range(6), got.append, workers=workers, done=lambda t: t in (0, 5))
@@ -42,7 +52,8 @@ def test_signal_takes_down_workers_and_their_children(sig):
         "if __name__ == '__main__':\n"
         "    run_shards(rt.sleep_with_child, range(4), print, workers=2)\n"
     )
-    proc = subprocess.Popen([sys.executable, "-c", code], env=_env(), stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen([sys.executable, "-c", code], env=_env(), stderr=subprocess.DEVNULL,
+                            preexec_fn=_default_sigint)
     seen: dict = {}
     try:
         deadline = time.monotonic() + 60
