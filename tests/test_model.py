@@ -89,6 +89,17 @@ def _close(a: torch.Tensor, b: torch.Tensor, atol: float = 1e-4) -> None:
     assert torch.allclose(a, b, atol=atol, rtol=1e-4), float((a - b).abs().max())
 
 
+def _assert_same_outputs_and_grads(batch, out_a, grads_a, out_b, grads_b) -> None:
+    """Two computations of one function: same loc / prob on real agents, same gradients (relative)."""
+    am = batch.agent_mask
+    _close(out_a.loc[am], out_b.loc[am], atol=1e-5)
+    _close(out_a.prob[am], out_b.prob[am], atol=1e-5)
+    assert grads_b.keys() == grads_a.keys()
+    for name in grads_b:
+        scale = float(grads_b[name].abs().max()) + 1e-6
+        assert float((grads_a[name] - grads_b[name]).abs().max()) <= 1e-4 * scale + 1e-7, name
+
+
 # --------------------------------------------------------------------------- shapes and masks
 
 
@@ -635,13 +646,7 @@ def test_listed_future_interaction_equals_dense(agents, grad, monkeypatch):
                 grads = _all_grads(model)
         results.append((out, grads))
     (dense, g_dense), (lists, g_lists) = results
-    am = batch.agent_mask
-    _close(lists.loc[am], dense.loc[am], atol=1e-5)
-    _close(lists.prob[am], dense.prob[am], atol=1e-5)
-    assert g_dense.keys() == g_lists.keys()
-    for name in g_dense:
-        scale = float(g_dense[name].abs().max()) + 1e-6
-        assert float((g_lists[name] - g_dense[name]).abs().max()) <= 1e-4 * scale + 1e-7, name
+    _assert_same_outputs_and_grads(batch, lists, g_lists, dense, g_dense)
 
 
 def test_future_interaction_lists_only_where_cheaper():
@@ -760,13 +765,7 @@ def test_absorbed_listed_future_interaction_equals_per_pair_keys(agents, grad, m
         monkeypatch.setattr(PairAttentionBlock, "_absorb_listed", lambda self, *a, absorb=absorb: absorb)
         results.append(_grad_run(_model().set_fast_path(True), batch, grad))
     (full, g_full), (absorbed, g_abs) = results
-    am = batch.agent_mask
-    _close(absorbed.loc[am], full.loc[am], atol=1e-5)
-    _close(absorbed.prob[am], full.prob[am], atol=1e-5)
-    assert g_full.keys() == g_abs.keys()
-    for name in g_full:
-        scale = float(g_full[name].abs().max()) + 1e-6
-        assert float((g_abs[name] - g_full[name]).abs().max()) <= 1e-4 * scale + 1e-7, name
+    _assert_same_outputs_and_grads(batch, absorbed, g_abs, full, g_full)
 
 
 def test_absorbed_lists_only_without_autograd_and_where_pairs_are_shared_by_few_rows():
