@@ -296,6 +296,19 @@ def test_bench_dense_preset_is_denser_and_recorded_in_the_config():
     assert _config(replace(bench, density_scale=1.5), 0, "av1") != _config(bench, 0, "av1")
 
 
+def test_bench_wide_preset_spreads_its_scenes_over_more_networks():
+    wide, bench = PRESETS["bench-wide"], PRESETS["bench"]
+    n_wide = {s: sum(j.split == s for j in plan_shards(wide, 20, 30, 7)) for s in ("train", "val", "test")}
+    n_bench = {s: sum(j.split == s for j in plan_shards(bench, 20, 30, 0)) for s in ("train", "val", "test")}
+    # ~2.4x the networks of bench for 60% of its scenes: ~4x fewer scenes per network
+    assert n_wide == {"train": 89, "val": 12, "test": 12} and n_bench == {"train": 38, "val": 5, "test": 5}
+    per_net_wide = wide.scenes * 0.8 / n_wide["train"]
+    per_net_bench = bench.scenes * 0.8 / n_bench["train"]
+    assert per_net_bench / per_net_wide > 3.5
+    # the same network drawing and recording rate: only the shard plan changes
+    assert (wide.net_size, wide.radius, wide.max_vehicles) == (bench.net_size, bench.radius, bench.max_vehicles)
+
+
 def test_dense_networks_have_more_lanes_and_an_unknown_size_is_refused():
     from fimp.data.simtraffic.network import random_net_spec
 

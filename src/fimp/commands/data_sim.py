@@ -20,11 +20,12 @@ def register(dsub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output folder (train/, val/, test/ and summary.json go there)")
     p.add_argument(
         "--preset",
-        choices=("demo", "bench", "bench-dense", "large"),
+        choices=("demo", "bench", "bench-dense", "bench-wide", "large"),
         default="demo",
         help="demo: ~3 000 scenes in a few minutes; bench: ~20 000 (ablation benchmark); bench-dense: ~20 000 "
              "busy scenes (2-3 lane networks, more traffic, 130 m radius, at most 64 agents: most scenes hold more than 11 agents, "
-             "so top-10 interaction has to choose); large: 100 000+",
+             "so top-10 interaction has to choose); bench-wide: ~12 000 scenes from ~110 networks (2.4x bench's "
+             "networks, fewer correlated scenes per network); large: 100 000+",
     )
     p.add_argument("--scenes", type=int, default=None, help="target number of scenes (default: the preset's)")
     p.add_argument("--workers", type=int, default=None, help="parallel simulations (default: min(2, CPUs))")

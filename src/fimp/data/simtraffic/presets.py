@@ -43,6 +43,10 @@ PRESETS: dict[str, Preset] = {
     # that most scenes hold more than k + 1 = 11 agents and top-k affinity has to choose
     "bench-dense": Preset("bench-dense", scenes=20000, warmup_s=120.0, record_s=300.0, net_size="dense",
                           radius=130.0, max_vehicles=900, density_scale=1.5, max_agents=64),
+    # more networks per scene (issue 10): bench's 48 networks give ~430 correlated scenes each and the
+    # C = 64 models overfit them; half the recording and half the focal agents per window give ~110
+    # scenes per network, so 12 000 scenes come from ~113 networks (2.4x bench's) at 1.5x its cost
+    "bench-wide": Preset("bench-wide", scenes=12000, warmup_s=120.0, record_s=150.0, max_focal_per_window=4),
     # for a GPU user: more networks, more scenes
     "large": Preset("large", scenes=100000, warmup_s=150.0, record_s=300.0, max_vehicles=600),
     # tests only (not offered on the command line): 3x3 grids, seconds per shard
