@@ -277,6 +277,42 @@ def test_nan_loss_stops_with_scene_ids(tmp_path, caches):
     assert np.isfinite(float(ckpt["state_dict"][next(iter(ckpt["state_dict"]))].sum()))
 
 
+def test_cpu_time_is_recorded_and_accumulates_over_resumed_chunks(tmp_path, caches):
+    """train_summary.json's cpu_time_s counts every --resume chunk: the clock travels in the
+    checkpoint (a run folder from before the clock resumes from 0), and the CSV log carries
+    train/cpu_minutes for learning curves against CPU time."""
+    import csv
+    import json
+
+    from fimp.train.runner import fit
+
+    run = tmp_path / "clock"
+    log = "trainer.log_every_n_steps=1"
+    first = fit(tiny_config(*caches, run, "trainer.max_epochs=1", log))
+    assert first["global_step"] == 3 and first["cpu_time_s"] > 0
+    saved = torch.load(run / "checkpoints" / "last.ckpt", weights_only=False)
+    assert 0 < saved["callbacks"]["fimp.CpuClock"]["cpu_s"] <= first["cpu_time_s"]
+    # pretend the first chunk cost 1000 CPU-s: the resumed total must start from there
+    saved["callbacks"]["fimp.CpuClock"]["cpu_s"] = 1000.0
+    torch.save(saved, run / "checkpoints" / "last.ckpt")
+    second = fit(tiny_config(*caches, run, "trainer.max_epochs=2", log), resume=True)
+    assert second["global_step"] == 6
+    assert 1000.0 < second["cpu_time_s"] < 1000.0 + 4 * second["wall_time_s"] + 5.0
+    assert json.loads((run / "train_summary.json").read_text())["cpu_time_s"] == second["cpu_time_s"]
+    resumed = torch.load(run / "checkpoints" / "last.ckpt", weights_only=False)
+    assert resumed["callbacks"]["fimp.CpuClock"]["cpu_s"] > 1000.0
+    # a checkpoint without the clock's state (older run folders) resumes and counts from 0
+    del resumed["callbacks"]["fimp.CpuClock"]
+    torch.save(resumed, run / "checkpoints" / "last.ckpt")
+    third = fit(tiny_config(*caches, run, "trainer.max_epochs=3", log), resume=True)
+    assert third["global_step"] == 9 and 0 < third["cpu_time_s"] < 1000.0
+    rows = []
+    for log in sorted((run / "logs").glob("version_*/metrics.csv")):
+        with open(log, newline="") as fh:
+            rows += [float(r["train/cpu_minutes"]) for r in csv.DictReader(fh) if r.get("train/cpu_minutes")]
+    assert rows and all(v > 0 for v in rows) and max(rows) > 1000.0 / 60.0
+
+
 def test_ema_weights_are_validated_saved_and_resumed(tmp_path, caches):
     """trainer.ema_decay: the checkpoint's state_dict holds the averaged weights (what eval and the
     Predictor load), the raw ones travel beside them, and a run killed mid-way then resumed ends

@@ -7,7 +7,11 @@ Run folder layout (``out``)::
     OUT/checkpoints/last.ckpt   refreshed every ``trainer.checkpoint_every_n_steps`` steps and
                                 at every epoch end; ``--resume`` continues from it
     OUT/logs/                   TensorBoard and CSV logs
-    OUT/train_summary.json      best/last checkpoint, best val metrics, steps, wall time
+    OUT/train_summary.json      best/last checkpoint, best val metrics, steps, wall time, CPU time
+
+CPU time: the run's clock (:func:`_cpu_clock`) travels in every checkpoint, so a run trained in
+several ``--resume`` chunks reports the CPU seconds of all of them (``cpu_time_s`` in the summary,
+``train/cpu_minutes`` in the logs, for learning curves against CPU time).
 """
 
 from __future__ import annotations
@@ -114,6 +118,50 @@ def init_weights(module, ckpt: str) -> None:
         raise TrainError(f"trainer.init_weights: {ckpt} does not fit this network ({first})") from None
 
 
+def _process_cpu_s() -> float:
+    """CPU seconds of this process (all its threads) plus its finished child processes
+    (DataLoader workers of past epochs); running workers are not counted."""
+    import resource
+
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + kids.ru_utime + kids.ru_stime
+
+
+def _cpu_clock() -> Any:
+    """A Lightning callback that accumulates the run's CPU time across ``--resume`` chunks.
+
+    Its state (seconds before this process started, plus this process's own) is saved in every
+    checkpoint and restored on resume, so the total counts the CPU time of every step that led to
+    the checkpoint (work lost after the last checkpoint of a killed chunk is not counted). It logs
+    ``train/cpu_minutes`` with the training loss. With DDP it is rank 0's process only.
+    """
+    from lightning.pytorch.callbacks import Callback
+
+    class CpuClock(Callback):
+        def __init__(self) -> None:
+            self.before_s = 0.0  # CPU seconds of earlier chunks (restored from the checkpoint)
+            self.start_s = _process_cpu_s()
+
+        def total_s(self) -> float:
+            return self.before_s + _process_cpu_s() - self.start_s
+
+        def on_train_batch_end(self, trainer: Any, pl_module: Any, outputs: Any, batch: Any, batch_idx: int) -> None:
+            pl_module.log("train/cpu_minutes", self.total_s() / 60.0, on_step=True, on_epoch=False, batch_size=1)
+
+        @property
+        def state_key(self) -> str:  # the key of its state in checkpoint["callbacks"]
+            return "fimp.CpuClock"
+
+        def state_dict(self) -> dict:
+            return {"cpu_s": self.total_s()}
+
+        def load_state_dict(self, state_dict: dict) -> None:
+            # this process's own clock keeps running from its start (model and data set-up count too)
+            self.before_s = float(state_dict.get("cpu_s", 0.0))
+
+    return CpuClock()
+
+
 def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) -> dict:
     """Train according to ``cfg`` (see :mod:`fimp.train.config`); returns the run summary.
 
@@ -200,6 +248,8 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
         callbacks.append(best_cb)
     else:
         callbacks.append(ModelCheckpoint(dirpath=ckpt_dir, filename="last", monitor=None, save_top_k=1, enable_version_counter=False))
+    clock = _cpu_clock()
+    callbacks.append(clock)
     if ema is not None:
         from lightning.pytorch.callbacks import EMAWeightAveraging
 
@@ -266,6 +316,8 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
         "epochs_completed": int(trainer.current_epoch),
         "interrupted": bool(trainer.interrupted),
         "wall_time_s": round(time.time() - t0, 2),
+        # all chunks of a resumed run (restored from the checkpoint), this process's threads included
+        "cpu_time_s": round(clock.total_s(), 2),
         "num_parameters": int(sum(p.numel() for p in module.model.parameters())),
         "is_global_zero": bool(trainer.is_global_zero),
     }
