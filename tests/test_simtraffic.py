@@ -150,6 +150,29 @@ def test_vehicle_driving_east_has_heading_zero_and_centre_position(east_run):
     np.testing.assert_allclose(dx, 0.1 * sp[1:], atol=0.05)
 
 
+def test_fcd_rows_of_empty_time_steps_are_ignored(east_run, tmp_path):
+    """SUMO writes a row with null fields for a time step with no agent of a kind (person FCD
+    once every pedestrian has left); such rows must not crash the reader or add an agent."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    net, fcd, tracks, _ = east_run
+    table = pq.read_table(fcd)
+    empty = {c: pa.nulls(3, type=table.schema.field(c).type) for c in table.schema.names if c != "timestep_time"}
+    empty["timestep_time"] = pa.array([5.0, 25.0, 30.0], type=table.schema.field("timestep_time").type)
+    holes = pa.concat_tables([table, pa.table(empty).select(table.schema.names)])
+    pq.write_table(holes, tmp_path / "holes.parquet")
+    demand = Demand(Path(), [], max_vehicles=10, max_persons=0,
+                    vtypes=[VType("carDist0", "passenger", 5.0, {})])
+    again = read_tracks(tmp_path / "holes.parquet", None, demand, begin=1.0, num_steps=200)
+    assert list(again.ids) == list(tracks.ids) == ["v0"]
+    np.testing.assert_array_equal(again.valid, tracks.valid)
+    np.testing.assert_allclose(again.position, tracks.position)
+    # a file of empty time steps only holds no agent
+    pq.write_table(pa.table(empty).select(table.schema.names), tmp_path / "only-holes.parquet")
+    assert len(read_tracks(tmp_path / "only-holes.parquet", None, demand, begin=1.0, num_steps=200).ids) == 0
+
+
 def test_a_lonely_vehicle_gives_no_scenario(east_run):
     net, _, tracks, _ = east_run
     with pytest.raises(NoScenarioError, match="no valid scenario"):

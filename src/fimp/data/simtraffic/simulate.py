@@ -133,6 +133,11 @@ def _read_fcd(path: Path, prefix: str) -> dict[str, np.ndarray] | None:
         if "No match for FieldRef" in str(e) or "not in schema" in str(e):
             return None  # no person moved during the recording
         raise SimError(f"cannot read FCD {path}: {e}") from None
+    # SUMO writes a row with empty fields for every time step at which no agent of this kind exists
+    # (seen in person FCD when every pedestrian has left): such rows carry no agent
+    import pyarrow.compute as pc
+
+    table = table.filter(pc.is_valid(table.column(f"{prefix}_id")))
     if table.num_rows == 0:
         return None
     out = {"time": table.column("timestep_time").to_numpy()}
