@@ -110,6 +110,38 @@ def _ranges(sizes):
     return out
 
 
+def test_auto_shuffle_mixes_every_shard_when_the_cache_fits_and_groups_otherwise(tmp_path):
+    """data.shards_per_group 'auto' (the default): one SUMO shard is one road network, so batches
+    must mix every shard when memory allows; a budget too small for the cache falls back to groups
+    of as many shards as fit; integers are used as given; bad values give one clear error."""
+    from fimp.data.loader import resolve_shuffle
+    from fimp.train.runner import TrainError, fit
+
+    cache = make_cache(tmp_path / "six", shards=6, per_shard=4)
+    assert resolve_shuffle(cache) == (6, 8)
+    one_shard = max(f.stat().st_size for f in (cache).glob("shard-*.npz")) * 1.5
+    assert resolve_shuffle(cache, memory_gb=2.5 * one_shard / 1e9) == (2, 8)  # 2 shards fit the budget
+    assert resolve_shuffle(cache, memory_gb=1e-12) == (1, 8)
+    assert resolve_shuffle(cache, 3, "auto") == (3, 8) and resolve_shuffle(cache, "auto", 20) == (6, 20)
+    assert resolve_shuffle(cache, 4, 8) == (4, 8)
+    dm = FimpDataModule(train=cache, batch_size=4)
+    assert dm.shards_per_group == 6 and dm.datasets["train"].max_shards_in_memory == 8
+    ranges = dm.datasets["train"].shard_ranges()
+    shard_of = {i: k for k, r in enumerate(ranges) for i in r}
+    first = [shard_of[int(i)] for i in ShardGroupedBatchSampler(ranges, 4, seed=0, shards_per_group=dm.shards_per_group).order()[:8]]
+    grouped = [shard_of[int(i)] for i in ShardGroupedBatchSampler(ranges, 4, seed=0, shards_per_group=2).order()[:8]]
+    assert len(set(grouped)) == 2 and len(set(first)) > 2  # the first 2 batches span more than one group's shards
+    for bad, match in ((0, "shards_per_group"), ("all", "shards_per_group"), (True, "shards_per_group")):
+        with pytest.raises(ValueError, match=match):
+            resolve_shuffle(cache, bad)
+    with pytest.raises(ValueError, match="max_shards_in_memory"):
+        resolve_shuffle(cache, "auto", -1)
+    with pytest.raises(ValueError, match="shuffle_memory_gb"):
+        resolve_shuffle(cache, memory_gb=0)
+    with pytest.raises(TrainError, match="data.shards_per_group must be a positive integer or 'auto'"):
+        fit(tiny_config(cache, None, tmp_path / "bad", "data.shards_per_group=many"))
+
+
 def test_sampler_covers_every_scene_once_and_is_seeded():
     ranges = _ranges([5, 7, 3, 6, 4, 5])
     s = ShardGroupedBatchSampler(ranges, batch_size=4, seed=1, shards_per_group=2)

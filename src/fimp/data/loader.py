@@ -3,7 +3,11 @@
 Shuffling is shard-grouped: shard order is shuffled, then indices are shuffled inside groups of
 ``shards_per_group`` consecutive shards of that order. A worker therefore touches only a few
 shards at a time and the :class:`~fimp.data.cache.SceneCache` LRU is not thrashed, while every
-epoch still sees a different order. The order depends only on (seed, epoch), which is what makes
+epoch still sees a different order. A group is also all a batch can mix: one SUMO shard is one
+road network, so with groups of 4 a run sees the same 4 networks for hundreds of steps. Training
+therefore resolves ``"auto"`` (:func:`resolve_shuffle`) to every shard in one group whenever the
+decoded training cache fits a memory budget (every simulated dataset of fimp does), which is a
+plain uniform shuffle of all scenes. The order depends only on (seed, epoch), which is what makes
 ``fimp train --resume`` reproduce an uninterrupted run: a resumed epoch skips the batches it had
 already consumed (see :attr:`ShardGroupedBatchSampler.skip_batches`).
 
@@ -23,7 +27,45 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 from fimp.data.cache import SceneCache
 from fimp.data.features import SceneFeatures, collate, scene_to_features
 
-__all__ = ["SceneDataset", "ShardGroupedBatchSampler", "make_loader"]
+__all__ = ["SceneDataset", "ShardGroupedBatchSampler", "make_loader", "resolve_shuffle"]
+
+#: decoded bytes per byte of shard file (measured: 6.9 MB decoded from a 5.8 MB SUMO bench shard)
+_DECODED_PER_FILE_BYTE = 1.5
+
+
+def resolve_shuffle(
+    root: str | Path, shards_per_group: int | str = "auto", max_shards_in_memory: int | str = "auto",
+    memory_gb: float = 2.0,
+) -> tuple[int, int]:
+    """``(shards_per_group, max_shards_in_memory)`` for training on the cache at ``root``.
+
+    ``"auto"`` for ``shards_per_group`` puts every shard in one group (a uniform shuffle of all
+    scenes) when the decoded cache, estimated from its shard files, fits in ``memory_gb``;
+    otherwise as many shards per group as fit (at least 1). ``"auto"`` for
+    ``max_shards_in_memory`` keeps one group decoded (at least 8). Integers are used as given.
+    The budget is per process: each DataLoader worker keeps its own decoded shards.
+    """
+    def _value(name: str, v: int | str) -> int | str:
+        if v == "auto":
+            return v
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"data.{name} must be a positive integer or 'auto', got {v!r}")
+        return v
+
+    group, lru = _value("shards_per_group", shards_per_group), _value("max_shards_in_memory", max_shards_in_memory)
+    if group == "auto" or lru == "auto":
+        if isinstance(memory_gb, bool) or not isinstance(memory_gb, (int, float)) or not memory_gb > 0:
+            raise ValueError(f"data.shuffle_memory_gb must be a positive number, got {memory_gb!r}")
+        files = SceneCache(root, max_shards_in_memory=1).shard_files
+        sizes = [f.stat().st_size * _DECODED_PER_FILE_BYTE for f in files]
+        if group == "auto":
+            if sum(sizes) <= memory_gb * 1e9:
+                group = max(1, len(files))
+            else:
+                group = max(1, min(len(files), int(memory_gb * 1e9 // max(1.0, float(np.mean(sizes))))))
+        if lru == "auto":
+            lru = max(8, int(group))
+    return int(group), int(lru)
 
 
 class SceneDataset(Dataset):

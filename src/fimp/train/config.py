@@ -64,8 +64,12 @@ DEFAULTS: dict[str, Any] = {
         "batch_size": 32,
         "val_batch_size": None,  # None: same as batch_size
         "num_workers": 0,
-        "shards_per_group": 4,  # shuffle inside groups of this many shards (LRU-friendly)
-        "max_shards_in_memory": 8,
+        # "auto": every training scene shuffled together when the decoded cache fits
+        # shuffle_memory_gb (a SUMO shard is one network: groups of 4 shards mean 4 networks for
+        # hundreds of steps); else groups of as many shards as fit. Integers: as given.
+        "shards_per_group": "auto",
+        "max_shards_in_memory": "auto",
+        "shuffle_memory_gb": 2.0,
         "limit_train_scenes": None,  # use only the first N training scenes (quick runs)
         "limit_val_scenes": None,
     },

@@ -14,7 +14,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from fimp.data.features import Batch
-from fimp.data.loader import SceneDataset, ShardGroupedBatchSampler, make_loader
+from fimp.data.loader import SceneDataset, ShardGroupedBatchSampler, make_loader, resolve_shuffle
 
 __all__ = ["SceneDataset", "ShardGroupedBatchSampler", "FimpDataModule", "make_loader"]
 
@@ -27,7 +27,10 @@ class FimpDataModule(L.LightningDataModule):
         batch_size: training batch size; ``val_batch_size`` defaults to it.
         num_workers: DataLoader worker processes.
         seed: shuffling seed (the order of epoch e depends only on seed and e).
-        shards_per_group, max_shards_in_memory: see the module docstring.
+        shards_per_group, max_shards_in_memory: integers, or ``"auto"`` (see
+            :func:`fimp.data.loader.resolve_shuffle`; the default shuffles every training scene
+            together when the decoded training cache fits ``shuffle_memory_gb``).
+        shuffle_memory_gb: the decoded-cache budget of ``"auto"``.
         limit_train_scenes, limit_val_scenes: use only the first N scenes.
     """
 
@@ -40,10 +43,11 @@ class FimpDataModule(L.LightningDataModule):
         val_batch_size: int | None = None,
         num_workers: int = 0,
         seed: int = 0,
-        shards_per_group: int = 4,
-        max_shards_in_memory: int = 8,
+        shards_per_group: int | str = "auto",
+        max_shards_in_memory: int | str = "auto",
         limit_train_scenes: int | None = None,
         limit_val_scenes: int | None = None,
+        shuffle_memory_gb: float = 2.0,
     ) -> None:
         super().__init__()
         self.paths = {"train": train, "val": val, "test": test}
@@ -51,12 +55,17 @@ class FimpDataModule(L.LightningDataModule):
         self.val_batch_size = int(val_batch_size or batch_size)
         self.num_workers = int(num_workers)
         self.seed = int(seed)
-        self.shards_per_group = shards_per_group
         limits = {"train": limit_train_scenes, "val": limit_val_scenes, "test": None}
+        # evaluation splits are read in order: a small LRU suffices unless one was asked for
+        lru = {split: 8 if max_shards_in_memory == "auto" else max_shards_in_memory for split in self.paths}
+        self.shards_per_group = 4 if shards_per_group == "auto" else shards_per_group
+        if train is not None:
+            self.shards_per_group, lru["train"] = resolve_shuffle(train, shards_per_group, max_shards_in_memory,
+                                                                  shuffle_memory_gb)
         self.datasets: dict[str, SceneDataset] = {}
         for split, path in self.paths.items():
             if path is not None:
-                self.datasets[split] = SceneDataset(path, max_shards_in_memory, limits[split])
+                self.datasets[split] = SceneDataset(path, int(lru[split]), limits[split])
         horizons = {(d.num_history, d.num_future) for d in self.datasets.values()}
         if len(horizons) > 1:
             desc = ", ".join(f"{s}: {d.num_history}/{d.num_future}" for s, d in self.datasets.items())

@@ -51,8 +51,9 @@ def make_datamodule(cfg: dict):
             val_batch_size=d.get("val_batch_size"),
             num_workers=d.get("num_workers", 0),
             seed=cfg["seed"],
-            shards_per_group=d.get("shards_per_group", 4),
-            max_shards_in_memory=d.get("max_shards_in_memory", 8),
+            shards_per_group=d.get("shards_per_group", "auto"),
+            max_shards_in_memory=d.get("max_shards_in_memory", "auto"),
+            shuffle_memory_gb=d.get("shuffle_memory_gb", 2.0),
             limit_train_scenes=d.get("limit_train_scenes"),
             limit_val_scenes=d.get("limit_val_scenes"),
         )
