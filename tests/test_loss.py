@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 
+import pytest
 import torch
 import torch.nn.functional as F
 
 from fimp.data.features import collate, scene_to_features
 from fimp.data.synthetic import make_synthetic_scene
 from fimp.model import FIMPOutput
-from fimp.train.loss import endpoint_error, fimp_loss, laplace_nll, wta_best_mode
+from fimp.train.loss import collision_loss, endpoint_error, fimp_loss, laplace_nll, scene_best_mode, wta_best_mode
 
 
 def test_laplace_nll_equals_torch_distribution():
@@ -110,3 +111,128 @@ def test_no_valid_agent_gives_zero_loss_with_graph():
     losses = fimp_loss(out, batch)
     assert float(losses["loss"].detach()) == 0.0
     losses["loss"].backward()  # must not raise
+
+
+def test_joint_loss_uses_one_mode_per_scene():
+    """joint_weight = 1: every agent of a scene is scored under the scene's best world (lowest
+    summed ADE), which can differ from the agent's own best mode."""
+    batch = _batch()
+    out = _outputs(batch)
+    mask = batch.fut_mask & batch.predict_mask[..., None]
+    losses = fimp_loss(out, batch, joint_weight=1.0)
+    nll_sum, nll_cnt, differs = 0.0, 0, 0
+    for b in range(batch.num_scenes):
+        rows = [i for i in range(batch.agent_mask.shape[1]) if mask[b, i].any()]
+        ades = []
+        for i in rows:
+            v = mask[b, i]
+            ades.append((out.loc[b, i] - batch.fut[b, i]).norm(dim=-1)[:, v].mean(-1))
+        world = int(torch.stack(ades).sum(0).argmin())
+        for i, ade in zip(rows, ades, strict=True):
+            v = mask[b, i]
+            differs += int(ade.argmin()) != world
+            nll = -torch.distributions.Laplace(out.loc[b, i, world], out.scale[b, i, world]).log_prob(batch.fut[b, i]).sum(-1)
+            nll_sum += float(nll[v].sum())
+            nll_cnt += int(v.sum())
+    assert differs > 0  # the test would not tell the two losses apart otherwise
+    assert abs(float(losses["reg_joint"]) - nll_sum / nll_cnt) < 1e-4
+    assert abs(float(losses["reg"]) - nll_sum / nll_cnt) < 1e-4
+    agent = fimp_loss(out, batch)
+    assert abs(float(losses["reg_agent"]) - float(agent["reg"])) < 1e-6
+    assert float(losses["reg_joint"]) > float(agent["reg"])  # per-agent winners fit at least as well
+    half = fimp_loss(out, batch, joint_weight=0.5)
+    assert abs(float(half["reg"]) - 0.5 * (float(agent["reg"]) + nll_sum / nll_cnt)) < 1e-4
+    assert abs(float(half["cls"]) - float(agent["cls"])) < 1e-7  # the confidence term is unchanged
+
+
+def test_scene_best_mode_sums_over_the_scene_only():
+    ade = torch.tensor([[0.0, 5.0], [9.0, 1.0], [1.0, 0.0], [3.0, 2.0]])
+    scene = torch.tensor([0, 0, 1, 1])
+    # scene 0: mode costs 9 vs 6 -> mode 1 for both; scene 1: 4 vs 2 -> mode 1
+    assert scene_best_mode(ade, scene, 2).tolist() == [1, 1, 1, 1]
+    ade[1, 0] = 4.0  # scene 0 now costs 4 vs 6 -> mode 0
+    assert scene_best_mode(ade, scene, 2).tolist() == [0, 0, 1, 1]
+
+
+def test_joint_weight_is_validated():
+    from fimp.model import FIMPConfig
+
+    batch = _batch()
+    with pytest.raises(ValueError, match="joint_weight"):
+        fimp_loss(_outputs(batch), batch, joint_weight=1.5)
+    with pytest.raises(ValueError, match="joint_weight"):
+        FIMPConfig(joint_weight=-0.1)
+    with pytest.raises(ValueError, match="collision_radius"):
+        FIMPConfig(collision_weight=1.0, collision_radius=0.0)
+    with pytest.raises(ValueError, match="collision_weight"):
+        FIMPConfig(collision_weight=-1.0)
+
+
+def _collision_by_hand(out, batch, radius):
+    pos = batch.agent_to_scene(out.loc.detach())  # [B, N, M, T, 2]
+    gt = batch.agent_to_scene(batch.fut)
+    pm = batch.predict_mask & batch.agent_mask
+    b, n, m, t, _ = out.loc.shape
+    total, rows = 0.0, int(pm.sum()) * m * t
+    for s in range(b):
+        for i in range(n):
+            for j in range(n):
+                if i == j or not (pm[s, i] and pm[s, j]):
+                    continue
+                for k in range(t):
+                    if batch.fut_mask[s, i, k] and batch.fut_mask[s, j, k] and float((gt[s, i, k] - gt[s, j, k]).norm()) < radius:
+                        continue  # the data itself is that close
+                    for mode in range(m):
+                        d = float((pos[s, i, mode, k] - pos[s, j, mode, k]).norm())
+                        total += max(0.0, 1.0 - d / radius)
+    return total / rows
+
+
+def test_collision_loss_matches_hand_computation_and_exempts_the_data():
+    batch = _batch()
+    out = _outputs(batch, m=2)
+    gt = batch.agent_to_scene(batch.fut)
+    gd = (gt[:, :, None] - gt[:, None]).norm(dim=-1)  # [B, N, N, T]
+    off = ~torch.eye(gd.shape[1], dtype=torch.bool)[None, :, :, None]
+    radius = float(gd[off & (gd > 0)].quantile(0.2))  # a radius at which some true pairs are that close
+    assert float(collision_loss(out, batch, radius)) == pytest.approx(_collision_by_hand(out, batch, radius), rel=1e-4)
+    assert float(collision_loss(out, batch, radius)) > 0
+    # every agent of every scene at one point in every mode: the full penalty wherever the data is apart
+    pm = batch.predict_mask & batch.agent_mask
+    b, n = pm.shape
+    same_loc = torch.zeros_like(out.loc)
+    h = batch.heading.double()
+    for s in range(b):
+        for i in range(n):
+            # the agent frame point that lands on the scene origin: R(-h) (0 - p)
+            c, si = torch.cos(h[s, i]), torch.sin(h[s, i])
+            px, py = batch.pos[s, i].double()
+            same_loc[s, i, ..., 0] = float(-(c * px + si * py))
+            same_loc[s, i, ..., 1] = float(-(-si * px + c * py))
+    same = dataclasses.replace(out, loc=same_loc)
+    want = _collision_by_hand(same, batch, radius)
+    assert float(collision_loss(same, batch, radius)) == pytest.approx(want, rel=1e-4)
+    pairs = int((pm.sum(1) * (pm.sum(1) - 1)).sum())
+    assert want < pairs * same_loc.shape[3] / int(pm.sum())  # some (pair, step) were exempt ...
+    assert want > 0  # ... not all
+
+
+def test_collision_loss_pushes_agents_apart_and_only_within_a_mode():
+    batch = _batch()
+    out = _outputs(batch, m=2)
+    radius = 3.0
+    loc = out.loc.clone().requires_grad_(True)
+    collision_loss(dataclasses.replace(out, loc=loc), batch, radius).backward()
+    assert float(collision_loss(out, batch, radius)) > 0 and loc.grad.abs().max() > 0
+    # one gradient step lowers the penalty
+    moved = dataclasses.replace(out, loc=(loc - 0.05 * loc.grad / loc.grad.abs().max()).detach())
+    assert float(collision_loss(moved, batch, radius)) < float(collision_loss(out, batch, radius))
+    # swapping the modes of one agent changes which worlds it shares: the penalty is per mode, not pooled
+    swapped = out.loc.clone()
+    swapped[0, 0] = out.loc[0, 0].flip(0)
+    assert float(collision_loss(dataclasses.replace(out, loc=swapped), batch, radius)) != pytest.approx(
+        float(collision_loss(out, batch, radius)), rel=1e-6)
+    # the loss wires in through the config weight
+    base = fimp_loss(out, batch)["loss"]
+    with_col = fimp_loss(out, batch, collision_weight=2.0, collision_radius=radius)
+    assert float(with_col["loss"]) == pytest.approx(float(base) + 2.0 * float(with_col["col"]), rel=1e-5)

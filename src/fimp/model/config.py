@@ -117,6 +117,16 @@ class FIMPConfig:
     # loss weights (paper: equal)
     reg_weight: float = 1.0
     cls_weight: float = 1.0
+    #: share of the regression loss taken over joint worlds (0 = the paper's per-agent
+    #: winner-takes-all): with w > 0, reg = (1 - w) * per-agent WTA + w * scene WTA, where the scene
+    #: WTA picks one mode per scene (lowest summed ADE of its agents) for every agent of the scene,
+    #: so that mode m of all agents is trained as one joint world (fimp.train.loss.fimp_loss)
+    joint_weight: float = 0.0
+    #: weight of the optional collision penalty (0 = off, the paper's training): predicted agents
+    #: of the same mode closer than collision_radius (m) are pushed apart, except where the ground
+    #: truth itself is that close (fimp.train.loss.collision_loss)
+    collision_weight: float = 0.0
+    collision_radius: float = 0.5
 
     def __post_init__(self) -> None:
         if self.num_history < 2 or self.num_future < 1:
@@ -126,6 +136,11 @@ class FIMPConfig:
                 f"num_zones={self.num_zones} must divide num_future={self.num_future}; "
                 f"choose one of {_divisors(self.num_future)}"
             )
+        if not 0.0 <= self.joint_weight <= 1.0:
+            raise ValueError(f"joint_weight must lie in [0, 1] (share of the scene-level WTA loss), got {self.joint_weight}")
+        if self.collision_weight < 0 or self.collision_radius <= 0:
+            raise ValueError(f"need collision_weight >= 0 and collision_radius > 0 (metres), got "
+                             f"{self.collision_weight}, {self.collision_radius}")
         if self.hidden % self.heads != 0:
             raise ValueError(f"hidden={self.hidden} must be divisible by heads={self.heads}")
         if self.matching not in MATCHING_STRATEGIES:

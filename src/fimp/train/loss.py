@@ -11,6 +11,13 @@ the model's :class:`~fimp.model.FIMPConfig`.
 * ``cls``: smooth-L1 between the predicted endpoint error d^m and the actual endpoint error of
   mode m (detached), at the agent's last valid future step, averaged over (agent, mode).
 * ``loss = reg_weight * reg + cls_weight * cls``.
+* Optional (``joint_weight`` w > 0, not in the paper): joint worlds. The scene's best mode is the
+  one with the lowest sum of its agents' ADEs; ``reg_joint`` is the Laplace NLL of every agent
+  under its scene's best mode, and ``reg`` becomes ``(1 - w) * per-agent + w * reg_joint``. With
+  per-agent WTA alone nothing ties mode m of one agent to mode m of another, although the
+  future agent-agent interaction passes messages exactly within mode m; the scene term trains
+  mode m as one joint world of the scene (the world that joint metrics such as the collision
+  and overlap rates score).
 * Optional (``aux_weight > 0``, not in the paper): ``aff``, the auxiliary affinity loss of
   :func:`affinity_aux_loss`, added as ``aux_weight * aff``.
 
@@ -30,12 +37,23 @@ from fimp.model.config import FIMPConfig, zone_end_steps
 from fimp.model.fimp import FIMPOutput
 from fimp.model.matching import candidate_mask
 
-__all__ = ["laplace_nll", "wta_best_mode", "endpoint_error", "affinity_aux_loss", "fimp_loss", "model_loss"]
+__all__ = ["laplace_nll", "mode_ade", "wta_best_mode", "scene_best_mode", "endpoint_error", "affinity_aux_loss", "fimp_loss", "model_loss"]
 
 
 def laplace_nll(loc: torch.Tensor, scale: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """-log p(target | Laplace(loc, scale)), summed over the last (coordinate) dimension."""
     return (torch.log(2.0 * scale) + (target - loc).abs() / scale).sum(-1)
+
+
+def mode_ade(loc: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Average displacement error of every mode over the valid steps: [..., M] (0 without any).
+
+    Args:
+        loc: [..., M, T, 2], target: [..., T, 2], mask: [..., T] valid steps.
+    """
+    err = torch.linalg.vector_norm(loc - target[..., None, :, :], dim=-1)  # [..., M, T]
+    w = mask[..., None, :].to(err.dtype)
+    return (err * w).sum(-1) / w.sum(-1).clamp_min(1.0)
 
 
 def wta_best_mode(loc: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -46,10 +64,19 @@ def wta_best_mode(loc: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -
     Returns:
         long [...]; 0 for rows without any valid step.
     """
-    err = torch.linalg.vector_norm(loc - target[..., None, :, :], dim=-1)  # [..., M, T]
-    w = mask[..., None, :].to(err.dtype)
-    ade = (err * w).sum(-1) / w.sum(-1).clamp_min(1.0)
-    return ade.argmin(-1)
+    return mode_ade(loc, target, mask).argmin(-1)
+
+
+def scene_best_mode(ade: torch.Tensor, scene: torch.Tensor, num_scenes: int) -> torch.Tensor:
+    """The joint-world winner of each agent's scene: the mode with the lowest summed ADE.
+
+    Args:
+        ade: [A, M] per-agent mode ADEs, scene: long [A] scene index of each agent.
+    Returns:
+        long [A]: the best mode of the agent's scene (first minimum on ties).
+    """
+    cost = ade.new_zeros(num_scenes, ade.shape[-1]).index_add_(0, scene, ade)  # [B, M]
+    return cost.argmin(-1)[scene]
 
 
 def endpoint_error(loc: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -108,6 +135,41 @@ def affinity_aux_loss(
     return (affinity.sum() * 0.0 + kl[r].sum()) / r.sum().clamp_min(1)
 
 
+def collision_loss(out: FIMPOutput, batch: Batch, radius: float) -> torch.Tensor:
+    """Penalty on predicted agents that come closer than ``radius`` within the same mode (world).
+
+    For every scene, mode m, future step t and ordered pair (i, j) of distinct predicted agents
+    (``predict_mask``), with d the scene-frame distance of their mode-m locations at t, the
+    penalty is ``max(0, 1 - d / radius)`` (1 when the two overlap exactly, 0 from ``radius``
+    on). Pairs whose ground truth itself is closer than ``radius`` at t (both valid) are exempt,
+    so that the term never argues against the data. Returns the penalty summed over pairs and
+    averaged over the (agent, mode, step) rows of predicted agents: about the share of predicted
+    steps that overlap with someone, weighted by the depth of the overlap.
+    """
+    pm = batch.predict_mask & batch.agent_mask  # [B, N]
+    b, n, m, t, _ = out.loc.shape
+    if n < 2 or not pm.any():
+        return out.loc.sum() * 0.0
+    h = batch.heading.to(out.loc.dtype).view(b, n, 1, 1)
+    c, s = torch.cos(h), torch.sin(h)
+    x, y = out.loc[..., 0], out.loc[..., 1]
+    p = batch.pos.to(out.loc.dtype).view(b, n, 1, 1, 2)
+    pos = torch.stack([c * x - s * y, s * x + c * y], -1) + p  # [B, N, M, T, 2] scene frame
+    pos = pos.permute(0, 2, 3, 1, 4).reshape(b, m * t, n, 2)
+    diff = pos[:, :, :, None] - pos[:, :, None]  # [B, M*T, N, N, 2]
+    d = torch.sqrt((diff * diff).sum(-1) + 1e-12)  # never sqrt(0): padded slots coincide
+    gt = future_positions_scene(batch)  # [B, N, T, 2]
+    gd = torch.cdist(gt.transpose(1, 2), gt.transpose(1, 2))  # [B, T, N, N]
+    gv = batch.fut_mask.transpose(1, 2)  # [B, T, N]
+    close = (gd < radius) & gv[..., :, None] & gv[..., None, :]
+    pair = pm[:, :, None] & pm[:, None, :] & ~torch.eye(n, dtype=torch.bool, device=pm.device)
+    ok = pair[:, None, None] & ~close[:, None]  # [B, 1, T, N, N] -> broadcast over M
+    ok = ok.expand(b, m, t, n, n).reshape(b, m * t, n, n)
+    pen = torch.relu(1.0 - d / radius) * ok
+    rows = pm.sum() * m * t
+    return pen.sum() / rows.clamp_min(1)
+
+
 def fimp_loss(
     out: FIMPOutput,
     batch: Batch,
@@ -116,6 +178,9 @@ def fimp_loss(
     aux_weight: float = 0.0,
     aux_temperature: float = 5.0,
     affinity_scale: float = 1.0,
+    joint_weight: float = 0.0,
+    collision_weight: float = 0.0,
+    collision_radius: float = 0.5,
 ) -> dict[str, torch.Tensor]:
     """Loss of a :class:`~fimp.model.FIMPOutput` against ``batch.fut``; see the module docstring.
 
@@ -123,8 +188,10 @@ def fimp_loss(
     passes 1 / sqrt(C)).
 
     Returns a dict of scalar tensors: ``loss``, ``reg``, ``cls`` (and ``aff`` when
-    ``aux_weight > 0``).
+    ``aux_weight > 0``, ``reg_agent`` and ``reg_joint`` when ``joint_weight > 0``).
     """
+    if not 0.0 <= joint_weight <= 1.0:
+        raise ValueError(f"joint_weight must lie in [0, 1], got {joint_weight}")
     mask = batch.fut_mask & batch.predict_mask[..., None]  # [B, N, T]
     agents = mask.any(-1)  # [B, N]
     loc = out.loc[agents]  # [A, M, T, 2]
@@ -132,6 +199,8 @@ def fimp_loss(
         # no agent with ground truth: a zero loss still attached to the graph, with the same keys
         zero = out.loc.sum() * 0.0 + out.scale.sum() * 0.0 + out.pred_error.sum() * 0.0
         result = {"loss": zero, "reg": zero.detach(), "cls": zero.detach()}
+        if joint_weight > 0:
+            result.update(reg_agent=zero.detach(), reg_joint=zero.detach())
         if aux_weight > 0:
             if out.affinity is None:
                 raise ValueError("aux_weight > 0 needs the model's affinity (matching='affinity')")
@@ -141,14 +210,26 @@ def fimp_loss(
     scale = out.scale[agents]
     gt = batch.fut[agents].to(loc.dtype)
     valid = mask[agents]  # [A, T]
-    best = wta_best_mode(loc.detach(), gt, valid)  # [A]
+    ade = mode_ade(loc.detach(), gt, valid)  # [A, M]
+    best = ade.argmin(-1)  # [A]
     rows = torch.arange(loc.shape[0], device=loc.device)
     nll = laplace_nll(loc[rows, best], scale[rows, best], gt)  # [A, T]
     w = valid.to(nll.dtype)
     reg = (nll * w).sum() / w.sum()
+    extra = {}
+    if joint_weight > 0:
+        scene = agents.nonzero()[:, 0]  # [A], row-major like loc = out.loc[agents]
+        jbest = scene_best_mode(ade, scene, agents.shape[0])
+        reg_joint = (laplace_nll(loc[rows, jbest], scale[rows, jbest], gt) * w).sum() / w.sum()
+        extra = {"reg_agent": reg.detach(), "reg_joint": reg_joint.detach()}
+        reg = (1.0 - joint_weight) * reg + joint_weight * reg_joint
     fde = endpoint_error(loc.detach(), gt, valid)  # [A, M]
     cls = F.smooth_l1_loss(out.pred_error[agents], fde)
-    result = {"loss": reg_weight * reg + cls_weight * cls, "reg": reg, "cls": cls}
+    result = {"loss": reg_weight * reg + cls_weight * cls, "reg": reg, "cls": cls, **extra}
+    if collision_weight > 0:
+        col = collision_loss(out, batch, collision_radius)
+        result["loss"] = result["loss"] + collision_weight * col
+        result["col"] = col.detach()
     if aux_weight > 0:
         if out.affinity is None:
             raise ValueError("aux_weight > 0 needs the model's affinity (matching='affinity')")
@@ -162,7 +243,7 @@ def fimp_loss(
 
 def model_loss(out: FIMPOutput, batch: Batch, cfg: FIMPConfig) -> dict[str, torch.Tensor]:
     """:func:`fimp_loss` with the weights of a model's config (``reg_weight``, ``cls_weight``,
-    ``affinity_aux_weight`` / ``_temperature``; affinity logits scaled by 1 / sqrt(C))."""
+    ``joint_weight``, ``affinity_aux_weight`` / ``_temperature``; affinity logits scaled by 1 / sqrt(C))."""
     return fimp_loss(
         out,
         batch,
@@ -171,4 +252,7 @@ def model_loss(out: FIMPOutput, batch: Batch, cfg: FIMPConfig) -> dict[str, torc
         aux_weight=cfg.affinity_aux_weight,
         aux_temperature=cfg.affinity_aux_temperature,
         affinity_scale=1.0 / math.sqrt(cfg.hidden),
+        joint_weight=cfg.joint_weight,
+        collision_weight=cfg.collision_weight,
+        collision_radius=cfg.collision_radius,
     )
