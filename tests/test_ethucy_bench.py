@@ -169,27 +169,27 @@ def test_comparison_needs_two_seeds_and_renders():
     assert "| AVG | 500 in all |" in md
 
 
-def test_joint_variants_are_compared_with_fimp_joint():
-    """The joint-world pair is judged against itself: no_future_interaction_joint minus fimp_joint,
+def test_collision_variants_are_compared_with_fimp_collision():
+    """The collision-aware pair is judged against itself: no_future_interaction_collision minus fimp_collision,
     whatever the plain pair says; the goal is reported for both losses."""
     s = _summary({f: [0.080, 0.082] for f in ethucy.FOLDS}, {f: [0.080, 0.082] for f in ethucy.FOLDS})
     for f in ethucy.FOLDS:
-        s["folds"][f]["fimp_joint"] = _row([0.040, 0.042])
-        s["folds"][f]["no_future_interaction_joint"] = _row([0.070, 0.072])
-    for model in ("fimp_joint", "no_future_interaction_joint"):
+        s["folds"][f]["fimp_collision"] = _row([0.040, 0.042])
+        s["folds"][f]["no_future_interaction_collision"] = _row([0.070, 0.072])
+    for model in ("fimp_collision", "no_future_interaction_collision"):
         have = list(ethucy.FOLDS)
         s["avg"][model] = {k: sum(s["folds"][f][model][k] for f in have) / 5 for k in ethucy.METRICS}
         s["avg"][model].update({"num_folds": 5, "folds": have, **ethucy.seed_spread(s["folds"], model, have)})
     s["comparison"] = ethucy.compare(s["folds"], s["avg"])
-    cj = s["comparison"]["no_future_interaction_joint"]
-    assert cj["reference"] == "fimp_joint"
+    cj = s["comparison"]["no_future_interaction_collision"]
+    assert cj["reference"] == "fimp_collision"
     assert cj["avg"]["collision_rate"]["gap"] == pytest.approx(0.03)
     assert s["comparison"]["no_future_interaction"]["avg"]["collision_rate"]["gap"] == pytest.approx(0.0)
     g = ethucy.goals(s["folds"], s["avg"])
-    assert g["collision_goal"]["met"] is False and g["collision_goal_joint"]["met"] is True
+    assert g["collision_goal"]["met"] is False and g["collision_goal_collision"]["met"] is True
     v = ethucy.verdicts(s)
     assert v[0].startswith("**No measurable help") and v[-1].startswith("**Yes, future interaction helps here**")
-    assert "trained on joint worlds" in v[-1]
+    assert "collision-aware training" in v[-1]
     md = "\n".join(ethucy.render_comparison(s))
-    assert "(`no_future_interaction_joint`) against `fimp_joint`" in md
+    assert "(`no_future_interaction_collision`) against `fimp_collision`" in md
     assert "| ETH | 100 | 4.0%, 4.2% | 7.0%, 7.2% | +3.0 (beyond ±0.3) |" in md

@@ -549,10 +549,17 @@ def _all_grads(model: torch.nn.Module) -> dict[str, torch.Tensor]:
 )
 def test_fast_path_equals_plain_paper_maths(overrides):
     """One switch, same function: outputs and every parameter gradient of the plain path and the
-    fast path agree (training mode with dropout 0, and eval mode under no_grad)."""
+    fast path agree (training mode with dropout 0, and eval mode under no_grad).
+
+    In float64: the two paths sum in different orders, and in float32 that rounding alone reaches
+    ~1% of a gradient's largest entry on some CPUs (the same test measured 0.1% on one machine and
+    1% on another), so a float32 tolerance either fails on a correct fast path or hides a wrong one.
+    In float64 the paths agree to ~1e-11 (relative), so the bound below can be tight."""
     cfg = dataclasses.replace(TINY, **overrides)
     batch = _pad(_batch(_scene(0, agents=7), _scene(1, agents=4)))
-    plain, fast = _model(cfg), _model(cfg)
+    batch = dataclasses.replace(batch, **{f.name: getattr(batch, f.name).double() for f in dataclasses.fields(batch)
+                                          if torch.is_tensor(getattr(batch, f.name)) and getattr(batch, f.name).is_floating_point()})
+    plain, fast = _model(cfg).double(), _model(cfg).double()
     fast.set_fast_path(True)
     assert not plain.fast_path and fast.fast_path
     assert all(getattr(mod, "fast", True) for mod in fast.modules())
@@ -561,20 +568,20 @@ def test_fast_path_equals_plain_paper_maths(overrides):
         model_loss(model(batch), batch, model.cfg)["loss"].backward()
     outs = [m(batch) for m in (plain, fast)]
     am = batch.agent_mask
-    _close(outs[1].loc[am], outs[0].loc[am], atol=1e-4)
-    _close(outs[1].scale[am], outs[0].scale[am], atol=1e-4)
-    _close(outs[1].pred_error[am], outs[0].pred_error[am], atol=1e-4)
+    _close(outs[1].loc[am], outs[0].loc[am], atol=1e-8)
+    _close(outs[1].scale[am], outs[0].scale[am], atol=1e-8)
+    _close(outs[1].pred_error[am], outs[0].pred_error[am], atol=1e-8)
     g_plain, g_fast = _all_grads(plain), _all_grads(fast)
     assert g_plain.keys() == g_fast.keys() and len(g_plain) == len(list(plain.parameters()))
     for name in g_plain:
         scale = float(g_plain[name].abs().max()) + 1e-6
-        assert float((g_fast[name] - g_plain[name]).abs().max()) <= 1e-3 * scale + 1e-6, name
+        assert float((g_fast[name] - g_plain[name]).abs().max()) <= 1e-8 * scale + 1e-12, name
     for model in (plain, fast):
         model.eval()
     with torch.no_grad():
         a, b = plain(batch), fast(batch)
-    _close(b.loc[am], a.loc[am], atol=1e-4)
-    _close(b.prob[am], a.prob[am], atol=1e-5)
+    _close(b.loc[am], a.loc[am], atol=1e-8)
+    _close(b.prob[am], a.prob[am], atol=1e-8)
 
 
 def test_delta_location_parametrization_is_a_cumulative_sum():
