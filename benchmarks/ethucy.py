@@ -624,19 +624,25 @@ def write_docs(path: Path, generated: str) -> None:
 
 
 def ship(summary_results: list[dict], args: argparse.Namespace) -> list[str]:
-    """Register the seed-0 full-FIMP model of each fold as ``ethucy-<fold>`` (fimp.pretrained)."""
+    """Register the lowest-seed model of ``--ship-variant`` (full FIMP by default) of each fold as
+    ``ethucy-<fold>`` (fimp.pretrained)."""
     from fimp import pretrained
 
     names = []
+    variant = args.ship_variant
+    loss = {"fimp": "", "fimp_collision": f", collision-aware training (model.collision_weight {COLLISION_WEIGHT:g})"}[variant]
     for r in summary_results:
-        if r["variant"] != "fimp" or r["seed"] != min(x["seed"] for x in summary_results if x["fold"] == r["fold"] and x["variant"] == "fimp"):
+        if r["variant"] != variant or r["seed"] != min(x["seed"] for x in summary_results if x["fold"] == r["fold"] and x["variant"] == variant):
             continue
         m, t = r["metrics"], r["train"]
         meta = {
-            "description": f"FIMP on ETH/UCY, leave-one-out fold {r['fold']} (trained on the other scenes), 20 modes, 8 + 12 steps at 0.4 s",
+            "description": f"FIMP on ETH/UCY, leave-one-out fold {r['fold']} (trained on the other scenes), 20 modes, "
+                           f"8 + 12 steps at 0.4 s{loss}",
+            "variant": variant, "model_overrides": VARIANTS[variant],
             "data": {"dataset": "ethucy", "fold": r["fold"], "train": f"<ethucy>/{r['fold']}/train", "val": f"<ethucy>/{r['fold']}/val",
                      "test": f"<ethucy>/{r['fold']}/test", "prepare": "fimp data prepare --dataset ethucy --root <ethucy>/<fold> --split <split>"},
-            "command": f"python benchmarks/ethucy.py --folds {r['fold']} --seeds 1 --steps {args.steps} --max-minutes {args.max_minutes:g}",
+            "command": f"python benchmarks/ethucy.py --folds {r['fold']} --seeds 1 --variants {variant} --steps {args.steps} "
+                       f"--max-minutes {args.max_minutes:g} --ship --ship-variant {variant}",
             "config": f"configs/{Path(args.config).name}", "seed": r["seed"], "steps": t["steps"],
             "cpu_hours": round(t["cpu_s"] / 3600.0, 3), "wall_minutes": round(t["wall_s"] / 60.0, 1),
             "machine": machine() + ", shared with other jobs, 1 thread",
@@ -668,7 +674,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--data", default=str(DEFAULT_DATA), help="prepared caches <data>/<fold>/<split> (made when missing)")
     p.add_argument("--out", default=str(DEFAULT_OUT))
     p.add_argument("--docs", default=str(DEFAULT_DOCS))
-    p.add_argument("--ship", action="store_true", help="register the seed-0 fimp model of each fold as ethucy-<fold>")
+    p.add_argument("--ship", action="store_true", help="register the seed-0 model of --ship-variant of each fold as ethucy-<fold>")
+    p.add_argument("--ship-variant", default="fimp", choices=("fimp", "fimp_collision"),
+                   help="which full-FIMP recipe --ship registers (default: fimp, the paper's loss)")
     p.add_argument("--report-only", action="store_true", help="only rebuild ethucy.json / the docs from existing results")
     p.add_argument("--job", help=argparse.SUPPRESS)  # fold:variant:seed, the worker entry point
     args = p.parse_args(argv)

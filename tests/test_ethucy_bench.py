@@ -98,6 +98,25 @@ def test_ship_registers_the_fold_model(bench, tmp_path, monkeypatch):
     assert Predictor.from_pretrained("ethucy-eth").meta["model_config"]["num_modes"] == 20
 
 
+def test_collision_variant_trains_and_ships_by_choice(bench, tmp_path, monkeypatch):
+    """The collision-aware recipe runs through the runner (its penalty is logged) and --ship-variant
+    registers it instead of the paper's loss."""
+    from fimp import pretrained
+    from fimp.predict import Predictor
+
+    root, args = bench
+    assert ethucy.main([*args, "--variants", "fimp_collision"]) == 0
+    res = json.loads((root / "out" / "ethucy" / "eth-fimp_collision-s0.json").read_text())
+    assert res["train"]["model_config"]["collision_weight"] == ethucy.COLLISION_WEIGHT
+    logs = list((root / "out" / "ethucy" / "runs" / "eth-fimp_collision-s0").rglob("metrics.csv"))
+    assert logs and "train/col" in logs[0].read_text().splitlines()[0]
+    monkeypatch.setenv("FIMP_PRETRAINED_DIR", str(tmp_path / "zoo"))
+    assert ethucy.main([*args, "--report-only", "--ship", "--ship-variant", "fimp_collision"]) == 0
+    entry = pretrained.info("ethucy-eth")
+    assert entry["variant"] == "fimp_collision" and "--ship-variant fimp_collision" in entry["command"]
+    assert Predictor.from_pretrained("ethucy-eth").meta["model_config"]["collision_weight"] == ethucy.COLLISION_WEIGHT
+
+
 def test_goal_check_by_hand():
     folds = {f: {"fimp": {"ADE": 0.2, "FDE": 0.4, "collision_rate": 0.01, "collision_rate_std": 0.001, "num_seeds": 2},
                  "no_future_interaction": {"ADE": 0.2, "FDE": 0.4, "collision_rate": 0.02, "collision_rate_std": 0.001, "num_seeds": 2},
