@@ -150,11 +150,7 @@ def collision_loss(out: FIMPOutput, batch: Batch, radius: float) -> torch.Tensor
     b, n, m, t, _ = out.loc.shape
     if n < 2 or not pm.any():
         return out.loc.sum() * 0.0
-    h = batch.heading.to(out.loc.dtype).view(b, n, 1, 1)
-    c, s = torch.cos(h), torch.sin(h)
-    x, y = out.loc[..., 0], out.loc[..., 1]
-    p = batch.pos.to(out.loc.dtype).view(b, n, 1, 1, 2)
-    pos = torch.stack([c * x - s * y, s * x + c * y], -1) + p  # [B, N, M, T, 2] scene frame
+    pos = batch.agent_to_scene(out.loc).to(out.loc.dtype)  # [B, N, M, T, 2] scene frame (differentiable)
     pos = pos.permute(0, 2, 3, 1, 4).reshape(b, m * t, n, 2)
     diff = pos[:, :, :, None] - pos[:, :, None]  # [B, M*T, N, N, 2]
     d = torch.sqrt((diff * diff).sum(-1) + 1e-12)  # never sqrt(0): padded slots coincide
