@@ -57,9 +57,17 @@ def write_checkpoint(model: FIMP, path: Path) -> Path:
 SIZES = [(1, 0), (1, 25), (2, 0), (4, 60), (17, 150)]
 
 
-@pytest.mark.parametrize("fmt,fast_path", [("onnx", True), ("torchscript", True), ("onnx", False)])
-def test_round_trip_at_edge_sizes(fmt, fast_path, tmp_path):
-    model = tiny_model(fast_path=fast_path)
+LANE_OPTIONS = {"lane_features": "scaled", "lane_distance_bias": True, "lane_context": True,
+                "lane_radius": 20.0, "future_lane_radius": 30.0, "future_lane_shift": 20.0}
+
+
+@pytest.mark.parametrize("fmt,fast_path,over", [("onnx", True, {}), ("torchscript", True, {}), ("onnx", False, {}),
+                                                ("onnx", True, LANE_OPTIONS), ("torchscript", True, LANE_OPTIONS)])
+def test_round_trip_at_edge_sizes(fmt, fast_path, over, tmp_path):
+    # seed 2 for the lane options: with seeds 0 and 1 one of the 900 top-k choices of the 30-agent
+    # check scene is a near-tie of the random affinities that float rounding flips (0.7-1.7 m apart,
+    # between the eager training and inference paths too), which says nothing about the export
+    model = tiny_model(seed=2 if over else 0, fast_path=fast_path, **over)
     out = tmp_path / f"m.{fmt}"
     scenes = [make_synthetic_scene(na, nl, seed=10 + k, scene_id=f"s{k}") for k, (na, nl) in enumerate(SIZES)]
     report = export_model(model, fmt, out, scenes)
@@ -86,8 +94,10 @@ def test_round_trip_at_edge_sizes(fmt, fast_path, tmp_path):
         np.testing.assert_array_equal(got.topk_index.sort(-1).values, ref.topk_index.sort(-1).values)
 
 
-def test_onnx_dynamic_batch_of_scenes_of_different_sizes(tmp_path):
-    model = tiny_model(seed=1)
+@pytest.mark.parametrize("over", [{}, LANE_OPTIONS])
+def test_onnx_dynamic_batch_of_scenes_of_different_sizes(over, tmp_path):
+    # with lane_context, chains must not run across the padding between scenes in the graph either
+    model = tiny_model(seed=2 if over else 1, **over)  # seed: see test_round_trip_at_edge_sizes
     export_model(model, "onnx", tmp_path / "m.onnx")
     ort_model = OnnxRuntimeModel(tmp_path / "m.onnx", model.cfg, threads=1)
     batch = collate([scene_to_features(make_synthetic_scene(na, nl, seed=k)) for k, (na, nl) in enumerate([(3, 0), (9, 80), (1, 10)])])
@@ -162,8 +172,6 @@ def test_clear_errors_for_unsupported_requests(tmp_path):
         from fimp.export import _trace
 
         _trace(model.train(), "onnx", 17)
-    with pytest.raises(ExportError, match="lane_context=True cannot be exported"):
-        export_model(tiny_model(lane_context=True), "onnx", tmp_path / "m.onnx")
     with pytest.raises(ExportError, match="only FIMP models"):
         export_model(torch.nn.Linear(2, 2), "onnx", tmp_path / "m.onnx")
     with pytest.raises(ExportError, match="neither a prepared fimp cache"):

@@ -327,3 +327,72 @@ def test_lane_context_describes_where_a_lane_leads():
     _close(torch.expm1(ctx2[0, :3, 0]) * 10.0, torch.tensor([10.0, 5.0, 5.0]), atol=1e-4)
     # pieces 0-1 now end at (10, 0), where the chain of piece 2 (turn none) starts
     assert ctx2[0, :2, 3:].tolist() == [[1.0, 0.0, 0.0]] * 2 and ctx2[0, 2, 3:].tolist() == [1.0, 1.0, 0.0]
+
+
+def _many_chain_scene(rng: torch.Generator, chains: int) -> list:
+    """``chains`` lanes of 1-4 pieces at scene coordinates up to ~150 m; about half of them start
+    exactly where an earlier lane ends (a successor), with random turn marks."""
+    segs, ends = [], []
+    for _ in range(chains):
+        if ends and torch.rand(1, generator=rng) < 0.5:
+            p = ends[int(torch.randint(len(ends), (1,), generator=rng))]
+        else:
+            p = tuple((torch.rand(2, generator=rng) * 300 - 150).tolist())
+        inter, turn = int(torch.randint(2, (1,), generator=rng)), int(torch.randint(3, (1,), generator=rng))
+        for _ in range(int(torch.randint(1, 5, (1,), generator=rng))):
+            q = tuple((torch.tensor(p) + torch.randn(2, generator=rng) * 3).tolist())
+            segs.append((p, q, inter, turn))
+            p = q
+        ends.append(p)
+    return segs
+
+
+def _context_by_loops(start, end, attr, mask) -> torch.Tensor:
+    """The successor flags of :func:`lane_context_features`, straight from its definition, one
+    segment at a time in float64 (a chain: consecutive pieces, joined within 1 cm, same attributes)."""
+    b, nl = mask.shape
+    out = torch.zeros(b, nl, 3)
+    for i in range(b):
+        n = int(mask[i].sum())
+        s, e, a = start[i, :n].double(), end[i, :n].double(), attr[i, :n]
+        chain = [0] * n
+        for j in range(1, n):
+            joined = float((e[j - 1] - s[j]).norm()) <= 1e-2 and bool((a[j - 1] == a[j]).all())
+            chain[j] = chain[j - 1] + (0 if joined else 1)
+        first = {c: chain.index(c) for c in set(chain)}
+        last = {c: n - 1 - chain[::-1].index(c) for c in set(chain)}
+        for j in range(n):
+            for f in first.values():
+                if float((e[last[chain[j]]] - s[f]).norm()) <= 1e-2:
+                    out[i, j, min(int(a[f, 2]), 2)] = 1.0
+    return out
+
+
+def test_lane_context_finds_every_successor_among_many_chains():
+    # > 25 chains per scene at ~100 m coordinates: torch.cdist's default matrix-product distance
+    # rounds exact joins to several cm there and used to miss ~5% of them on SUMO scenes
+    rng = torch.Generator().manual_seed(0)
+    start, end, attr, mask = _lanes_batch([_many_chain_scene(rng, 60), _many_chain_scene(rng, 45)])
+    ctx = lane_context_features(start, end, attr, mask, 10.0)
+    want = _context_by_loops(start, end, attr, mask)
+    assert want[mask].sum() > 50  # the scenes do have successors
+    assert torch.equal(ctx[..., 3:][mask], want[mask])
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_lane_context_for_export_equals_the_compact_version(seed):
+    # the trace path (fixed shapes, used by fimp export) computes the same features
+    from fimp.model.lanes import _lane_context_static
+
+    rng = torch.Generator().manual_seed(seed)
+    scenes = [_many_chain_scene(rng, 40), _many_chain_scene(rng, 3), [((0, 0), (5, 0), 0, 0)]]
+    start, end, attr, mask = _lanes_batch(scenes)
+    compact = lane_context_features(start, end, attr, mask, 10.0)
+    static = _lane_context_static(start, end, attr, mask, 10.0)
+    assert static.shape == compact.shape
+    _close(static[mask], compact[mask], atol=1e-5)
+    assert torch.isfinite(static).all()
+    # synthetic scenes through the real feature pipeline (polylines cut into pieces)
+    batch = collate([scene_to_features(make_synthetic_scene(num_agents=4, num_lanes=k, seed=seed + k)) for k in (30, 120)])
+    args = (batch.lane_start, batch.lane_end, batch.lane_attr, batch.lane_mask, 10.0)
+    _close(_lane_context_static(*args)[batch.lane_mask], lane_context_features(*args)[batch.lane_mask], atol=1e-5)

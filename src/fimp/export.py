@@ -181,9 +181,6 @@ def _trace(model: nn.Module, fmt: str, opset: int) -> bytes:
         raise ExportError(f"only FIMP models can be exported (got {type(model).__name__} without a FIMPConfig)")
     if model.training:
         raise ExportError("the model is in training mode (dropout would be traced): call model.eval() first")
-    if getattr(cfg, "lane_context", False):
-        # the chain / successor tables have data-dependent sizes that a trace would freeze
-        raise ExportError("models with lane_context=True cannot be exported yet (their lane context has data-dependent shapes)")
     wrapper = ExportableFIMP(model).eval()
     dev = next(model.parameters()).device
     example = tuple(batch_to_inputs(_example_batch(cfg).to(dev)).values())
