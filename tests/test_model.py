@@ -775,6 +775,32 @@ def test_absorbed_listed_future_interaction_equals_per_pair_keys(agents, grad, m
     _assert_same_outputs_and_grads(batch, absorbed, g_abs, full, g_full)
 
 
+@pytest.mark.parametrize("agents", [(4, 2), (9, 5), (24,)])
+def test_embedding_bag_listed_future_interaction_equals_per_pair_keys(agents, monkeypatch):
+    """Without autograd the listed future block sums keys and weighted values with embedding_bag;
+    its output equals the per-pair K/V gather (the autograd branch) on the same partner lists."""
+    from fimp.model.future import FutureDecoder
+
+    batch = _pad(_batch(*(_scene(s, agents=n) for s, n in enumerate(agents))))
+    model = _model().set_fast_path(True).eval()
+    monkeypatch.setattr(FutureDecoder, "_listed", lambda self, *a: True)
+    seen = []
+    block = model.future.agent[1]
+    block.register_forward_pre_hook(lambda m, a, kw: seen.append((a, kw)), with_kwargs=True)
+    with torch.no_grad():
+        model(batch)
+    (x, rel), kw = seen[0]
+    assert kw["partners"].pair_of is not None  # pairs shared by the M * Z groups: no absorption
+    with torch.no_grad():
+        bags = block(x, rel, **kw)
+    for p in model.parameters():
+        p.requires_grad_(False)
+    with torch.enable_grad():  # the per-pair K/V branch, which autograd runs
+        per_pair = block(x, rel, **kw)
+    _close(bags, per_pair, atol=1e-5)
+    assert not torch.allclose(bags, x)  # the block did change the rows
+
+
 def test_absorbed_lists_only_without_autograd_and_where_pairs_are_shared_by_few_rows():
     block = PairAttentionBlock(32, 4, 2, 0.0)
     with torch.no_grad():

@@ -9,7 +9,7 @@ zeroed), so no softmax over an empty set can produce NaN.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -471,6 +471,8 @@ class PairAttentionBlock(nn.Module):
         heads = _head_indicator(c, h, x)
         if self._absorb_listed(r, k, rel_h.shape[0]):
             msg = self._listed_absorbed(q, kv_src, rel_h, partners, heads)
+        elif not torch.is_grad_enabled() and not torch.jit.is_tracing():
+            msg = self._listed_bags(q, kv_src, F.linear(rel_h, *self._rel_kv()), partners, heads)
         else:
             kv_rel = F.linear(rel_h, *self._rel_kv())  # [P, 2C]
             if partners.pair_of is not None:
@@ -486,6 +488,32 @@ class PairAttentionBlock(nn.Module):
         y = x + self.drop(self.out(msg))
         y = y + self.drop(self.ffn(self.norm2(y)))
         return torch.where(partners.has[:, None], y, x)
+
+    def _listed_bags(
+        self, q: torch.Tensor, kv_src: torch.Tensor, kv_rel: torch.Tensor, partners: PartnerList, heads: torch.Tensor
+    ) -> torch.Tensor:
+        """Listed attention message [R, C] without autograd, the per-slot sums done by ``embedding_bag``.
+
+        The same maths as the per-pair K/V branch of :meth:`forward_listed`, but no [R * k, 2C]
+        gathered copies of both tables and their sum: the key of slot (r, s) is one bag of two
+        rows (per-row term of j, per-pair term of (i, j)) of the stacked key table, and the
+        message of (row r, head h) is one bag of the 2k value rows of head h weighted by the
+        attention, so the gathered values are never stored (their product with the weights and
+        the sum over slots happen inside the bag). Index tables are built once per list.
+        """
+        r, c = q.shape
+        h, d = self.heads, c // self.heads
+        k = partners.valid.shape[1]
+        key_bags, val_bags = partners.bags(kv_src.shape[0], h)
+        keys = F.embedding_bag(key_bags, torch.cat([kv_src[:, :c], kv_rel[:, :c]]), mode="sum")  # [R * k, C]
+        logits = (keys.view(r, k, c) * q[:, None, :]).view(r, k, h, d).sum(-1) * (1.0 / math.sqrt(d))  # [R, k, h]
+        if partners.bias is not None:
+            logits = logits + partners.bias[..., None]
+        att = torch.softmax(logits.masked_fill(~partners.keep[..., None], float("-inf")), dim=1)  # [R, k, h]
+        # weight of slot s for both of its rows (per-row and per-pair value), bag order (r, h, s, term)
+        w = att.transpose(1, 2)[..., None].expand(r, h, k, 2).reshape(r * h, 2 * k)
+        vals = torch.cat([kv_src[:, c:], kv_rel[:, c:]]).view(-1, d)  # row (table row, head)
+        return F.embedding_bag(val_bags, vals, per_sample_weights=w, mode="sum").view(r, c)
 
     def _absorb_listed(self, rows: int, k: int, pairs: int) -> bool:
         """Listed attention with absorbed per-pair projections (True) or per-pair K/V (False).
@@ -574,3 +602,20 @@ class PartnerList:
     has: torch.Tensor
     bias: torch.Tensor | None = None
     agent_mask: torch.Tensor | None = None
+    _bags: dict = field(default_factory=dict, repr=False)
+
+    def bags(self, rows: int, heads: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Index tables of :meth:`PairAttentionBlock._listed_bags` for a row table of ``rows`` rows
+        stacked over the pair table: key bags [R * k, 2] (row of j, ``rows`` + pair (i, j)) and
+        value bags [R * heads, 2k] into the same stack split per head. Built once, shared by layers."""
+        key = (rows, heads)
+        if key not in self._bags:
+            # pair_of None: the pair table holds the listed pairs in slot order
+            pair = torch.arange(self.rel_rows.numel(), device=self.rel_rows.device) if self.pair_of is None else self.pair_of
+            rel = rows + pair
+            kb = torch.stack([self.src_rows, rel], 1)  # [R * k, 2]
+            r, k = self.valid.shape
+            hs = torch.arange(heads, device=kb.device)
+            vb = (kb.view(r, 1, 2 * k) * heads + hs[None, :, None]).view(r * heads, 2 * k)
+            self._bags[key] = (kb, vb)
+        return self._bags[key]
