@@ -1,15 +1,19 @@
-# Recipe of the shipped `sim-av1` checkpoint (fimp.pretrained, docs/pretrained.md): the demo / ablation
-# recipe (C = 32, 4 heads, no dropout, cls weight 2, delta outputs, lr 3e-3) for 2 epochs of
-# `fimp data sim --out data/sim-bench --preset bench` (generator version 3, after the scene-selection
-# fix), with a longer warm-up and validation on 400 val scenes every 500 steps.
+# Recipe of the shipped `sim-av1` checkpoint (fimp.pretrained, docs/pretrained.md; since 2026-12-22):
+# FIMP C = 32, 4 heads, delta outputs, no dropout, cls weight 1, the smaller lane regions of
+# docs/training.md (history lanes within 20 m; future lanes within 30 m of the point 20 m ahead: 3x
+# fewer lane keys than the 50 / 100 m defaults), EMA 0.999, one 5 000-step cosine, trained on the wider
+# network set of `--preset bench-wide --scenes 24000 --seed 7` (19 224 training scenes from ~180
+# networks) and validated during training on its own val split; the shipped weights were chosen on the
+# bench val split and scored on the bench test split (networks of both unseen in training).
 #
-#   fimp data sim --out data/sim-bench --preset bench
+#   fimp data sim --out data/sim-wide24k --preset bench-wide --scenes 24000 --seed 7
+#   fimp data sim --out data/sim-bench --preset bench       # val / test of the model card
 #   fimp train --config configs/fimp-sim-av1.yaml
 #
-# trainer.ema_decay 0.999 keeps an average beside the raw weights; on 1 000 val scenes the raw weights
-# of the final step were better at this budget (minFDE_6 2.83 vs 3.06 m, minFDE_1 5.67 vs 6.40 m; the
-# 0.999 average spans ~1 000 of the 2 000 steps) and are what was shipped (docs/pretrained.md).
-# Measured on the 2-core development machine, 1 thread, shared with other jobs: 2 006 steps in 61 min.
+# Measured on the 2-core development machine (AMD EPYC), 1 thread, beside a second run of the same
+# size: 5 000 steps in 91 minutes, 1.39 CPU-hours. The same recipe with the three lane options on
+# (model.lane_features=scaled model.lane_distance_bias=true model.lane_context=true) was worse on val
+# (docs/training.md, "Wide data, 5 000 steps").
 seed: 0
 out: outputs/sim-av1
 model:
@@ -17,13 +21,16 @@ model:
   hidden: 32
   heads: 4
   dropout: 0.0
-  cls_weight: 2.0
+  cls_weight: 1.0
   num_zones: 5
   top_k: 10
   loc_parametrization: delta
+  lane_radius: 20.0
+  future_lane_radius: 30.0
+  future_lane_shift: 20.0
 data:
-  train: data/sim-bench/train
-  val: data/sim-bench/val
+  train: data/sim-wide24k/train
+  val: data/sim-wide24k/val
   test: data/sim-bench/test
   batch_size: 16
   num_workers: 0
@@ -31,14 +38,15 @@ data:
 optim:
   lr: 3.0e-3
   weight_decay: 1.0e-4
-  warmup_steps: 100
+  warmup_steps: 200
   grad_clip: 5.0
 trainer:
-  max_epochs: 2
-  max_time: 95.0
+  max_epochs: -1
+  max_steps: 5000
+  max_time: 170.0
   accelerator: cpu
   threads: 1
-  val_check_interval: 500
+  val_check_interval: 1000
   checkpoint_every_n_steps: 100
   log_every_n_steps: 50
   ema_decay: 0.999
