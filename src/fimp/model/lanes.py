@@ -66,75 +66,29 @@ def lane_context_features(lane_start: torch.Tensor, lane_end: torch.Tensor, lane
       direction none / left / right: the successors, e.g. the junction pieces an approach lane feeds.
 
     All rotation and translation invariant. Padded segments get finite values (they are masked).
-    Cost: O(B * L) plus one [B, R, R] distance matrix of the R chains per scene. Under a trace
-    (``fimp export``) the same features come from :func:`_lane_context_static`, whose shapes depend
-    on [B, L] alone.
+    Cost: O(B * L) plus one [B, R, R] distance matrix of the R chains per scene; under a trace
+    (``fimp export``) a [B, L, L] one, whose shape depends on [B, L] alone (:func:`_lane_context_static`).
     """
-    if torch.jit.is_tracing() or torch.onnx.is_in_onnx_export():
-        return _lane_context_static(lane_start, lane_end, lane_attr, lane_mask, scale)
-    b, nl = lane_mask.shape
-    out = lane_start.new_zeros(b, nl, len(CONTEXT_FEATURES))
-    if nl == 0 or b == 0:
-        return out
-    s, e = lane_start.reshape(-1, 2).float(), lane_end.reshape(-1, 2).float()
-    attr, m = lane_attr.reshape(-1, lane_attr.shape[-1]), lane_mask.reshape(-1)
-    n = b * nl
-    idx = torch.arange(n, device=s.device)
-    link = torch.zeros(n, dtype=torch.bool, device=s.device)
-    link[1:] = (
-        (torch.linalg.vector_norm(e[:-1] - s[1:], dim=-1) <= _JOIN_TOL) & (attr[:-1] == attr[1:]).all(-1)
-        & m[:-1] & m[1:]
-    )
-    link &= idx % nl != 0  # chains never cross scenes
-    chain = torch.cumsum((~link).long(), 0) - 1  # chain of every segment
-    nc = int(chain[-1]) + 1
-    vec = e - s
-    length = torch.linalg.vector_norm(vec, dim=-1)
-    cs = torch.cumsum(length.double(), 0)
-    last = torch.zeros(nc, dtype=torch.long, device=s.device).scatter_reduce_(0, chain, idx, "amax", include_self=False)
-    first = torch.zeros(nc, dtype=torch.long, device=s.device).scatter_reduce_(0, chain, idx, "amin", include_self=False)
-    to_end = (cs[last][chain] - cs).float() + length  # this segment and the rest of its chain
-    v_end = vec[last][chain]
-    norm = (length * length[last][chain]).clamp_min(1e-6)
-    cos = (vec * v_end).sum(-1) / norm
-    sin = (vec[:, 0] * v_end[:, 1] - vec[:, 1] * v_end[:, 0]) / norm
-    # successors: chains of the same scene whose first point is this chain's last point
-    scene = first // nl
-    local = idx[:nc] - torch.searchsorted(scene, scene, right=False)  # rank of the chain in its scene
-    r = int(local.max()) + 1
-    ok = m[first]
-    start_pt = s.new_full((b, r, 2), float("nan"))
-    end_pt = s.new_full((b, r, 2), float("nan"))
-    turn = s.new_zeros(b, r, 3)
-    start_pt[scene[ok], local[ok]] = s[first[ok]]
-    end_pt[scene[ok], local[ok]] = e[last[ok]]
-    turn[scene[ok], local[ok]] = nn.functional.one_hot(attr[first[ok], 2].clamp(0, 2), 3).float()
-    # exact differences: cdist's default switches to |a|^2 + |b|^2 - 2ab beyond 25 points, whose float32
-    # rounding at scene coordinates of ~100 m is several cm and missed ~5% of the joins
-    joins = torch.cdist(end_pt.nan_to_num(1e9), start_pt.nan_to_num(-1e9),
-                        compute_mode="donot_use_mm_for_euclid_dist") <= _JOIN_TOL  # [B, R(end), R(start)]
-    leads = (joins.float() @ turn).clamp_max(1.0)  # [B, R, 3]
-    out = torch.cat([
-        torch.log1p(to_end / scale)[:, None], cos[:, None], sin[:, None], leads[scene, local][chain],
-    ], -1)
-    return out.reshape(b, nl, -1).to(lane_start.dtype)
+    dense = torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()
+    return _lane_context(lane_start, lane_end, lane_attr, lane_mask, scale, dense)
 
 
 def _lane_context_static(lane_start: torch.Tensor, lane_end: torch.Tensor, lane_attr: torch.Tensor,
                          lane_mask: torch.Tensor, scale: float) -> torch.Tensor:
-    """:func:`lane_context_features` with shapes fixed by [B, L] alone, for tracing and export.
+    """:func:`lane_context_features` with the [B, L, L] successor table that a trace uses."""
+    return _lane_context(lane_start, lane_end, lane_attr, lane_mask, scale, dense=True)
 
-    Same features (a test holds the two equal): a chain is found through its first / last segment
-    by scatter-adds over a table of one slot per segment instead of a compact table, every size and
-    index comes from tensor ops (a trace would freeze Python ints), and successors come from a
-    [B, L, L] table of segment end / start points, O(L^2) per scene instead of O(R^2); eager code
-    therefore keeps the compact version.
-    """
+
+def _lane_context(lane_start: torch.Tensor, lane_end: torch.Tensor, lane_attr: torch.Tensor,
+                  lane_mask: torch.Tensor, scale: float, dense: bool) -> torch.Tensor:
+    """:func:`lane_context_features`; ``dense`` finds successors among all [B, L] slots instead of
+    among the chains only. Every size and index comes from tensor ops, so the dense variant traces
+    (a trace would freeze Python ints); the compact one reads the chain count from the data."""
     s, e = lane_start.reshape(-1, 2).float(), lane_end.reshape(-1, 2).float()
     attr, m = lane_attr.reshape(-1, lane_attr.shape[-1]), lane_mask.reshape(-1)
     ones = torch.ones_like(lane_mask, dtype=torch.long)
     idx = ones.reshape(-1).cumsum(0) - 1  # flat segment index
-    scene_start = (ones.cumsum(1) == 1).reshape(-1)  # slot 0 of a scene
+    scene_start = (ones.cumsum(1) == 1).reshape(-1)  # slot 0 of a scene: chains never cross scenes
     joined = (
         (torch.linalg.vector_norm(e[:-1] - s[1:], dim=-1) <= _JOIN_TOL) & (attr[:-1] == attr[1:]).all(-1)
         & m[:-1] & m[1:]
@@ -148,21 +102,40 @@ def _lane_context_static(lane_start: torch.Tensor, lane_end: torch.Tensor, lane_
     vec = e - s
     length = torch.linalg.vector_norm(vec, dim=-1)
     cs = torch.cumsum(length.double(), 0)
-    to_end = (cs[last] - cs).float() + length
+    to_end = (cs[last] - cs).float() + length  # this segment and the rest of its chain
     v_end = vec[last]
     norm = (length * length[last]).clamp_min(1e-6)
     cos = (vec * v_end).sum(-1) / norm
     sin = (vec[:, 0] * v_end[:, 1] - vec[:, 1] * v_end[:, 0]) / norm
-    # successors: the chains of the scene (at their first segment) whose start is this chain's end
-    ok = (head & m)[:, None]
-    start_pt = torch.where(ok, s, torch.full_like(s, -1e9)).reshape(lane_start.shape)
-    end_pt = torch.where(ok, e[last], torch.full_like(e, 1e9)).reshape(lane_start.shape)
-    turn = nn.functional.one_hot(attr[:, 2].clamp(0, 2), 3).float() * ok
-    gap = end_pt[:, :, None, :] - start_pt[:, None, :, :]
-    joins = (gap * gap).sum(-1) <= _JOIN_TOL ** 2  # [B, L(end), L(start)]
-    leads = (joins.float() @ turn.reshape(end_pt.shape[0], end_pt.shape[1], 3)).clamp_max(1.0).reshape(-1, 3)
+    # successors: the chains of the scene whose first point is this chain's last point, each chain
+    # stored at its first segment; per segment its chain's flags (leads[first])
+    ok = head & m
+    turn = nn.functional.one_hot(attr[:, 2].clamp(0, 2), 3).float()
+    if dense:
+        okc = ok[:, None]
+        start_pt = torch.where(okc, s, torch.full_like(s, -1e9)).reshape(lane_start.shape)
+        end_pt = torch.where(okc, e[last], torch.full_like(e, 1e9)).reshape(lane_start.shape)
+        gap = end_pt[:, :, None, :] - start_pt[:, None, :, :]
+        joins = (gap * gap).sum(-1) <= _JOIN_TOL ** 2  # [B, L(end), L(start)]
+        table = (turn * okc).reshape(end_pt.shape[0], end_pt.shape[1], 3)
+        leads = (joins.float() @ table).clamp_max(1.0).reshape(-1, 3)
+    else:
+        b, nl = lane_mask.shape
+        heads = ok.nonzero().flatten()
+        scene = heads // max(nl, 1)
+        local = (ok.view(b, nl).long().cumsum(1) - 1).reshape(-1)[heads]  # rank of the chain in its scene
+        r = int(local.max()) + 1 if heads.numel() else 0
+        start_pt = s.new_full((b, r, 2), -1e9)
+        end_pt = s.new_full((b, r, 2), 1e9)
+        table = s.new_zeros(b, r, 3)
+        start_pt[scene, local], end_pt[scene, local], table[scene, local] = s[heads], e[last[heads]], turn[heads]
+        # exact differences: cdist's default switches to |a|^2 + |b|^2 - 2ab beyond 25 points, whose
+        # float32 rounding at scene coordinates of ~100 m is several cm and missed ~5% of the joins
+        joins = torch.cdist(end_pt, start_pt, compute_mode="donot_use_mm_for_euclid_dist") <= _JOIN_TOL
+        leads = s.new_zeros(s.shape[0], 3)
+        leads[heads] = (joins.float() @ table).clamp_max(1.0)[scene, local]  # [B, R(end), 3] at the heads
     out = torch.cat([torch.log1p(to_end / scale)[:, None], cos[:, None], sin[:, None], leads[first]], -1)
-    return out.reshape(lane_mask.shape[0], lane_mask.shape[1], -1).to(lane_start.dtype)
+    return out.reshape(lane_mask.shape[0], lane_mask.shape[1], len(CONTEXT_FEATURES)).to(lane_start.dtype)
 
 
 @dataclass(eq=False)

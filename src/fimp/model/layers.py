@@ -472,7 +472,7 @@ class PairAttentionBlock(nn.Module):
         if self._absorb_listed(r, k, rel_h.shape[0]):
             msg = self._listed_absorbed(q, kv_src, rel_h, partners, heads)
         elif not torch.is_grad_enabled() and not torch.jit.is_tracing():
-            msg = self._listed_bags(q, kv_src, F.linear(rel_h, *self._rel_kv()), partners, heads)
+            msg = self._listed_bags(q, kv_src, F.linear(rel_h, *self._rel_kv()), partners)
         else:
             kv_rel = F.linear(rel_h, *self._rel_kv())  # [P, 2C]
             if partners.pair_of is not None:
@@ -490,7 +490,7 @@ class PairAttentionBlock(nn.Module):
         return torch.where(partners.has[:, None], y, x)
 
     def _listed_bags(
-        self, q: torch.Tensor, kv_src: torch.Tensor, kv_rel: torch.Tensor, partners: PartnerList, heads: torch.Tensor
+        self, q: torch.Tensor, kv_src: torch.Tensor, kv_rel: torch.Tensor, partners: PartnerList
     ) -> torch.Tensor:
         """Listed attention message [R, C] without autograd, the per-slot sums done by ``embedding_bag``.
 
