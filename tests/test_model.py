@@ -799,6 +799,11 @@ def test_embedding_bag_listed_future_interaction_equals_per_pair_keys(agents, mo
         per_pair = block(x, rel, **kw)
     _close(bags, per_pair, atol=1e-5)
     assert not torch.allclose(bags, x)  # the block did change the rows
+    block.bag_rows = 7  # several blocks of rows and a remainder: the same rows
+    with torch.no_grad():
+        blocked = block(x, rel, **kw)
+    assert x.shape[0] > 2 * block.bag_rows
+    _close(blocked, bags, atol=1e-6)
 
 
 def test_absorbed_lists_only_without_autograd_and_where_pairs_are_shared_by_few_rows():

@@ -349,6 +349,7 @@ class PairAttentionBlock(nn.Module):
         super().__init__()
         self.heads = heads
         self.fast = False
+        self.bag_rows = 1024  # rows per block of _listed_bags (temporaries ~5 MB at C = 128, k = 10)
         self.norm_q = nn.LayerNorm(dim)
         self.q = nn.Linear(dim, dim)
         self.src = MLP(dim, dim)
@@ -499,21 +500,30 @@ class PairAttentionBlock(nn.Module):
         rows (per-row term of j, per-pair term of (i, j)) of the stacked key table, and the
         message of (row r, head h) is one bag of the 2k value rows of head h weighted by the
         attention, so the gathered values are never stored (their product with the weights and
-        the sum over slots happen inside the bag). Index tables are built once per list.
+        the sum over slots happen inside the bag). Index tables are built once per list; rows run
+        in blocks of :attr:`bag_rows`.
         """
         r, c = q.shape
         h, d = self.heads, c // self.heads
         k = partners.valid.shape[1]
         key_bags, val_bags = partners.bags(kv_src.shape[0], h)
-        keys = F.embedding_bag(key_bags, torch.cat([kv_src[:, :c], kv_rel[:, :c]]), mode="sum")  # [R * k, C]
-        logits = (keys.view(r, k, c) * q[:, None, :]).view(r, k, h, d).sum(-1) * (1.0 / math.sqrt(d))  # [R, k, h]
-        if partners.bias is not None:
-            logits = logits + partners.bias[..., None]
-        att = torch.softmax(logits.masked_fill(~partners.keep[..., None], float("-inf")), dim=1)  # [R, k, h]
-        # weight of slot s for both of its rows (per-row and per-pair value), bag order (r, h, s, term)
-        w = att.transpose(1, 2)[..., None].expand(r, h, k, 2).reshape(r * h, 2 * k)
+        keys_table = torch.cat([kv_src[:, :c], kv_rel[:, :c]])
         vals = torch.cat([kv_src[:, c:], kv_rel[:, c:]]).view(-1, d)  # row (table row, head)
-        return F.embedding_bag(val_bags, vals, per_sample_weights=w, mode="sum").view(r, c)
+        # blocks of rows: every temporary stays a few MB (cache-resident, and below glibc's 32 MB
+        # mmap threshold, past which each one is page-faulted afresh); rows are independent
+        out = []
+        for r0 in range(0, r, self.bag_rows):
+            r1 = min(r0 + self.bag_rows, r)
+            n = r1 - r0
+            keys = F.embedding_bag(key_bags[r0 * k:r1 * k], keys_table, mode="sum")  # [n * k, C]
+            logits = (keys.view(n, k, c) * q[r0:r1, None, :]).view(n, k, h, d).sum(-1) * (1.0 / math.sqrt(d))
+            if partners.bias is not None:
+                logits = logits + partners.bias[r0:r1, :, None]
+            att = torch.softmax(logits.masked_fill(~partners.keep[r0:r1, :, None], float("-inf")), dim=1)  # [n, k, h]
+            # weight of slot s for both of its rows (per-row and per-pair value), bag order (r, h, s, term)
+            w = att.transpose(1, 2)[..., None].expand(n, h, k, 2).reshape(n * h, 2 * k)
+            out.append(F.embedding_bag(val_bags[r0 * h:r1 * h], vals, per_sample_weights=w, mode="sum").view(n, c))
+        return out[0] if len(out) == 1 else torch.cat(out)
 
     def _absorb_listed(self, rows: int, k: int, pairs: int) -> bool:
         """Listed attention with absorbed per-pair projections (True) or per-pair K/V (False).
