@@ -446,3 +446,47 @@ def test_init_weights_starts_from_a_checkpoint_with_a_fresh_schedule(tmp_path, c
                         "model.lane_context=true"))
     with pytest.raises(TrainError, match="init_weights.*does not exist"):
         fit(tiny_config(caches[0], None, tmp_path / "e", f"trainer.init_weights={tmp_path / 'none.ckpt'}"))
+
+
+def test_cpu_training_tunes_malloc_unless_switched_off(tmp_path, caches, monkeypatch):
+    """On the CPU `fimp train` raises glibc's malloc thresholds once (trainer.malloc_tune, default
+    on) and records it in train_summary.json; malloc_tune=false leaves the allocator alone."""
+    import fimp.train.runner as runner
+
+    calls = []
+    monkeypatch.setattr(runner, "tune_glibc_malloc", lambda: calls.append(1) or True)
+    on = runner.fit(tiny_config(caches[0], None, tmp_path / "on", "trainer.max_epochs=1"))
+    assert calls == [1] and on["malloc_tuned"] is True
+    off = runner.fit(tiny_config(caches[0], None, tmp_path / "off", "trainer.max_epochs=1", "trainer.malloc_tune=false"))
+    assert calls == [1] and off["malloc_tuned"] is False
+    assert not runner._on_cpu({"accelerator": "gpu"}) and runner._on_cpu({"accelerator": "cpu"})
+
+
+def test_tuned_malloc_reuses_large_blocks_instead_of_page_faulting_them_again():
+    """The effect itself, in a fresh process (the setting is process-wide): after tuning, a freed
+    64 MB tensor's memory is reused, so writing a new one of that size costs (almost) no page
+    faults; with glibc's defaults every such tensor is a fresh mmap, faulted page by page."""
+    import subprocess
+    import sys
+
+    code = (
+        "import resource, sys, torch\n"
+        "from fimp._malloc import tune_glibc_malloc\n"
+        "tuned = sys.argv[1] == '1' and tune_glibc_malloc()\n"
+        "def faults():\n"
+        "    x = torch.empty(16 * 2**20); x.fill_(1.0); return x\n"
+        "del_ = faults(); del del_\n"
+        "f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
+        "y = faults()\n"
+        "print(int(tuned), resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)\n"
+    )
+    out = {}
+    for arg in ("0", "1"):
+        res = subprocess.run([sys.executable, "-c", code, arg], capture_output=True, text=True, check=True)
+        tuned, faults = map(int, res.stdout.split())
+        out[arg] = (tuned, faults)
+    if out["1"][0] == 0:
+        pytest.skip("not glibc: mallopt is unavailable")
+    pages = 64 * 2**20 // 4096
+    assert out["0"][1] > pages // 2  # default: the 64 MB block is mapped (and faulted) again
+    assert out["1"][1] < pages // 20  # tuned: the freed block is reused

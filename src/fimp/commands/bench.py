@@ -20,29 +20,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+from fimp._malloc import tune_glibc_malloc  # re-exported: benchmarks import it from here
+
 __all__ = ["register", "run_benchmark", "machine_description", "tune_glibc_malloc"]
-
-
-def tune_glibc_malloc() -> bool:
-    """Keep freed large blocks in the process instead of returning them to the OS (glibc only).
-
-    By default glibc serves every allocation above 32 MB with a fresh ``mmap`` and unmaps it on
-    free, so a CPU training step page-faults (and the kernel zeroes) every large activation
-    again on each step. Raising ``M_MMAP_THRESHOLD`` / ``M_TRIM_THRESHOLD`` removes most of
-    that system time (a paper-preset batch-16 step: 7.4 -> 6.1 s CPU in one test; in the
-    recorded sweep the batch-32 CPU times with and without it were within noise). It is what
-    tcmalloc or jemalloc would give. Returns True when applied.
-    """
-    import ctypes
-    import ctypes.util
-
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        m_trim_threshold, m_mmap_threshold = -1, -3
-        ok = libc.mallopt(m_mmap_threshold, 1 << 30) == 1
-        return bool(ok and libc.mallopt(m_trim_threshold, 1 << 34) == 1)
-    except (OSError, AttributeError):
-        return False
 
 
 def cpu_model() -> str:

@@ -51,6 +51,10 @@ def run(args: argparse.Namespace) -> int:
     check_output_file(args.json, "--json")
     check_output_file(args.markdown, "--markdown")
     predictor = load_predictor(args.ckpt, args.device)
+    if str(args.device).startswith("cpu"):
+        from fimp._malloc import tune_glibc_malloc
+
+        tune_glibc_malloc()  # batches of 32 scenes: keep their large activations mapped between batches
     try:
         result = evaluate(predictor, args.data, limit=args.limit, batch_size=args.batch_size,
                           num_workers=args.workers, checkpoint=str(args.ckpt), sampled_cv=args.sampled_cv)

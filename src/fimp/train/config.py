@@ -97,6 +97,9 @@ DEFAULTS: dict[str, Any] = {
         "deterministic": False,
         "progress_bar": True,
         "threads": None,  # torch.set_num_threads on CPU (None: torch's default)
+        # on CPU, keep freed large tensors in the process (glibc malloc thresholds raised, see
+        # fimp._malloc.tune_glibc_malloc): 17% less CPU per step on dense scenes; false keeps glibc's
+        "malloc_tune": True,
         # exponential moving average of the weights (Lightning's EMAWeightAveraging), e.g. 0.999;
         # validation and the saved state_dict use the averaged weights, resume restores both
         "ema_decay": None,

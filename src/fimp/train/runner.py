@@ -25,6 +25,7 @@ from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
+from fimp._malloc import tune_glibc_malloc
 from fimp.train.config import dump_config
 
 __all__ = ["TrainError", "fit", "init_weights", "make_datamodule"]
@@ -163,6 +164,18 @@ def _cpu_clock() -> Any:
     return CpuClock()
 
 
+def _on_cpu(tr: dict) -> bool:
+    """The run trains on the CPU (``accelerator: cpu``, or ``auto`` without a CUDA device)."""
+    acc = str(tr.get("accelerator", "auto")).lower()
+    if acc == "cpu":
+        return True
+    if acc != "auto":
+        return False
+    import torch
+
+    return not torch.cuda.is_available()
+
+
 def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) -> dict:
     """Train according to ``cfg`` (see :mod:`fimp.train.config`); returns the run summary.
 
@@ -201,6 +214,7 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
         raise TrainError(f"trainer.ema_decay must be a number in (0, 1) (e.g. 0.999) or null, got {ema!r}")
     if tr.get("threads"):
         torch.set_num_threads(int(tr["threads"]))
+    malloc_tuned = bool(tr.get("malloc_tune", True)) and _on_cpu(tr) and tune_glibc_malloc()
     L.seed_everything(int(cfg["seed"]), workers=True, verbose=False)
 
     dm = make_datamodule(cfg)
@@ -320,6 +334,7 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
         # all chunks of a resumed run (restored from the checkpoint), this process's threads included
         "cpu_time_s": round(clock.total_s(), 2),
         "num_parameters": int(sum(p.numel() for p in module.model.parameters())),
+        "malloc_tuned": malloc_tuned,
         "is_global_zero": bool(trainer.is_global_zero),
     }
     if trainer.is_global_zero:
