@@ -463,30 +463,34 @@ def test_cpu_training_tunes_malloc_unless_switched_off(tmp_path, caches, monkeyp
 
 
 def test_tuned_malloc_reuses_large_blocks_instead_of_page_faulting_them_again():
-    """The effect itself, in a fresh process (the setting is process-wide): after tuning, a freed
-    64 MB tensor's memory is reused, so writing a new one of that size costs (almost) no page
-    faults; with glibc's defaults every such tensor is a fresh mmap, faulted page by page."""
+    """The effect itself, in fresh processes (the setting is process-wide): after tuning, a freed
+    64 MB block is reused, so writing a new one costs no page faults; with glibc's defaults every
+    such block is a fresh mmap, faulted page by page. (The 2^34 trim threshold of before wrapped
+    to 0 in mallopt's C int and re-faulted every block as well.)"""
     import subprocess
     import sys
 
     code = (
-        "import resource, sys, torch\n"
+        "import ctypes, resource, sys\n"
         "from fimp._malloc import tune_glibc_malloc\n"
         "tuned = sys.argv[1] == '1' and tune_glibc_malloc()\n"
-        "def faults():\n"
-        "    x = torch.empty(16 * 2**20); x.fill_(1.0); return x\n"
-        "del_ = faults(); del del_\n"
-        "f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
-        "y = faults()\n"
-        "print(int(tuned), resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)\n"
+        "libc = ctypes.CDLL('libc.so.6')\n"
+        "libc.malloc.restype = ctypes.c_void_p; libc.malloc.argtypes = [ctypes.c_size_t]\n"
+        "libc.free.argtypes = [ctypes.c_void_p]\n"
+        "libc.memset.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_size_t]\n"
+        "faults = []\n"
+        "for _ in range(4):\n"
+        "    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
+        "    p = libc.malloc(64 << 20); libc.memset(p, 1, 64 << 20); libc.free(p)\n"
+        "    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)\n"
+        "print(int(tuned), max(faults[1:]))\n"
     )
     out = {}
     for arg in ("0", "1"):
         res = subprocess.run([sys.executable, "-c", code, arg], capture_output=True, text=True, check=True)
-        tuned, faults = map(int, res.stdout.split())
-        out[arg] = (tuned, faults)
+        out[arg] = tuple(map(int, res.stdout.split()))
     if out["1"][0] == 0:
         pytest.skip("not glibc: mallopt is unavailable")
     pages = 64 * 2**20 // 4096
-    assert out["0"][1] > pages // 2  # default: the 64 MB block is mapped (and faulted) again
+    assert out["0"][1] > pages // 2  # default: every 64 MB block is mapped (and faulted) again
     assert out["1"][1] < pages // 20  # tuned: the freed block is reused
