@@ -121,6 +121,14 @@ def test_recipe_overrides_reach_the_config_and_the_budget(abl, tmp_path):
         cli.parse_args(["--set", "optim.lr"])
 
 
+def test_first_seed_selects_the_seed_range():
+    assert cli.seed_list(cli.parse_args([])) == [0, 1]
+    assert cli.seed_list(cli.parse_args(["--seeds", "1", "--first-seed", "1"])) == [1]
+    assert cli.seed_list(cli.parse_args(["--seeds", "3", "--first-seed", "2"])) == [2, 3, 4]
+    with pytest.raises(SystemExit):
+        cli.parse_args(["--first-seed", "-1"])
+
+
 def _args(tmp_path, **kw):
     d = dict(budget_steps=100, budget_minutes=None, config=abl_config(), data=tmp_path / "sim-bench",
              out=tmp_path / "res", test_limit=None)

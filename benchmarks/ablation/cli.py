@@ -161,12 +161,20 @@ def _overrides(text: str) -> str:
     return text
 
 
+def seed_list(args: argparse.Namespace) -> list[int]:
+    """The training seeds of this invocation: ``--first-seed`` .. ``--first-seed + --seeds - 1``."""
+    return list(range(args.first_seed, args.first_seed + args.seeds))
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     """The options (``--help``); bad combinations exit with a one-line usage error."""
     p = argparse.ArgumentParser(prog="benchmarks/ablations.py", description=DESCRIPTION,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tables", default="core", choices=("core", "all"), help="core: constant velocity, no future interaction, nearest 10, full FIMP, FIMP + auxiliary affinity loss; all: every row of Tables I-III (+ the auxiliary-loss row)")
-    p.add_argument("--seeds", type=int, default=2, help="training seeds 0..N-1 per variant (default 2)")
+    p.add_argument("--seeds", type=int, default=2, help="training seeds per variant (default 2): K..K+N-1 with K = --first-seed")
+    p.add_argument("--first-seed", type=int, default=0, metavar="K",
+                   help="first training seed (default 0): --seeds 1 --first-seed 1 adds seed 1 to a study whose seed 0 "
+                        "ran elsewhere or earlier; the report covers the seeds of this range that have results")
     p.add_argument("--data", type=Path, default=DEFAULT_DATA, help="dataset folder with train/ and test/ (fimp data sim --preset bench)")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="results folder (ablations.json and ablations/)")
     p.add_argument("--docs", type=Path, default=DEFAULT_DOCS, help="markdown report to (re)write")
@@ -201,6 +209,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error("--budget-steps must be >= 1")
     if args.seeds < 1 or args.workers < 1 or args.gpus < 1:
         p.error("--seeds, --workers and --gpus must be >= 1")
+    if args.first_seed < 0:
+        p.error("--first-seed must be >= 0")
     if args.accelerator == "gpu" and not args.only_report:
         import torch
 
@@ -229,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
                               "train": res["train"]["wall_s"]}), flush=True)
             return 0
         names = variant_names(args.tables)
-        seeds = list(range(args.seeds))
+        seeds = seed_list(args)
         paths = Paths(args.out)
         run_names = names
         if args.only:
