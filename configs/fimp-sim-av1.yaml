@@ -11,8 +11,15 @@
 #   fimp train --config configs/fimp-sim-av1.yaml
 #
 # Measured on the 2-core development machine (AMD EPYC), 1 thread, beside a second run of the same
-# size: 5 000 steps in 91 minutes, 1.39 CPU-hours. The same recipe with the three lane options on
-# (model.lane_features=scaled model.lane_distance_bias=true model.lane_context=true) was worse on val
+# size: 5 000 steps in 91 minutes, 1.39 CPU-hours.
+# The shipped weights come from a second stage on top of this one (a warm restart, 7 500 more steps,
+# 1.66 CPU-hours, docs/training.md):
+#
+#   fimp pretrained export --ckpt outputs/sim-av1/checkpoints/last.ckpt --out stage1-raw.ckpt --weights raw
+#   fimp train --config configs/fimp-sim-av1.yaml --init stage1-raw.ckpt --seed 1 out=outputs/sim-av1-s2 \
+#       optim.lr=1.0e-3 optim.warmup_steps=100 trainer.max_steps=7500
+#
+# The same recipe with the three lane options on (model.lane_features=scaled model.lane_distance_bias=true model.lane_context=true) was worse on val
 # (docs/training.md, "Wide data, 5 000 steps").
 seed: 0
 out: outputs/sim-av1
