@@ -334,7 +334,7 @@ def main() -> int:
         "with 1 thread; they apply to the 30-agent, 1-thread rows. The development machine is shared",
         "with other jobs, so wall times vary by 20% or more between runs; the CPU-time columns count",
         "only this process's time (closer to what an idle machine gives). 'malloc tuned': glibc",
-        "mmap/trim thresholds raised (fimp.commands.bench.tune_glibc_malloc), which removes the page",
+        "mmap/trim thresholds raised (fimp._malloc.tune_glibc_malloc), which removes the page",
         "faults of re-allocating large activations every training step.",
     ]
     md = args.out / "latency.md"

@@ -65,7 +65,7 @@ def worker(args: argparse.Namespace) -> dict:
     import torch
 
     torch.set_num_threads(args.threads)
-    from fimp.commands.bench import tune_glibc_malloc
+    from fimp._malloc import tune_glibc_malloc
     from fimp.model import FIMP, FIMPConfig
 
     tuned = tune_glibc_malloc()

@@ -20,9 +20,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from fimp._malloc import tune_glibc_malloc  # re-exported: benchmarks import it from here
+from fimp._malloc import tune_glibc_malloc
 
-__all__ = ["register", "run_benchmark", "machine_description", "tune_glibc_malloc"]
+__all__ = ["register", "run_benchmark", "machine_description"]
 
 
 def cpu_model() -> str:
