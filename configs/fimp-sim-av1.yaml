@@ -12,12 +12,18 @@
 #
 # Measured on the 2-core development machine (AMD EPYC), 1 thread, beside a second run of the same
 # size: 5 000 steps in 91 minutes, 1.39 CPU-hours.
-# The shipped weights come from a second stage on top of this one (a warm restart, 7 500 more steps,
+# The shipped weights come from further stages on top of this one (first a warm restart, 7 500 more steps,
 # 1.66 CPU-hours, docs/training.md):
 #
 #   fimp pretrained export --ckpt outputs/sim-av1/checkpoints/last.ckpt --out stage1-raw.ckpt --weights raw
 #   fimp train --config configs/fimp-sim-av1.yaml --init stage1-raw.ckpt --seed 1 out=outputs/sim-av1-s2 \
 #       optim.lr=1.0e-3 optim.warmup_steps=100 trainer.max_steps=7500
+#
+# and a third stage on top of the second (another warm restart from stage 2's EMA weights, the sim-av1
+# shipped before; 5 000 steps, 1.12 CPU-hours, 4.17 CPU-hours in all):
+#
+#   fimp train --config configs/fimp-sim-av1.yaml --init stage2-ema.ckpt --seed 2 out=outputs/sim-av1-s3 \
+#       optim.lr=6.0e-4 optim.warmup_steps=100 trainer.max_steps=5000
 #
 # The same recipe with the three lane options on (model.lane_features=scaled model.lane_distance_bias=true model.lane_context=true) was worse on val
 # (docs/training.md, "Wide data, 5 000 steps").
