@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from fimp.data.features import LANE_ATTR_CARDINALITY, collate, scene_to_features
-from fimp.data.geometry import agent_neighbours, lane_neighbours, lanes_in_agent_frames, relative_poses
+from fimp.data.geometry import agent_neighbours, lane_neighbours, lanes_in_agent_frames, lanes_within, relative_poses
 from fimp.data.scene import AgentTracks, LaneSegments, ObjectType, Scene
 from fimp.data.synthetic import make_synthetic_scene
 
@@ -266,6 +266,45 @@ def test_geometry_helpers_are_relative_and_respect_masks():
     start, vec = lanes_in_agent_frames(b.pos, b.heading, b.lane_start, b.lane_end)
     ln = lane_neighbours(start, vec, b.agent_mask, b.lane_mask, 1e9)
     assert not ln[2].any() and not ln[0, :, 20:].any() and ln[0, :5, :20].all()
+
+
+def test_lanes_within_scene_frame_equals_the_agent_frame_rule():
+    # random segments (some of length 0) around random agent poses: the scene-frame test the model
+    # uses must select exactly the lanes of the agent-frame rule, for a plain and a shifted disc
+    g = torch.Generator().manual_seed(3)
+    pos, heading = torch.rand(2, 7, 2, generator=g) * 80 - 40, torch.rand(2, 7, generator=g) * 6.3 - 3.15
+    ls = torch.rand(2, 300, 2, generator=g) * 120 - 60
+    le = ls + torch.randn(2, 300, 2, generator=g) * 4
+    le[:, :10] = ls[:, :10]
+    start, vec = lanes_in_agent_frames(pos, heading, ls, le)
+    ones, all_lanes = torch.ones(2, 7, dtype=torch.bool), torch.ones(2, 300, dtype=torch.bool)
+    for radius, shift in ((20.0, 0.0), (30.0, 20.0), (5.0, -7.5)):
+        want = lane_neighbours(start, vec, ones, all_lanes, radius, shift)
+        centre = pos + shift * torch.stack([torch.cos(heading), torch.sin(heading)], -1)
+        got = lanes_within(centre, ls, le, radius)
+        assert 0 < int(want.sum()) < want.numel()
+        assert torch.equal(got, want), (radius, shift, int((got != want).sum()))
+
+
+def test_lane_key_sets_are_each_agents_region_lanes_in_index_order():
+    from fimp.model import FIMP, FIMPConfig
+
+    b = collate([scene_to_features(make_synthetic_scene(num_agents=n, num_lanes=l, seed=s))
+                 for n, l, s in ((6, 80, 0), (3, 40, 1))])
+    model = FIMP(FIMPConfig.preset("small", hidden=16, heads=2, lane_radius=15.0, future_lane_radius=20.0,
+                                   future_lane_shift=10.0))
+    bi, hist, fut, union = model.lanes.regions(b)
+    g = model.lanes.gather(b)
+    counts = union.sum(-1)
+    assert g.k == int(counts.max()) and int(counts.min()) < g.k  # some agent's key set is padded
+    index, valid = g.layout(g.lane), g.layout(g.union)
+    for a in range(union.shape[0]):
+        lanes = torch.nonzero(union[a]).flatten()
+        assert torch.equal(index[a, : len(lanes)], lanes) and valid[a, : len(lanes)].all() and not valid[a, len(lanes):].any()
+        torch.testing.assert_close(g.layout(g.history)[a, : len(lanes)], hist[a, lanes])
+        torch.testing.assert_close(g.layout(g.future)[a, : len(lanes)], fut[a, lanes])
+    lanes_set = model.lanes(b)
+    assert lanes_set.keys.shape[:2] == (union.shape[0], g.k) and (lanes_set.keys[~valid] == 0).all()
 
 
 def test_real_av2_scene_frames_and_inverse():

@@ -97,25 +97,22 @@ class GatheredLanes:
 def gather_lanes(encoder: nn.Module, batch: Batch) -> GatheredLanes | None:
     """Which lanes ``encoder`` (a :class:`fimp.model.lanes.LaneEncoder`) gathers for each agent.
 
-    Mirrors ``LaneEncoder.forward`` (eager path): the union of the history and future regions,
-    stable order, cut to the largest count of the batch. Returns None where the encoder returns
-    None (no agent or no lane in the batch).
+    The key sets of ``LaneEncoder.forward`` (:meth:`~fimp.model.lanes.LaneEncoder.gather`): the union
+    of the history and future regions in index order, padded to the largest count of the batch.
+    Returns None where the encoder returns None (no agent or no lane in the batch).
     """
+    g = encoder.gather(batch)
+    if g is None:
+        return None
     bi, slot = batch.agent_mask.nonzero(as_tuple=True)
-    if int(bi.shape[0]) == 0 or batch.lane_mask.shape[1] == 0:
-        return None
-    _, start, vec, hist, fut, union = encoder.regions(batch)
-    a = int(bi.shape[0])
-    k = int(union.sum(-1).max())
-    if k == 0:
-        return None
-    idx = torch.sort(union.to(torch.uint8), dim=-1, descending=True, stable=True).indices[:, :k]
-    rows = torch.arange(a)[:, None]
+    index = g.layout(g.lane)  # [A, K]; empty slots point at lane 0 and are not valid
+    valid = g.layout(g.union)
+    rows = bi[:, None]
+    start, vec = lanes_in_agent_frames(batch.pos[batch.agent_mask][:, None], batch.heading[batch.agent_mask][:, None],
+                                       batch.lane_start[rows, index], batch.lane_end[rows, index])
     return GatheredLanes(
-        index=idx, valid=union[rows, idx],
-        history=None if hist is None else hist[rows, idx], future=None if fut is None else fut[rows, idx],
-        start=start[rows, idx], vec=vec[rows, idx], attr=batch.lane_attr[bi][rows, idx],
-        agent_batch=bi, agent_slot=slot,
+        index=index, valid=valid, history=g.layout(g.history), future=g.layout(g.future),
+        start=start[:, 0], vec=vec[:, 0], attr=batch.lane_attr[rows, index], agent_batch=bi, agent_slot=slot,
     )
 
 

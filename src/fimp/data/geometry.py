@@ -11,7 +11,7 @@ import math
 import torch
 
 __all__ = ["relative_poses", "wrap_angle", "agent_pairs", "agent_neighbours", "lanes_in_agent_frames", "lane_distance",
-           "lane_neighbours"]
+           "lane_neighbours", "lanes_within"]
 
 
 def relative_poses(pos: torch.Tensor, heading: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -99,3 +99,24 @@ def lane_distance(start_i: torch.Tensor, vec_i: torch.Tensor, forward_shift: flo
     u = ((rel * vec_i).sum(-1) / ln2).clamp(0.0, 1.0)
     closest = start_i + u[..., None] * vec_i
     return torch.linalg.vector_norm(closest - q, dim=-1)
+
+
+def lanes_within(points: torch.Tensor, lane_start: torch.Tensor, lane_end: torch.Tensor, radius: float) -> torch.Tensor:
+    """bool [B, N, L]: segment l of scene b lies within ``radius`` of point n (``points`` [B, N, 2]).
+
+    The rule of :func:`lane_neighbours` (distance to the segment's nearest point) computed in the
+    scene frame itself, with ``points`` the agents' positions, or the centres of their shifted
+    regions ``pos + shift * (cos, sin)(heading)``: distances do not depend on the frame, so no
+    [B, N, L, 2] rotated copy of the lanes is built (the model rotates only the lanes it keeps).
+    Squared distances are compared, without a square root.
+    """
+    sx, sy = lane_start[..., 0][:, None, :], lane_start[..., 1][:, None, :]  # [B, 1, L]
+    vx = (lane_end[..., 0] - lane_start[..., 0])[:, None, :]
+    vy = (lane_end[..., 1] - lane_start[..., 1])[:, None, :]
+    inv_len2 = 1.0 / (vx * vx + vy * vy).clamp_min(1e-9)
+    rx = points[..., 0][:, :, None] - sx  # [B, N, L], point - segment start
+    ry = points[..., 1][:, :, None] - sy
+    u = ((rx * vx + ry * vy) * inv_len2).clamp_(0.0, 1.0)
+    dx = rx.sub_(u * vx)  # point - nearest point of the segment (in place: rx, ry are not needed after)
+    dy = ry.sub_(u * vy)
+    return dx.mul_(dx).add_(dy.mul_(dy)) <= radius * radius

@@ -15,11 +15,11 @@ import torch
 from torch import nn
 
 from fimp.data.features import LANE_ATTR_CARDINALITY, Batch
-from fimp.data.geometry import lane_distance, lane_neighbours, lanes_in_agent_frames
+from fimp.data.geometry import lane_distance, lanes_in_agent_frames, lanes_within
 from fimp.model.config import FIMPConfig
 from fimp.model.layers import MLP
 
-__all__ = ["LaneSet", "LaneEncoder", "scaled_lane_features", "lane_context_features", "CONTEXT_FEATURES"]
+__all__ = ["LaneSet", "LaneEncoder", "GatheredIndex", "scaled_lane_features", "lane_context_features", "CONTEXT_FEATURES"]
 
 _LANE_IN = 4 + sum(LANE_ATTR_CARDINALITY)  # start (2), end - start (2), one-hot attributes
 _SCALED_IN = 7 + sum(LANE_ATTR_CARDINALITY)  # scaled_lane_features (7), one-hot attributes
@@ -139,6 +139,40 @@ def _lane_context(lane_start: torch.Tensor, lane_end: torch.Tensor, lane_attr: t
 
 
 @dataclass(eq=False)
+class GatheredIndex:
+    """Which lanes make up every real agent's key set (:meth:`LaneEncoder.gather`), as P entries.
+
+    Attributes:
+        scene: long [A], the scene of every real agent (``batch.agent_mask`` order).
+        agent, lane, slot: long [P], entry p is lane ``lane[p]`` of agent ``agent[p]``'s scene, at
+            position ``slot[p]`` of that agent's key set.
+        agents, k: A, and the key-set size K (the largest count of the batch; a tensor when traced).
+        history, future: bool [P], the entry lies in the history / future region (None when
+            that module is off); union: bool [P], in either (all True unless traced).
+    """
+
+    scene: torch.Tensor
+    agent: torch.Tensor
+    lane: torch.Tensor
+    slot: torch.Tensor
+    agents: int | torch.Tensor
+    k: int | torch.Tensor
+    history: torch.Tensor | None
+    future: torch.Tensor | None
+    union: torch.Tensor
+
+    def layout(self, values: torch.Tensor | None) -> torch.Tensor | None:
+        """Per-entry values [P, ...] -> the padded key sets [A, K, ...] (zeros / False in empty slots)."""
+        if values is None:
+            return None
+        if torch.jit.is_tracing() or values.shape[0] == self.agents * self.k:
+            # every agent has exactly K entries, in slot order (traced; or no agent is short of K)
+            return values.reshape(self.agents, -1, *values.shape[1:])
+        out = values.new_zeros(self.agents, self.k, *values.shape[1:])
+        return out.index_put((self.agent, self.slot), values)
+
+
+@dataclass(eq=False)
 class LaneSet:
     """The lanes every real agent may attend to, gathered per agent and padded to K.
 
@@ -213,63 +247,89 @@ class LaneEncoder(nn.Module):
             parts.append(context)
         return torch.cat(parts, -1)
 
-    def regions(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None,
-                                             torch.Tensor | None, torch.Tensor]:
-        """Every lane of each real agent's scene in that agent's frame, and which lie in its regions.
+    def regions(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None, torch.Tensor]:
+        """Which lanes of each real agent's scene lie in its regions.
 
-        Returns ``(bi, start, vec, history, future, union)``: the scene of every real agent [A],
-        segment start and direction [A, L, 2] in the agent's own frame, bool [A, L] masks of the
-        history and future regions (None for a module that is off) and their union.
-        (:func:`fimp.analysis.mapuse.gather_lanes` reads the same sets.)
+        Returns ``(bi, history, future, union)``: the scene of every real agent [A] and bool [A, L]
+        masks of the history and future regions (None for a module that is off) and their union.
+        Computed in the scene frame (:func:`fimp.data.geometry.lanes_within`); only the lanes an
+        agent keeps are moved into its frame (:meth:`gather`).
         """
         am = batch.agent_mask
         bi = am.nonzero(as_tuple=True)[0]  # scene of every real agent
-        start, vec = lanes_in_agent_frames(
-            batch.pos[am][:, None], batch.heading[am][:, None], batch.lane_start[bi], batch.lane_end[bi]
-        )
-        start, vec = start[:, 0], vec[:, 0]  # [A, L, 2] in every agent's own frame
-        lane_ok = batch.lane_mask[bi]
-        ones = lane_ok.new_ones(lane_ok.shape[0], 1)
 
         def near(region: tuple[float, float] | None) -> torch.Tensor | None:
             if region is None:
                 return None
-            return lane_neighbours(start[:, None], vec[:, None], ones, lane_ok, *region)[:, 0]
+            radius, shift = region
+            centre = batch.pos
+            if shift != 0.0:
+                centre = centre + shift * torch.stack([torch.cos(batch.heading), torch.sin(batch.heading)], -1)
+            return (lanes_within(centre, batch.lane_start, batch.lane_end, radius) & batch.lane_mask[:, None, :])[am]
 
         hist, fut = near(self.history_region), near(self.future_region)
         union = hist if fut is None else fut if hist is None else hist | fut
-        return bi, start, vec, hist, fut, union
+        return bi, hist, fut, union
 
-    def forward(self, batch: Batch) -> LaneSet | None:
-        """The lane sets of the real agents (``batch.agent_mask`` order), or None without lanes."""
-        tracing = torch.jit.is_tracing()  # fimp.export: one traced path for every scene size
+    def gather(self, batch: Batch) -> GatheredIndex | None:
+        """The key set of every real agent: the lanes of its regions' union, in index order.
+
+        Eager: the union's entries packed (no padded slot; the key set is padded to the largest
+        count of the batch only when the embeddings are scattered into it). Traced (``fimp
+        export``): every agent gets K = the largest count slots, its own lanes first (a ``topk``
+        order, as the exporter has no stable sort), the rest masked, so every shape stays dynamic.
+        None when there is no agent, no lane or no lane in any region.
+        """
+        tracing = torch.jit.is_tracing()
         if not tracing and (int(batch.agent_mask.sum()) == 0 or batch.lane_mask.shape[1] == 0):
             return None
-        bi, start, vec, hist, fut, union = self.regions(batch)
+        bi, hist, fut, union = self.regions(batch)
         a = bi.shape[0] if tracing else int(bi.shape[0])
         if tracing:
             # k stays a tensor (dynamic lane count); without any lane one masked lane is gathered,
             # which the attention blocks ignore (queries without keys stay unchanged)
             k = union.sum(-1).max().clamp_min(1)
             nl = union.shape[-1]
-            # the union's lanes first, each group in index order: what the stable sort gives
-            # (the TorchScript-based ONNX exporter has no stable sort)
             rank = union.float() * (nl + 1) - torch.arange(nl, device=union.device, dtype=torch.float32)
-            idx = rank.topk(nl, dim=-1).indices[:, :k]
+            idx = rank.topk(nl, dim=-1).indices[:, :k]  # [A, K]
+            rows = torch.arange(a, device=union.device)[:, None].expand_as(idx)
+            agent, lane = rows.reshape(-1), idx.reshape(-1)
+            slot = torch.arange(k, device=union.device)[None, :].expand_as(idx).reshape(-1)
         else:
-            k = int(union.sum(-1).max())
+            counts = union.sum(-1)
+            k = int(counts.max())
             if k == 0:
                 return None
-            # the lanes of the union first (stable order), cut to the largest count of the batch
-            idx = torch.sort(union.to(torch.uint8), dim=-1, descending=True, stable=True).indices[:, :k]
-        rows = torch.arange(a, device=start.device)[:, None]
-        s_g, v_g = start[rows, idx], vec[rows, idx]
-        # attributes one-hot (and context) for the gathered lanes only (no [A, L, features] tensor)
+            agent, lane = union.nonzero(as_tuple=True)  # row-major: each agent's lanes in index order
+            first = torch.cumsum(counts, 0) - counts  # entry index of every agent's first lane
+            slot = torch.arange(agent.shape[0], device=union.device) - first[agent]
+
+        def pick(mask: torch.Tensor | None) -> torch.Tensor | None:
+            return None if mask is None else mask[agent, lane]
+
+        return GatheredIndex(bi, agent, lane, slot, a, k, pick(hist), pick(fut), pick(union))
+
+    def forward(self, batch: Batch) -> LaneSet | None:
+        """The lane sets of the real agents (``batch.agent_mask`` order), or None without lanes."""
+        g = self.gather(batch)
+        if g is None:
+            return None
+        am = batch.agent_mask
+        scene = g.scene[g.agent]
+        # the kept lanes only, each in its agent's frame: [P, 2] (P entries)
+        s_g, v_g = lanes_in_agent_frames(
+            batch.pos[am][g.agent][:, None], batch.heading[am][g.agent][:, None],
+            batch.lane_start[scene, g.lane][:, None], batch.lane_end[scene, g.lane][:, None],
+        )
+        s_g, v_g = s_g[:, 0, 0], v_g[:, 0, 0]
         context = None
         if self.context:
             ctx = lane_context_features(batch.lane_start, batch.lane_end, batch.lane_attr, batch.lane_mask, self.scale)
-            context = ctx[bi[:, None], idx]
-        feats = self.inputs(s_g, v_g, self.onehot(batch.lane_attr)[bi[:, None], idx], context)
+            context = ctx[scene, g.lane]
+        feats = self.inputs(s_g, v_g, self.onehot(batch.lane_attr[scene, g.lane]), context)
+        # the last Linear of the MLP is folded into each attention's K/V projection on the fast path
+        keys = self.mlp.net[:-1](feats) if self.fast else self.mlp(feats)
+        hist, fut = g.history, g.future
         hist_dist = fut_dist = None
         if self.distance_bias:
             if hist is not None:
@@ -277,9 +337,7 @@ class LaneEncoder(nn.Module):
             if fut is not None:
                 shift = self.future_region[1]
                 fut_dist = hist_dist if shift == 0.0 and hist_dist is not None else lane_distance(s_g, v_g, shift)
-        hist = None if hist is None else hist[rows, idx]
-        fut = None if fut is None else fut[rows, idx]
-        if self.fast:
-            # the last Linear of the MLP is folded into each attention's K/V projection
-            return LaneSet(self.mlp.net[:-1](feats), self.mlp.net[-1], hist, fut, hist_dist, fut_dist)
-        return LaneSet(self.mlp(feats), None, hist, fut, hist_dist, fut_dist)
+        return LaneSet(
+            g.layout(keys), self.mlp.net[-1] if self.fast else None, g.layout(hist), g.layout(fut),
+            g.layout(hist_dist), g.layout(fut_dist),
+        )
