@@ -289,8 +289,8 @@ def test_lanes_within_scene_frame_equals_the_agent_frame_rule():
 def test_lane_key_sets_are_each_agents_region_lanes_in_index_order():
     from fimp.model import FIMP, FIMPConfig
 
-    b = collate([scene_to_features(make_synthetic_scene(num_agents=n, num_lanes=l, seed=s))
-                 for n, l, s in ((6, 80, 0), (3, 40, 1))])
+    b = collate([scene_to_features(make_synthetic_scene(num_agents=n, num_lanes=nl, seed=s))
+                 for n, nl, s in ((6, 80, 0), (3, 40, 1))])
     model = FIMP(FIMPConfig.preset("small", hidden=16, heads=2, lane_radius=15.0, future_lane_radius=20.0,
                                    future_lane_shift=10.0))
     bi, hist, fut, union = model.lanes.regions(b)
