@@ -65,7 +65,10 @@ def worker(args: argparse.Namespace) -> dict:
     import torch
 
     torch.set_num_threads(args.threads)
-    from fimp._malloc import tune_glibc_malloc
+    try:
+        from fimp._malloc import tune_glibc_malloc
+    except ImportError:  # the baseline's code (75cbeaf) kept it in the bench command
+        from fimp.commands.bench import tune_glibc_malloc
     from fimp.model import FIMP, FIMPConfig
 
     tuned = tune_glibc_malloc()
@@ -163,6 +166,17 @@ def _run_worker(src: Path, width: int, threads: int, kind: str, args: argparse.N
     if res.returncode != 0:
         raise SystemExit(f"worker failed ({src}, C={width}, {threads} thr, {kind}):\n{res.stderr[-3000:]}")
     return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def _sim_preset(sim: str | None) -> str:
+    """`` (preset P, seed S)`` of a ``fimp data sim`` cache (its sim-config.json one folder up), or ""."""
+    if not sim:
+        return ""
+    try:
+        cfg = json.loads((Path(sim).parent / "sim-config.json").read_text())
+        return f" (`fimp data sim --preset {cfg['preset']['name']}`, seed {cfg['seed']})"
+    except (OSError, KeyError, ValueError):
+        return ""
 
 
 def _machine() -> str:
@@ -291,8 +305,8 @@ def main(argv: list[str] | None = None) -> int:
         "sim": args.sim,
         "rows": rows,
         "note": "Wall times on a shared machine vary with the other jobs; the CPU-time columns count only the measuring "
-                "process and are the fairer comparison. sim = random batches of the SUMO demo preset (300 scenes generated with `fimp data sim --preset demo "
-                "--scenes 300 --workers 1`); synthetic = 40 agents / 800 lanes per scene.",
+                f"process and are the fairer comparison. sim = random batches of the SUMO scene cache `{args.sim}`"
+                f"{_sim_preset(args.sim)}; synthetic = 40 agents / 800 lanes per scene.",
     }
     _add_breakdown(result, args)
     if args.summary:
