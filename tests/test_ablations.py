@@ -336,8 +336,11 @@ def test_a_job_trains_through_fit_for_exactly_the_budget_and_resumes(abl, tmp_pa
     p = Predictor.from_checkpoint(run / "final.ckpt")
     assert p.meta["model_config"]["future_agent_agent"] is False
     assert 0 < jobs.probe_step_time(cfg, steps=2) < 30  # --budget-minutes: seconds per step of this model
-    again = jobs.train_job(cfg, budget, run)  # a rerun resumes at the budget's end: no further step
-    assert again["resumed"] and again["steps"] == 5
+    again = jobs.train_job(cfg, budget, run)  # finished (train.json): reused, fit is not called again
+    assert again["training_reused"] and again["steps"] == 5 and again["wall_s"] == info["wall_s"]
+    (run / "train.json").unlink()  # killed between the end of fit and train.json: fit resumes at the budget's end
+    again = jobs.train_job(cfg, budget, run)
+    assert again["resumed"] and again["steps"] == 5 and not again.get("training_reused")
     after = torch.load(run / "final.ckpt", map_location="cpu", weights_only=True)["state_dict"]
     assert after.keys() == ck["state_dict"].keys() and all(torch.equal(after[k], ck["state_dict"][k]) for k in after)
 
@@ -381,3 +384,173 @@ def test_round1_results_stay_readable(abl, tmp_path):
     assert new["per_seed"] == old["per_seed"] and new["budget"]["steps"] == 200
     assert new["headline"]["minFDE_6"]["reduction"] == pytest.approx(old["headline"]["minFDE_6"]["reduction"])
     assert "## Headline: full FIMP vs no future interaction" in (tmp_path / "r.md").read_text()
+
+
+# ------------------------------------------------------------------------------ --weights (issue 15, round 2)
+EMA = "trainer.ema_decay=0.999"
+
+
+def test_weights_option_resolves_against_the_recipe(abl, tmp_path):
+    from fimp.pretrained import WEIGHT_CHOICES
+
+    assert set(cli.WEIGHTS) == {*WEIGHT_CHOICES, "select"}
+    base = jobs.base_config(abl_config(), tmp_path / "d")
+    ema = jobs.base_config(abl_config(), tmp_path / "d", [EMA])
+
+    def budget(cfg, *argv):
+        return jobs.make_budget(cli.parse_args(["--data", str(tmp_path / "d"), *argv]), cfg, data_sha="x")
+
+    plain = budget(base)  # no EMA in the recipe: the saved weights are the only ones
+    assert plain["weights"] == "saved" and plain["select"] is None and plain["ema_decay"] is None
+    assert budget(base, "--weights", "select")["weights"] == "saved"
+    sel = budget(ema)  # with an EMA: select by default, on the first 1000 val scenes
+    assert sel["weights"] == "select" and sel["ema_decay"] == 0.999
+    assert sel["select"] == {"split": "val", "scenes": 1000, "metric": "brierFDE_6"}
+    assert budget(ema, "--select-scenes", "50")["select"]["scenes"] == 50
+    assert budget(ema, "--weights", "raw")["weights"] == "raw" and budget(ema, "--weights", "saved")["select"] is None
+    with pytest.raises(common.AblationError, match="--weights raw needs a recipe with trainer.ema_decay"):
+        budget(base, "--weights", "raw")
+    # a budget recorded before --weights evaluated the saved weights: the same key as a recipe without EMA
+    old = {k: v for k, v in plain.items() if k not in ("weights", "select", "ema_decay")}
+    assert jobs.budget_key(old) == jobs.budget_key(plain) and jobs.budget_key(sel) != jobs.budget_key(plain)
+    assert jobs.budget_key(budget(ema, "--weights", "saved")) != jobs.budget_key(sel)
+    with pytest.raises(SystemExit):
+        cli.parse_args(["--select-scenes", "0"])
+    cmd = jobs.job_command(cli.parse_args(["--weights", "raw", "--select-scenes", "50"]), "fimp", 0)
+    assert cmd[cmd.index("--weights") + 1] == "raw" and cmd[cmd.index("--select-scenes") + 1] == "50"
+    assert "--weights" not in jobs.job_command(cli.parse_args([]), "fimp", 0)  # resolved by the job from the recipe
+
+
+def _tiny_data(root: Path, val: bool = True) -> Path:
+    from test_train import make_cache
+
+    make_cache(root / "train", shards=1)
+    make_cache(root / "test", shards=1, base_seed=900, prefix="t")
+    if val:
+        make_cache(root / "val", shards=2, base_seed=500, prefix="v")
+    return root
+
+
+def _tiny_args(tmp_path, data: Path, *extra: str) -> argparse.Namespace:
+    from test_train import TINY_MODEL
+
+    sets = [*TINY_MODEL, "data.batch_size=2", "trainer.log_every_n_steps=1", "trainer.checkpoint_every_n_steps=2"]
+    argv = ["--data", str(data), "--out", str(tmp_path / "out"), "--budget-steps", "3", "--no-pin", "--no-progress"]
+    return cli.parse_args(argv + [x for kv in sets for x in ("--set", kv)] + list(extra))
+
+
+def test_weights_raw_or_select_that_cannot_run_fail_before_any_job(abl, tmp_path, capsys):
+    data = _tiny_data(tmp_path / "d", val=False)
+    out = tmp_path / "out"
+    common_argv = ["--data", str(data), "--out", str(out), "--no-pin", "--budget-steps", "3", "--seeds", "1"]
+    assert cli.main([*common_argv, "--weights", "raw"]) == 2
+    assert "--weights raw needs a recipe with trainer.ema_decay" in capsys.readouterr().err
+    assert cli.main([*common_argv, "--set", EMA]) == 2  # select by default: the data has no val split
+    assert "chooses on the val split" in capsys.readouterr().err
+    assert not (out / "ablations" / "logs").exists() and not (out / "ablations" / "runs").exists()  # no job started
+
+
+def test_select_weights_takes_the_lower_val_brier(abl, tmp_path, monkeypatch):
+    """The choice on hand-set val metrics: the lower brierFDE_6 wins, a tie keeps the saved weights."""
+    val = {}
+
+    def fake(ckpt, data, limit, device="cpu"):
+        return {"models": {"fimp": {**_metrics(1.0, 0.1), "minFDE_1": 2.0, "brierFDE_6": val[Path(ckpt).name]}},
+                "num_scenes": limit}
+
+    monkeypatch.setattr(jobs, "evaluate_checkpoint", fake)
+    cands = {"saved": tmp_path / "s.ckpt", "raw": tmp_path / "r.ckpt"}
+    for i, (s, r, chosen) in enumerate([(2.0, 1.5, "raw"), (1.2, 1.5, "saved"), (1.5, 1.5, "saved")]):
+        val.update({"s.ckpt": s, "r.ckpt": r})
+        sel = jobs.select_weights(cands, tmp_path / "val", 7, "cpu", tmp_path / f"sel{i}.json", {"k": i})
+        assert sel["chosen"] == chosen and sel["scenes"] == 7 and sel["metric"] == "brierFDE_6"
+        assert sel["candidates"]["saved"]["brierFDE_6"] == s and sel["candidates"]["raw"]["brierFDE_6"] == r
+    val.update({"s.ckpt": float("nan")})
+    with pytest.raises(common.AblationError, match="no finite brierFDE_6"):
+        jobs.select_weights(cands, tmp_path / "val", 7, "cpu", tmp_path / "nan.json", {"k": 9})
+
+
+def _spy(monkeypatch) -> list[tuple[str, str, int | None]]:
+    calls: list[tuple[str, str, int | None]] = []
+    real = jobs.evaluate_checkpoint
+
+    def spy(ckpt, data, limit, device="cpu"):
+        calls.append((Path(ckpt).name, Path(data).name, limit))
+        return real(ckpt, data, limit, device)
+
+    monkeypatch.setattr(jobs, "evaluate_checkpoint", spy)
+    return calls
+
+
+def _state(path: Path) -> dict:
+    return torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
+
+
+def test_a_job_with_ema_selects_its_weights_on_val(abl, tmp_path, monkeypatch):
+    """--weights select (the default with an EMA): both final weight sets on the first N val scenes,
+    the lower brierFDE_6 is the only one evaluated on test; a job killed after training does not retrain."""
+    import fimp.train.runner
+    from fimp.predict import Predictor
+
+    data = _tiny_data(tmp_path / "d")
+    args = _tiny_args(tmp_path, data, "--set", "trainer.ema_decay=0.5", "--select-scenes", "5")
+    calls = _spy(monkeypatch)
+    res = jobs.run_job("fimp", 0, args)
+    run = common.Paths(args.out).run_dir("fimp", 0)
+    w = res["weights"]
+    assert w["mode"] == "select" and w["ema_decay"] == 0.5 and res["budget"]["weights"] == "select"
+    sel = w["selection"]
+    assert sel["split"] == "val" and sel["scenes"] == 5 and sel["requested_scenes"] == 5
+    vals = sel["candidates"]
+    assert set(vals) == {"saved", "raw"} and all({"minFDE_6", "minFDE_1", "brierFDE_6", "overlap_rate"} <= set(m)
+                                                  for m in vals.values())
+    assert vals["saved"] != vals["raw"]  # EMA 0.5 after 3 steps: two different models
+    assert w["evaluated"] == sel["chosen"] == min(vals, key=lambda k: vals[k]["brierFDE_6"])
+    # both candidates on the val subset, then only the chosen weights (copied to final.ckpt) on test
+    assert calls == [("final-saved.ckpt", "val", 5), ("final-raw.ckpt", "val", 5), ("final.ckpt", "test", None)]
+    final, chosen = _state(run / "final.ckpt"), _state(run / f"final-{w['evaluated']}.ckpt")
+    assert all(torch.equal(final[k], chosen[k]) for k in chosen)
+    direct = jobs.evaluate_checkpoint(run / f"final-{w['evaluated']}.ckpt", data / "test", None)
+    assert res["metrics"] == common.clean(direct["models"]["fimp"])
+    last = torch.load(run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    raw = _state(run / "final-raw.ckpt")
+    assert all(torch.equal(raw[k], last["current_model_state"][k]) for k in raw)
+    assert Predictor.from_checkpoint(run / "final.ckpt").meta["weights"] == w["evaluated"]
+
+    # the evaluation was killed (no result file), and the candidates swapped: no training, the other choice
+    paths = common.Paths(args.out)
+    paths.result("fimp", 0).unlink()
+    (run / "selection.json").unlink()
+    (run / "final-saved.ckpt").rename(run / "tmp.ckpt")
+    (run / "final-raw.ckpt").rename(run / "final-saved.ckpt")
+    (run / "tmp.ckpt").rename(run / "final-raw.ckpt")
+
+    def no_fit(*a, **k):
+        raise AssertionError("a finished training must not run again")
+
+    monkeypatch.setattr(fimp.train.runner, "fit", no_fit)
+    calls.clear()
+    again = jobs.run_job("fimp", 0, args)
+    other = {"saved": "raw", "raw": "saved"}
+    assert again["train"]["training_reused"] and again["train"]["wall_s"] == res["train"]["wall_s"]
+    sel2 = again["weights"]["selection"]
+    assert sel2["candidates"] == {"saved": vals["raw"], "raw": vals["saved"]}
+    assert again["weights"]["evaluated"] == other[w["evaluated"]]
+    assert again["metrics"] == res["metrics"]  # the same network, now under the other name
+    assert len(calls) == 3 and calls[-1] == ("final.ckpt", "test", None)
+    # killed during the test evaluation: the selection is not made again
+    paths.result("fimp", 0).unlink()
+    calls.clear()
+    assert jobs.run_job("fimp", 0, args)["weights"] == again["weights"] and calls == [("final.ckpt", "test", None)]
+
+
+def test_a_job_without_ema_evaluates_its_saved_weights(abl, tmp_path, monkeypatch):
+    data = _tiny_data(tmp_path / "d", val=False)  # no val split needed: there is nothing to select
+    args = _tiny_args(tmp_path, data)
+    calls = _spy(monkeypatch)
+    res = jobs.run_job("no_future_interaction", 0, args)
+    assert res["weights"] == {"evaluated": "saved", "mode": "saved", "ema_decay": None, "selection": None}
+    assert res["budget"]["weights"] == "saved" and res["budget"]["select"] is None
+    assert calls == [("final.ckpt", "test", None)]
+    run = common.Paths(args.out).run_dir("no_future_interaction", 0)
+    assert not list(run.glob("final-*.ckpt")) and res["train"]["candidates"] == {"saved": "final.ckpt"}

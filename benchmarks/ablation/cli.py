@@ -19,11 +19,27 @@ from .evaluation import (
     latency_ms_b1,
     test_scene_sizes,
 )
-from .jobs import base_config, budget_key, data_info, machine, make_budget, pending_jobs, pin_code, run_job, run_pool
+from .jobs import (
+    SELECT_SCENES,
+    base_config,
+    budget_key,
+    data_info,
+    machine,
+    make_budget,
+    pending_jobs,
+    pin_code,
+    run_job,
+    run_pool,
+    val_split,
+)
 from .report import aggregate, change_text, headline, render_markdown, write_docs
 from .variants import VARIANTS, variant_model_config, variant_names
 
-__all__ = ["parse_args", "finish", "main"]
+__all__ = ["WEIGHTS", "parse_args", "finish", "main"]
+
+#: --weights: fimp.pretrained.WEIGHT_CHOICES (saved, raw) plus the val selection between them
+#: (spelled out here: the options are parsed before the pinned fimp can be imported)
+WEIGHTS = ("saved", "raw", "select")
 
 DESCRIPTION = """Reproduce the paper's ablations (Tables I-III) on the embedded SUMO benchmark.
 
@@ -31,6 +47,7 @@ DESCRIPTION = """Reproduce the paper's ablations (Tables I-III) on the embedded 
     python benchmarks/ablations.py --tables all --seeds 3 --workers 4 # every row of Tables I-III
     python benchmarks/ablations.py --tables all --seeds 5 --budget-steps 20000 --accelerator gpu --workers 4 --gpus 2
     python benchmarks/ablations.py --data data/sim-dense --set optim.lr=1e-3 --budget-steps 3000 --out OUT2
+    python benchmarks/ablations.py --data data/sim-dense --set trainer.ema_decay=0.999 --out OUT3  # raw or EMA, chosen on val
     python benchmarks/ablations.py --tables all --seeds 5 --only-report  # rebuild ablations.json + docs/results.md"""
 
 
@@ -200,6 +217,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--no-analysis", action="store_true", help="skip the top-k analysis and the figures")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--test-limit", type=int, default=None, help="evaluate only the first N test scenes (quick checks)")
+    p.add_argument("--weights", choices=WEIGHTS, default=None,
+                   help="which final weights are evaluated on test (as `fimp pretrained export --weights`): saved (the "
+                        "checkpoint's, i.e. the EMA average with trainer.ema_decay), raw (the optimiser's own, beside "
+                        "the average; needs trainer.ema_decay) or select (the default with trainer.ema_decay: both "
+                        "evaluated on the first --select-scenes val scenes, the one with the lower focal "
+                        "brier-minFDE_6 is evaluated on test); without an EMA the saved weights are the only ones")
+    p.add_argument("--select-scenes", type=int, default=SELECT_SCENES, metavar="N",
+                   help="--weights select: choose on the first N scenes of the data's val split (default 1000)")
     p.add_argument("--no-pin", action="store_true", help="use the installed fimp instead of snapshotting src/fimp")
     p.add_argument("--job", nargs=2, metavar=("VARIANT", "SEED"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -211,6 +236,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error("--seeds, --workers and --gpus must be >= 1")
     if args.first_seed < 0:
         p.error("--first-seed must be >= 0")
+    if args.select_scenes < 1:
+        p.error("--select-scenes must be >= 1")
     if args.accelerator == "gpu" and not args.only_report:
         import torch
 
@@ -230,6 +257,13 @@ def main(argv: list[str] | None = None) -> int:
         if not args.only_report and not _has_data(args.data):
             raise AblationError(f"{args.data} is not a finished scene cache (train/ and test/ with manifest.json); "
                                 f"generate the benchmark first: fimp data sim --preset bench --out {args.data}")
+        budget = None
+        if not args.only_report:  # a bad --weights fails here, before any job starts
+            budget = make_budget(args, base_config(args.config, args.data, args.set))
+            val = val_split(args.data)
+            if budget["weights"] == "select" and not (val / "manifest.json").is_file():
+                raise AblationError(f"--weights select (the default with trainer.ema_decay) chooses on the val split, "
+                                    f"but {val} is not a finished scene cache; pass --weights saved or --weights raw")
         if args.job:
             name, seed = args.job[0], int(args.job[1])
             if name not in VARIANTS or not VARIANTS[name].trained:
@@ -248,8 +282,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise AblationError(f"--only: {', '.join(unknown)} not in --tables {args.tables} ({', '.join(names)})")
             run_names = [n for n in names if n in args.only]
         jobs: list[tuple[str, int]] = []
-        if not args.only_report:
-            budget = make_budget(args, base_config(args.config, args.data, args.set))
+        if budget is not None:
             jobs = pending_jobs(run_names, seeds, paths, budget)
             print(f"{len(jobs)} job(s) to run: {', '.join(f'{n}/s{s}' for n, s in jobs) or 'none'}; budget {budget}", flush=True)
         failed = run_pool(jobs, args, paths.jobs / "logs") if jobs else []

@@ -4,7 +4,15 @@ A job is one (variant, seed): ``fimp.train.runner.fit`` (the ``fimp train`` code
 recipe, the variant's model switch and ``trainer.max_steps`` = the budget, then
 :func:`fimp.evaluate.evaluate` of the final weights on the test split; its result file
 ``OUT/ablations/<variant>-s<seed>.json`` marks it done. A killed job resumes from the run's
-``last.ckpt``.
+``last.ckpt``; one killed after its training (``train.json`` in the run folder) only evaluates.
+
+Which final weights (``--weights``, recorded in the budget): ``saved`` (the checkpoint's
+``state_dict``, the EMA average with ``trainer.ema_decay``), ``raw`` (the optimiser's own weights
+beside the average) or ``select`` (the default with an EMA): both are evaluated on the first
+``--select-scenes`` scenes of the data's val split, the one with the lower focal brier-minFDE_6
+is evaluated on test (the protocol of ``fimp pretrained export --weights``). The run folder holds
+both candidates (``final-saved.ckpt``, ``final-raw.ckpt``) and ``final.ckpt``, a copy of the
+evaluated ones (what the latency and the analysis read).
 """
 
 from __future__ import annotations
@@ -13,6 +21,7 @@ import argparse
 import copy
 import hashlib
 import json
+import math
 import os
 import platform
 import subprocess
@@ -25,8 +34,15 @@ from .common import ENTRY, ROOT, AblationError, Paths, atomic_json, clean
 from .variants import HEADLINE, PRIORITY, VARIANTS
 
 __all__ = ["base_config", "job_config", "make_budget", "budget_key", "data_fingerprint", "load_result",
-           "pending_jobs", "train_job", "run_job", "run_pool", "pin_code", "machine", "data_info",
-           "train_loss_tail"]
+           "pending_jobs", "train_job", "evaluate_checkpoint", "select_weights", "run_job", "run_pool", "pin_code",
+           "machine", "data_info", "train_loss_tail", "recipe_ema", "weights_mode", "val_split",
+           "SELECT_METRIC", "SELECT_KEYS", "SELECT_SCENES"]
+
+#: the val selection (--weights select): the metric it minimises, the metrics recorded per candidate
+SELECT_METRIC = "brierFDE_6"
+SELECT_KEYS = ("minADE_6", "minFDE_6", "MR_6", "brierFDE_6", "minFDE_1", "all_minFDE_6", "overlap_rate")
+#: default --select-scenes: the first N scenes of the val split (the shipping protocol's 1 000)
+SELECT_SCENES = 1000
 
 
 # ------------------------------------------------------------------------------ configs
@@ -76,10 +92,36 @@ def data_fingerprint(data: Path) -> str:
     return h.hexdigest()[:12]
 
 
+def recipe_ema(cfg: dict) -> float | None:
+    """The recipe's ``trainer.ema_decay`` (None without weight averaging; 0 means none, as in ``fit``)."""
+    ema = (cfg.get("trainer") or {}).get("ema_decay")
+    if isinstance(ema, bool) or not isinstance(ema, int | float) or ema == 0:
+        return None
+    return float(ema)
+
+
+def weights_mode(args: argparse.Namespace, base: dict) -> str:
+    """``--weights`` resolved against the recipe: ``select`` by default with ``trainer.ema_decay``,
+    ``saved`` (the only weights there are) without it; ``raw`` without an EMA is refused."""
+    asked = getattr(args, "weights", None)
+    if recipe_ema(base) is None:
+        if asked == "raw":
+            raise AblationError("--weights raw needs a recipe with trainer.ema_decay (the raw weights are kept beside "
+                                "the moving average); this recipe has none, so its runs have only their saved weights: "
+                                "drop --weights, or add --set trainer.ema_decay=0.999")
+        return "saved"  # a selection between one candidate: the saved weights
+    return asked or "select"
+
+
 def make_budget(args: argparse.Namespace, base: dict, data_sha: str | None = None) -> dict:
-    """The shared training budget (recorded in every result file and in ablations.json).
+    """The shared training budget (recorded in every result file and in ablations.json), with the
+    weights evaluated on test (``weights``: saved / raw / select; ``select``: the val subset the
+    choice is made on).
 
     ``data_sha`` replaces the fingerprint of ``args.data`` (a report rebuilt without the data).
+
+    Raises:
+        AblationError: ``--weights raw`` on a recipe without ``trainer.ema_decay``.
     """
     if args.budget_minutes is not None:
         mode = {"mode": "minutes", "minutes": float(args.budget_minutes), "steps": None}
@@ -87,6 +129,7 @@ def make_budget(args: argparse.Namespace, base: dict, data_sha: str | None = Non
         mode = {"mode": "steps", "steps": int(args.budget_steps), "minutes": None}
     config = Path(args.config).resolve()
     overrides = list(getattr(args, "set", None) or [])
+    weights = weights_mode(args, base)
     return {
         **mode,
         "batch_size": int(base["data"]["batch_size"]),
@@ -101,6 +144,11 @@ def make_budget(args: argparse.Namespace, base: dict, data_sha: str | None = Non
         "test_limit": args.test_limit,
         # where the jobs train; not part of budget_key (the same budget on a GPU is the same experiment)
         "accelerator": getattr(args, "accelerator", "cpu"),
+        # which final weights are evaluated on test (fimp pretrained export --weights, plus the val selection)
+        "ema_decay": recipe_ema(base),
+        "weights": weights,
+        "select": ({"split": "val", "scenes": int(getattr(args, "select_scenes", None) or SELECT_SCENES),
+                    "metric": SELECT_METRIC} if weights == "select" else None),
     }
 
 
@@ -108,8 +156,10 @@ _KEY = ("mode", "steps", "minutes", "batch_size", "config_sha", "overrides", "da
 
 
 def budget_key(budget: dict) -> dict:
-    """The part of the budget that must agree for results to be comparable."""
-    return {k: budget.get(k) for k in _KEY}
+    """The part of the budget that must agree for results to be comparable (a budget recorded
+    before ``--weights`` existed evaluated the saved weights, without a selection)."""
+    return {**{k: budget.get(k) for k in _KEY}, "weights": budget.get("weights") or "saved",
+            "select": budget.get("select")}
 
 
 def machine() -> str:
@@ -226,11 +276,22 @@ def probe_step_time(cfg: dict, steps: int = 10) -> float:
     return float(times[len(times) // 2])
 
 
-def _weights_only(src: Path, dst: Path) -> int:
-    """Copy a Lightning checkpoint without optimiser / scheduler / callback state; returns its step."""
+def _weights_only(src: Path, dst: Path, weights: str = "saved") -> int:
+    """Copy a Lightning checkpoint without optimiser / scheduler / callback state; returns its step.
+
+    ``weights``: ``saved`` keeps its ``state_dict`` (the EMA average with ``trainer.ema_decay``);
+    ``raw`` puts the optimiser's own weights (``current_model_state``) in its place, as
+    ``fimp pretrained export --weights raw`` does.
+    """
     import torch
 
     ck = torch.load(src, map_location="cpu", weights_only=True)
+    if weights == "raw":
+        if not isinstance(ck.get("current_model_state"), dict):
+            raise AblationError(f"{src} holds no raw weights beside its saved ones (trained without trainer.ema_decay)")
+        ck["state_dict"] = ck["current_model_state"]
+    if isinstance(ck.get("fimp"), dict):  # the header records which weights these are, as an exported model's does
+        ck["fimp"] = {**ck["fimp"], "weights": weights if "current_model_state" in ck else "saved"}
     # current_model_state: the raw weights next to the EMA average (trainer.ema_decay), only needed to resume
     for key in ("optimizer_states", "lr_schedulers", "callbacks", "MixedPrecision", "loops", "current_model_state",
                 "averaging_state"):
@@ -241,13 +302,46 @@ def _weights_only(src: Path, dst: Path) -> int:
     return int(ck.get("global_step", -1))
 
 
+def _install(src: Path, dst: Path) -> None:
+    """Copy ``src`` to ``dst`` atomically (a killed copy leaves the old file)."""
+    import shutil
+
+    tmp = dst.with_name(dst.name + ".tmp")
+    shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+
+
+def _finished_training(run_dir: Path, budget: dict) -> dict | None:
+    """The train info of a run whose training finished (``train.json``, written after its final
+    weights), or None: a job killed during its evaluation does not train again."""
+    marker = run_dir / "train.json"
+    if not marker.is_file():
+        return None
+    try:
+        info = json.loads(marker.read_text())
+    except json.JSONDecodeError:
+        return None
+    if budget["mode"] == "steps" and info.get("steps") != int(budget["steps"]):
+        return None
+    files = [run_dir / "final.ckpt", *(run_dir / f for f in (info.get("candidates") or {}).values())]
+    if not all(f.is_file() for f in files):
+        return None
+    return {**info, "checkpoint": str(run_dir / "final.ckpt"), "training_reused": True}
+
+
 def train_job(cfg: dict, budget: dict, run_dir: Path) -> dict:
     """Train one variant for the budget's steps with ``fimp.train.runner.fit`` (resuming a killed
-    run), then write its final weights to ``run_dir/final.ckpt``; returns the train info."""
+    run), then write its final weights to ``run_dir/final.ckpt`` (the saved ones) and, when the run
+    averages its weights (``trainer.ema_decay``), both candidates ``final-saved.ckpt`` /
+    ``final-raw.ckpt``; returns the train info (also written to ``run_dir/train.json``, after which
+    a rerun reuses the finished training instead of calling ``fit`` again)."""
     import yaml
 
     from fimp.train.runner import TrainError, fit
 
+    done = _finished_training(run_dir, budget)
+    if done is not None:
+        return done
     t0 = time.time()
     cfg = copy.deepcopy(cfg)
     tr = cfg["trainer"]
@@ -273,11 +367,16 @@ def train_job(cfg: dict, budget: dict, run_dir: Path) -> dict:
         raise AblationError(f"{run_dir.name}: training stopped at step {summary['global_step']} of {steps}; rerun to resume it")
     if _weights_only(last, final) != steps:
         raise AblationError(f"{last} is not the checkpoint of step {steps}; delete {run_dir} to rerun the job")
+    candidates = {"saved": final.name}
+    if recipe_ema(cfg) is not None:  # the raw weights beside the average: both are candidates for the test
+        candidates = {w: f"final-{w}.ckpt" for w in ("saved", "raw")}
+        for w, f in candidates.items():
+            _weights_only(last, run_dir / f, w)
     from fimp.train.module import resolve_model_config
     from fimp.train.runner import make_datamodule
 
     dm = make_datamodule(cfg)
-    return {
+    info = {
         "steps": steps,
         "epochs": round(steps * dm.batch_size / max(1, len(dm.datasets["train"])), 3),
         "wall_s": round(time.time() - t0, 1),
@@ -287,26 +386,91 @@ def train_job(cfg: dict, budget: dict, run_dir: Path) -> dict:
         "params": int(summary["num_parameters"]),
         "model_config": resolve_model_config(cfg["model"], dm.num_history, dm.num_future),
         "checkpoint": str(final),
+        "candidates": candidates,
         **train_loss_tail(run_dir),
     }
+    atomic_json(run_dir / "train.json", clean(info))
+    return info
 
 
-def run_job(name: str, seed: int, args: argparse.Namespace) -> dict:
-    """Train + evaluate one (variant, seed) and write its result file (the ``--job`` entry)."""
+def evaluate_checkpoint(ckpt: Path, data: str | Path, limit: int | None, device: str = "cpu") -> dict:
+    """:func:`fimp.evaluate.evaluate` (``fimp eval``) of one checkpoint on the first ``limit``
+    scenes of a split: the one evaluation path of a job (the test split and the val selection)."""
     from fimp.evaluate import evaluate
     from fimp.predict import Predictor
 
+    predictor = Predictor.from_checkpoint(ckpt, device=device)
+    return evaluate(predictor, data, limit=limit, batch_size=32, progress=False, checkpoint=str(ckpt))
+
+
+def select_weights(candidates: dict[str, Path], val: Path, scenes: int, device: str, cache: Path,
+                   key: dict) -> dict:
+    """The val selection of ``--weights select``: every candidate (``saved``, ``raw``) evaluated on
+    the first ``scenes`` scenes of ``val``; ``chosen`` is the one with the lower focal
+    brier-minFDE_6 (:data:`SELECT_METRIC`; a tie keeps the saved weights). Cached in ``cache``
+    under ``key``, so a job killed during its test evaluation does not select again."""
+    from .evaluation import cached
+
+    def make() -> dict:
+        t0 = time.time()
+        metrics, n = {}, 0
+        for w, ck in candidates.items():
+            ev = evaluate_checkpoint(ck, val, scenes, device)
+            metrics[w] = {k: ev["models"]["fimp"].get(k) for k in SELECT_KEYS}
+            n = ev["num_scenes"]
+        score = {w: m.get(SELECT_METRIC) for w, m in metrics.items()}
+        bad = [w for w, v in score.items() if not isinstance(v, int | float) or not math.isfinite(v)]
+        if bad:
+            raise AblationError(f"the {', '.join(bad)} weights have no finite {SELECT_METRIC} on {val} "
+                                f"(first {scenes} scenes): nothing to select by")
+        chosen = min(candidates, key=lambda w: score[w])  # the first of equal ones: saved
+        return {"split": "val", "scenes": n, "requested_scenes": int(scenes), "metric": SELECT_METRIC,
+                "chosen": chosen, "candidates": metrics, "eval_s": round(time.time() - t0, 1)}
+
+    return cached(cache, key, make)
+
+
+def val_split(data: Path) -> Path:
+    """The val split of a benchmark dataset (where ``--weights select`` chooses)."""
+    return Path(data) / "val"
+
+
+def run_job(name: str, seed: int, args: argparse.Namespace) -> dict:
+    """Train + evaluate one (variant, seed) and write its result file (the ``--job`` entry).
+
+    After training: the weights of ``budget["weights"]`` (``select``: the val selection of
+    :func:`select_weights`) are copied to ``final.ckpt`` and only they are evaluated on test; the
+    result's ``weights`` record says which, with the selection (both candidates' val metrics).
+    """
     paths = Paths(Path(args.out))
     base = base_config(Path(args.config), Path(args.data), args.set)
     budget = make_budget(args, base)
     run_dir = paths.run_dir(name, seed)
     cfg = job_config(base, name, seed, run_dir, budget.get("steps") or 0)
     info = train_job(cfg, budget, run_dir)
-    t0 = time.time()
     device = "cuda" if budget.get("accelerator") == "gpu" else "cpu"
-    predictor = Predictor.from_checkpoint(info["checkpoint"], device=device)
-    ev = evaluate(predictor, cfg["data"]["test"], limit=args.test_limit, batch_size=32, progress=False,
-                  checkpoint=info["checkpoint"])
+    mode = budget.get("weights") or "saved"
+    candidates = {w: run_dir / f for w, f in (info.get("candidates") or {"saved": "final.ckpt"}).items()}
+    selection = None
+    if mode == "select":
+        sel = budget["select"]
+        if "raw" not in candidates:
+            raise AblationError(f"{run_dir.name}: --weights select, but the run kept no raw weights beside its saved ones")
+        selection = select_weights(candidates, val_split(Path(args.data)), int(sel["scenes"]), device,
+                                   run_dir / "selection.json", {"budget": budget, "steps": info["steps"]})
+        chosen = selection["chosen"]
+        print(f"{run_dir.name}: {selection['metric']} on {selection['scenes']} val scenes "
+              f"{', '.join(f'{w} {m[SELECT_METRIC]:.3f}' for w, m in selection['candidates'].items())}: "
+              f"the {chosen} weights", flush=True)
+    else:
+        chosen = mode
+    if chosen not in candidates:
+        raise AblationError(f"{run_dir.name}: the run has no {chosen} weights (only {', '.join(candidates)})")
+    final = run_dir / "final.ckpt"
+    if candidates[chosen] != final:  # final.ckpt: the weights evaluated on test (latency and analysis read it)
+        _install(candidates[chosen], final)
+    t0 = time.time()
+    ev = evaluate_checkpoint(final, cfg["data"]["test"], args.test_limit, device)
     info["eval_s"] = round(time.time() - t0, 1)
     res = {
         "variant": name,
@@ -316,6 +480,8 @@ def run_job(name: str, seed: int, args: argparse.Namespace) -> dict:
         "num_scenes": ev["num_scenes"],
         "params": info.pop("params"),
         "train": info,
+        # which weights the metrics are of: saved (the EMA average with one) / raw, and the val selection
+        "weights": {"evaluated": chosen, "mode": mode, "ema_decay": budget.get("ema_decay"), "selection": selection},
         "budget": budget,
         "machine": machine(),
         "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
@@ -332,6 +498,9 @@ def job_command(args: argparse.Namespace, name: str, seed: int) -> list[str]:
         cmd += ["--test-limit", str(args.test_limit)]
     cmd += ["--budget-minutes", str(args.budget_minutes)] if args.budget_minutes is not None else ["--budget-steps", str(args.budget_steps)]
     cmd += ["--accelerator", args.accelerator]
+    if getattr(args, "weights", None):
+        cmd += ["--weights", args.weights]
+    cmd += ["--select-scenes", str(getattr(args, "select_scenes", None) or SELECT_SCENES)]
     for item in args.set or []:
         cmd += ["--set", item]
     return cmd + ["--job", name, str(seed)]
