@@ -382,6 +382,10 @@ def test_round1_results_stay_readable(abl, tmp_path):
                      "--data", str(tmp_path / "sim-bench")]) == 0
     new = json.loads((out / "ablations.json").read_text())
     assert new["per_seed"] == old["per_seed"] and new["budget"]["steps"] == 200
+    # made before the driver recorded its weights: reported as the saved weights without a selection
+    assert new["variants"]["fimp"]["weights"] == report.LEGACY_WEIGHTS
+    assert new["weights"]["fimp"]["0"] == {"evaluated": "saved", "mode": None, "ema_decay": None, "selection": None}
+    assert f"| {report.LEGACY_WEIGHTS} |" in (tmp_path / "r.md").read_text()
     assert new["headline"]["minFDE_6"]["reduction"] == pytest.approx(old["headline"]["minFDE_6"]["reduction"])
     assert "## Headline: full FIMP vs no future interaction" in (tmp_path / "r.md").read_text()
 
@@ -554,3 +558,31 @@ def test_a_job_without_ema_evaluates_its_saved_weights(abl, tmp_path, monkeypatc
     assert calls == [("final.ckpt", "test", None)]
     run = common.Paths(args.out).run_dir("no_future_interaction", 0)
     assert not list(run.glob("final-*.ckpt")) and res["train"]["candidates"] == {"saved": "final.ckpt"}
+
+
+def test_report_states_the_weights_of_each_row(abl, tmp_path):
+    args = _tiny_args(tmp_path, tmp_path / "d", "--set", EMA, "--select-scenes", "20")
+    paths = common.Paths(args.out)
+    old = jobs.make_budget(_args(tmp_path), jobs.base_config(abl_config(), tmp_path / "d"))
+    _write_result(abl, paths, "no_future_interaction", 0, old, 1.4, 0.2)  # an old file: no "weights"
+    s = report.aggregate(["no_future_interaction"], [0], paths, old, None, {})
+    assert s["variants"]["no_future_interaction"]["weights"] == report.LEGACY_WEIGHTS
+    md = report.render_markdown({**s, "code": "c"}, None, [])
+    assert f"`no_future_interaction` (1) | {report.LEGACY_WEIGHTS} |" in md and "Weight selection on val" not in md
+
+    budget = jobs.make_budget(args, jobs.base_config(args.config, args.data, args.set), data_sha="x")
+    val = {"saved": {"minFDE_6": 2.7, "minFDE_1": 9.0, "brierFDE_6": 3.4, "overlap_rate": 0.23},
+           "raw": {"minFDE_6": 2.4, "minFDE_1": 8.0, "brierFDE_6": 3.1, "overlap_rate": 0.30}}
+    for seed, chosen in ((0, "raw"), (1, "saved")):
+        _write_result(abl, paths, "fimp", seed, budget, 1.0, 0.1)
+        r = json.loads(paths.result("fimp", seed).read_text())
+        r["weights"] = {"evaluated": chosen, "mode": "select", "ema_decay": 0.999,
+                        "selection": {"split": "val", "scenes": 20, "metric": "brierFDE_6", "chosen": chosen, "candidates": val}}
+        paths.result("fimp", seed).write_text(json.dumps(r))
+    s = report.aggregate(["fimp"], [0, 1], paths, budget, None, {})
+    label = s["variants"]["fimp"]["weights"]
+    assert label == "val-selected: raw (seed 0); val-selected: EMA (seed 1)"
+    assert s["weights"]["fimp"]["1"]["selection"]["candidates"] == val
+    md = report.render_markdown({**s, "code": "c"}, None, [])
+    assert f"`fimp` (2) | {label} |" in md and "first 20 val scenes" in md
+    assert "| `fimp` s0 | 20 | 3.400 / 3.100 | 2.700 / 2.400 | 9.000 / 8.000 | 0.230 / 0.300 | raw |" in md
