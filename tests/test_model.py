@@ -853,3 +853,68 @@ def test_inference_weight_folds_are_refolded_when_weights_change():
     model.load_state_dict(saved)
     _close(_run(model, batch).loc, first, atol=1e-6)
     assert model.history.agent[0].__dict__.get("_folds")  # the fold cache was in use
+
+
+@pytest.mark.parametrize("distance_bias", [False, True])
+@pytest.mark.parametrize("chunk_cost", [0, 10**9])
+def test_chunked_lane_attention_equals_padded(distance_bias, chunk_cost, monkeypatch):
+    """The fast path's agent-lane attention over a region's key chunks (agents of similar lane
+    counts, each chunk padded to its own largest count) computes what the padded [A, K] key sets
+    give, outputs and gradients (keys included), with one chunk per agent count and with one chunk;
+    agents without lanes in a region stay unchanged."""
+    import fimp.model.lanes as lanes_mod
+
+    monkeypatch.setattr(lanes_mod, "CHUNK_COST_SLOTS", chunk_cost)
+    cfg = dataclasses.replace(TINY, lane_distance_bias=distance_bias, lane_radius=15.0)
+    batch = _pad(_batch(_scene(0, agents=6, lanes=60), _scene(1, agents=3, lanes=5), _scene(2, agents=1, lanes=0)))
+    model = _model(cfg).set_fast_path(True)
+    for region, block, q in (("history", model.history.lane[0], 1), ("future", model.future.lane[0], cfg.num_modes)):
+        results = []
+        for chunked in (False, True):
+            torch.manual_seed(0)
+            lanes = model.lanes(batch)
+            x = torch.randn(lanes.index.agents, q, cfg.hidden, requires_grad=True)
+            keys = lanes.packed["keys"]
+            keys.retain_grad()
+            y = block(x, lanes=lanes, region=region) if chunked else block(x, *lanes.region(region))
+            (y * torch.linspace(-1, 1, y.numel()).view(y.shape)).sum().backward()
+            grads = {"x": x.grad, "keys": keys.grad, **{n: p.grad for n, p in block.named_parameters()}}
+            results.append((y.detach(), grads))
+            block.zero_grad(set_to_none=True)
+            model.lanes.zero_grad(set_to_none=True)
+        (y_pad, g_pad), (y_chk, g_chk) = results
+        _close(y_chk, y_pad, atol=1e-5)
+        for name, g in g_pad.items():
+            scale = float(g.abs().max()) + 1e-6
+            assert float((g_chk[name] - g).abs().max()) <= 1e-4 * scale + 1e-7, (region, name)
+        ch = lanes.chunks(region)
+        if chunk_cost == 0:  # one chunk per distinct count
+            assert len(ch.parts) == len(set(torch.bincount(lanes.index.agent[lanes.packed[region]]).tolist()) - {0})
+        no_keys = ~ch.has
+        assert no_keys.any()
+        assert torch.equal(y_chk[no_keys], x[no_keys].detach())
+
+
+def test_chunk_bounds_are_optimal_runs():
+    """chunk_bounds: contiguous runs covering the counts, minimal padded slots + per-run cost
+    (brute force over all splits of short lists)."""
+    import itertools
+
+    from fimp.model.lanes import chunk_bounds
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        counts = sorted(rng.integers(1, 50, size=int(rng.integers(1, 9))).tolist(), reverse=True)
+        n, cost = len(counts), int(rng.integers(0, 60))
+        runs = chunk_bounds(counts, cost)
+        assert runs[0][0] == 0 and runs[-1][1] == n and all(a[1] == b[0] for a, b in zip(runs, runs[1:], strict=False))
+
+        def total(rs, counts=counts, cost=cost):
+            return sum((e - s) * counts[s] + cost for s, e in rs)
+
+        best = min(
+            total(list(zip((0, *cut), (*cut, n), strict=True)))
+            for r in range(n) for cut in itertools.combinations(range(1, n), r)
+        )
+        assert total(runs) == best
+    assert chunk_bounds([], 5) == []

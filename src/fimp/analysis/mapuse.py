@@ -201,14 +201,17 @@ class LaneAttentionRecorder:
             if layers is None:
                 continue
             for i, block in enumerate(layers):
-                self._handles.append(block.register_forward_hook(self._hook(f"{part}/{i}")))
+                self._handles.append(block.register_forward_hook(self._hook(f"{part}/{i}"), with_kwargs=True))
         return self
 
     def _hook(self, name: str):
-        def hook(block: nn.Module, args: tuple, _out: Any) -> None:
-            x, keys, key_mask = args[:3]
-            key_proj = args[3] if len(args) > 3 else None
-            key_dist = args[4] if len(args) > 4 else None
+        def hook(block: nn.Module, args: tuple, kwargs: dict, _out: Any) -> None:
+            if kwargs.get("lanes") is not None:  # called with a LaneSet: its padded layout
+                x = args[0] if args else kwargs["x"]
+                keys, key_mask, key_proj, key_dist = kwargs["lanes"].region(kwargs["region"])
+            else:
+                names = ("x", "keys", "key_mask", "key_proj", "key_dist")
+                x, keys, key_mask, key_proj, key_dist = [*args, *(kwargs.get(k) for k in names[len(args):])][:5]
             with torch.no_grad():
                 self.records[name] = cross_attention_weights(block, x, keys, key_mask, key_proj, key_dist)
             self.masks[name] = key_mask

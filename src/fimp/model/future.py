@@ -121,7 +121,7 @@ class FutureDecoder(nn.Module):
         fm = self.projection(x)  # F^m [A, M, C]
         if hasattr(self, "lane") and lanes is not None:
             for layer in self.lane:
-                fm = layer(fm, lanes.keys, lanes.future, lanes.proj, lanes.future_dist)
+                fm = layer(fm, lanes=lanes, region="future")
         fm_rows = fm.reshape(a * m, c)
         h0 = h[:, None].expand(a, m, c).reshape(a * m, c)
         fz = zone_gru(self.gru1, fm_rows[:, None], h0, z, self.fast)  # F^{m,z} [A*M, Z, C]

@@ -129,7 +129,7 @@ class HistoryEncoder(nn.Module):
         if hasattr(self, "lane") and lanes is not None:
             xq = x[:, None]  # one query per agent
             for layer in self.lane:
-                xq = layer(xq, lanes.keys, lanes.history, lanes.proj, lanes.history_dist)
+                xq = layer(xq, lanes=lanes, region="history")
             x = xq[:, 0]
         if hasattr(self, "agent"):
             neighbours = agent_neighbours(batch.pos, am, self.agent_radius)  # [B, N, N]

@@ -19,7 +19,7 @@ from fimp.data.geometry import lane_distance, lanes_in_agent_frames, lanes_withi
 from fimp.model.config import FIMPConfig
 from fimp.model.layers import MLP
 
-__all__ = ["LaneSet", "LaneEncoder", "GatheredIndex", "scaled_lane_features", "lane_context_features", "CONTEXT_FEATURES"]
+__all__ = ["LaneSet", "KeyChunk", "KeyChunks", "chunk_bounds", "LaneEncoder", "GatheredIndex", "scaled_lane_features", "lane_context_features", "CONTEXT_FEATURES"]
 
 _LANE_IN = 4 + sum(LANE_ATTR_CARDINALITY)  # start (2), end - start (2), one-hot attributes
 _SCALED_IN = 7 + sum(LANE_ATTR_CARDINALITY)  # scaled_lane_features (7), one-hot attributes
@@ -173,10 +173,80 @@ class GatheredIndex:
 
 
 @dataclass(eq=False)
+class KeyChunk:
+    """Key sets of some agents with similar lane counts, padded to the largest count among them.
+
+    Attributes:
+        rows: long [A_c], the agents (rows of the real agents' order).
+        keys: [A_c, K_c, C] their keys (as :attr:`LaneSet.keys`), each agent's own first.
+        mask: bool [A_c, K_c], the slot holds a key (slots past an agent's count repeat its first key).
+        dist: [A_c, K_c] distances for the attention's distance bias, or None.
+    """
+
+    rows: torch.Tensor
+    keys: torch.Tensor
+    mask: torch.Tensor
+    dist: torch.Tensor | None
+
+
+@dataclass(eq=False)
+class KeyChunks:
+    """One region's key sets in :class:`KeyChunk` s (:meth:`LaneSet.chunks`).
+
+    Attributes:
+        parts: the chunks (agents without any key in the region are in none).
+        has: bool [A], the agent has at least one key in the region.
+        inv: long [A], row of every agent in the chunks' rows concatenated (0 for agents without keys).
+    """
+
+    parts: list[KeyChunk]
+    has: torch.Tensor
+    inv: torch.Tensor
+
+
+#: cost of one more chunk in the chunked lane attention, in padded key slots (per-op overhead of
+#: the attention forward and backward; 4096 measured best of 1024 - 16384 on the 1-thread dev CPU at C = 64)
+CHUNK_COST_SLOTS = 4096
+#: the chunk split is chosen among at most this many cut positions (quantiles of the sorted counts)
+_CHUNK_CUTS = 48
+
+
+def chunk_bounds(counts: list[int], overhead: int | None = None) -> list[tuple[int, int]]:
+    """Cut descending ``counts`` into runs [s, e) minimising ``sum (e - s) * counts[s] + overhead * runs``.
+
+    Exact over the cut positions considered (every position for short lists, else ``_CHUNK_CUTS``
+    quantile positions plus every position where the count changes among them): a small dynamic
+    programme. An agent's keys are padded to the largest count of its run.
+    """
+    n = len(counts)
+    if n == 0:
+        return []
+    overhead = CHUNK_COST_SLOTS if overhead is None else overhead
+    if n <= _CHUNK_CUTS:
+        cuts = list(range(n + 1))
+    else:
+        cuts = sorted({round(i * n / _CHUNK_CUTS) for i in range(_CHUNK_CUTS + 1)})
+    best = [0.0] + [float("inf")] * (len(cuts) - 1)
+    prev = [0] * len(cuts)
+    for j in range(1, len(cuts)):
+        e = cuts[j]
+        for i in range(j):
+            s = cuts[i]
+            cost = best[i] + (e - s) * counts[s] + overhead
+            if cost < best[j]:
+                best[j], prev[j] = cost, i
+    out = []
+    j = len(cuts) - 1
+    while j > 0:
+        out.append((cuts[prev[j]], cuts[j]))
+        j = prev[j]
+    return out[::-1]
+
+
 class LaneSet:
     """The lanes every real agent may attend to, gathered per agent and padded to K.
 
-    Attributes:
+    Attributes (the padded layouts are built on first use from the packed entries):
         keys: [A, K, C] the Eq. 7 embeddings L_iw (plain path), or the hidden layer of the lane
             MLP (fast path; its last Linear, ``proj``, is then folded into each attention).
         proj: the lane MLP's last Linear when ``keys`` are hidden features, else None.
@@ -186,14 +256,85 @@ class LaneSet:
         history_dist, future_dist: [A, K] metres from the agent (history) or from the future
             region's centre (future) to each segment, for the attention's distance bias; None
             unless ``lane_distance_bias`` is on (and the module exists).
+
+    :meth:`chunks` gives a region's key sets without the padding to K (the fast path's attention).
     """
 
-    keys: torch.Tensor
-    proj: nn.Linear | None
-    history: torch.Tensor | None
-    future: torch.Tensor | None
-    history_dist: torch.Tensor | None = None
-    future_dist: torch.Tensor | None = None
+    def __init__(self, index: GatheredIndex, keys: torch.Tensor, proj: nn.Linear | None, history: torch.Tensor | None,
+                 future: torch.Tensor | None, history_dist: torch.Tensor | None = None,
+                 future_dist: torch.Tensor | None = None) -> None:
+        """Args: the gather ``index`` and per-entry values [P, ...] (keys, region masks, distances)."""
+        self.index = index
+        self.proj = proj
+        self.packed = {"keys": keys, "history": history, "future": future, "history_dist": history_dist,
+                       "future_dist": future_dist}
+        self._layouts: dict[str, torch.Tensor | None] = {}
+        self._chunks: dict[str, KeyChunks] = {}
+
+    def _layout(self, name: str) -> torch.Tensor | None:
+        if name not in self._layouts:
+            self._layouts[name] = self.index.layout(self.packed[name])
+        return self._layouts[name]
+
+    keys = property(lambda self: self._layout("keys"))
+    history = property(lambda self: self._layout("history"))
+    future = property(lambda self: self._layout("future"))
+    history_dist = property(lambda self: self._layout("history_dist"))
+    future_dist = property(lambda self: self._layout("future_dist"))
+
+    def region(self, name: str) -> tuple[torch.Tensor, torch.Tensor | None, nn.Linear | None, torch.Tensor | None]:
+        """``(keys, mask, proj, dist)`` of region ``name`` ("history" / "future"), padded [A, K]."""
+        return self.keys, self._layout(name), self.proj, self._layout(f"{name}_dist")
+
+    def chunks(self, name: str) -> KeyChunks:
+        """Region ``name``'s key sets in chunks of agents with similar counts (cached).
+
+        The agents with keys in the region, sorted by their count, are cut into runs
+        (:func:`chunk_bounds`) and each run's keys are padded only to its own largest count, so
+        the attention touches about the region's entries instead of A * K slots (about half of
+        those are padding, and the history region holds about half of the future one's lanes).
+        All chunks are gathered from the packed keys by one ``index_select`` (one scatter-add
+        backward). Same keys, masks and distances per agent as the padded layout.
+        """
+        if name in self._chunks:
+            return self._chunks[name]
+        g = self.index
+        a = int(g.agents)
+        region = self.packed[name]
+        dev = g.agent.device
+        ent = region.nonzero().flatten()  # the region's entries, agent-major
+        cnt = torch.bincount(g.agent[ent], minlength=a)
+        first = torch.cumsum(cnt, 0) - cnt
+        order = torch.argsort(cnt, descending=True, stable=True)
+        counts = cnt[order].tolist()
+        n = sum(1 for x in counts if x > 0)
+        bounds = chunk_bounds(counts[:n])
+        rows, pos, masks = [], [], []
+        for s, e in bounds:
+            r = order[s:e]
+            kc = counts[s]
+            slots = torch.arange(kc, device=dev)
+            c = cnt[r][:, None]
+            masks.append(slots[None, :] < c)
+            pos.append((first[r][:, None] + torch.minimum(slots[None, :], c - 1)).reshape(-1))
+            rows.append(r)
+        parts: list[KeyChunk] = []
+        if bounds:
+            at = ent.index_select(0, torch.cat(pos))  # entry of every chunk slot
+            keys = self.packed["keys"].index_select(0, at)
+            dist = self.packed[f"{name}_dist"]
+            dist = None if dist is None else dist.index_select(0, at)
+            o = 0
+            for r, m in zip(rows, masks, strict=True):
+                size = m.numel()
+                parts.append(KeyChunk(r, keys[o:o + size].view(*m.shape, -1), m,
+                                      None if dist is None else dist[o:o + size].view(m.shape)))
+                o += size
+        inv = torch.zeros(a, dtype=torch.long, device=dev)
+        if n:
+            inv[torch.cat(rows)] = torch.arange(n, device=dev)
+        self._chunks[name] = KeyChunks(parts, cnt > 0, inv)
+        return self._chunks[name]
 
 
 class LaneEncoder(nn.Module):
@@ -337,7 +478,4 @@ class LaneEncoder(nn.Module):
             if fut is not None:
                 shift = self.future_region[1]
                 fut_dist = hist_dist if shift == 0.0 and hist_dist is not None else lane_distance(s_g, v_g, shift)
-        return LaneSet(
-            g.layout(keys), self.mlp.net[-1] if self.fast else None, g.layout(hist), g.layout(fut),
-            g.layout(hist_dist), g.layout(fut_dist),
-        )
+        return LaneSet(g, keys, self.mlp.net[-1] if self.fast else None, hist, fut, hist_dist, fut_dist)

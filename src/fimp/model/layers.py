@@ -274,15 +274,25 @@ class CrossAttentionBlock(nn.Module):
         return key_dist[:, None, :] * (slope[:, None] * (-1.0 / self.distance_scale))
 
     def forward(
-        self, x: torch.Tensor, keys: torch.Tensor, key_mask: torch.Tensor, key_proj: nn.Linear | None = None,
-        key_dist: torch.Tensor | None = None,
+        self, x: torch.Tensor, keys: torch.Tensor | None = None, key_mask: torch.Tensor | None = None,
+        key_proj: nn.Linear | None = None, key_dist: torch.Tensor | None = None, *, lanes=None,
+        region: str | None = None,
     ) -> torch.Tensor:
         """Args: x [R, Q, C] queries, keys [R, K, C_k] key inputs, key_mask [R, K].
 
         ``key_proj``: when given, ``keys`` are the hidden layer of the key MLP and ``key_proj``
         its last Linear (the key embedding is ``key_proj(keys)``). ``key_dist`` [R, K]: distance of
         every key, used by the distance bias (ignored without it).
+
+        Or ``lanes`` (a :class:`fimp.model.lanes.LaneSet`) and its ``region`` ("history" /
+        "future") instead of the four: the fast path then attends over the region's key chunks
+        (:meth:`~fimp.model.lanes.LaneSet.chunks`, no padding to the batch's largest key set),
+        the plain path (and a trace) over the padded layout. Same function.
         """
+        if lanes is not None:
+            if self.fast and not torch.jit.is_tracing():
+                return self._chunked(x, lanes.chunks(region), lanes.proj)
+            keys, key_mask, key_proj, key_dist = lanes.region(region)
         r, nq, c = x.shape
         h = self.heads
         has = key_mask.any(-1)  # [R]
@@ -301,6 +311,24 @@ class CrossAttentionBlock(nn.Module):
         y = x + self.drop(self.out(o))
         y = y + self.drop(self.ffn(self.norm2(y)))
         return torch.where(has[:, None, None], y, x)
+
+    def _chunked(self, x: torch.Tensor, chunks, key_proj: nn.Linear | None) -> torch.Tensor:
+        """Fast path over key chunks (:class:`fimp.model.lanes.KeyChunks`): per chunk the
+        attention of :meth:`_absorbed` over its own padded width, the outputs put back in row order."""
+        if not chunks.parts:
+            return x  # no query has a key
+        q = self.q(self.norm_q(x))
+        outs = []
+        for part in chunks.parts:
+            mask = part.mask[:, None, None, :]
+            bias = self.logit_bias(part.dist)
+            if bias is not None:
+                mask = bias[:, :, None, :].masked_fill(~mask, float("-inf"))
+            outs.append(self._absorbed(q.index_select(0, part.rows), part.keys, mask, key_proj))
+        o = (outs[0] if len(outs) == 1 else torch.cat(outs)).index_select(0, chunks.inv)
+        y = x + self.drop(self.out(o))
+        y = y + self.drop(self.ffn(self.norm2(y)))
+        return torch.where(chunks.has[:, None, None], y, x)
 
     def _absorbed(self, q: torch.Tensor, keys: torch.Tensor, mask: torch.Tensor, key_proj: nn.Linear | None) -> torch.Tensor:
         """Fast path: the same attention with the K/V projections absorbed into the queries.
