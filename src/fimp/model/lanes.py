@@ -294,7 +294,7 @@ class LaneSet:
         the attention touches about the region's entries instead of A * K slots (about half of
         those are padding, and the history region holds about half of the future one's lanes).
         All chunks are gathered from the packed keys by one ``index_select`` (one scatter-add
-        backward). Same keys, masks and distances per agent as the padded layout.
+        backward) and split. Same keys, masks and distances per agent as the padded layout.
         """
         if name in self._chunks:
             return self._chunks[name]
@@ -321,15 +321,14 @@ class LaneSet:
         parts: list[KeyChunk] = []
         if bounds:
             at = ent.index_select(0, torch.cat(pos))  # entry of every chunk slot
-            keys = self.packed["keys"].index_select(0, at)
+            sizes = [m.numel() for m in masks]
+            # split (not sliced): the backward joins the chunks' gradients in one cat instead of
+            # one zero-filled copy of the whole gathered tensor per chunk
+            keys = self.packed["keys"].index_select(0, at).split(sizes)
             dist = self.packed[f"{name}_dist"]
-            dist = None if dist is None else dist.index_select(0, at)
-            o = 0
-            for r, m in zip(rows, masks, strict=True):
-                size = m.numel()
-                parts.append(KeyChunk(r, keys[o:o + size].view(*m.shape, -1), m,
-                                      None if dist is None else dist[o:o + size].view(m.shape)))
-                o += size
+            dist = [None] * len(sizes) if dist is None else dist.index_select(0, at).split(sizes)
+            for r, m, kc, dc in zip(rows, masks, keys, dist, strict=True):
+                parts.append(KeyChunk(r, kc.view(*m.shape, -1), m, None if dc is None else dc.view(m.shape)))
         inv = torch.zeros(a, dtype=torch.long, device=dev)
         if n:
             inv[torch.cat(rows)] = torch.arange(n, device=dev)

@@ -504,10 +504,13 @@ class PairAttentionBlock(nn.Module):
             msg = self._listed_bags(q, kv_src, F.linear(rel_h, *self._rel_kv()), partners)
         else:
             kv_rel = F.linear(rel_h, *self._rel_kv())  # [P, 2C]
-            if partners.pair_of is not None:
-                kv_rel = kv_rel.index_select(0, partners.pair_of)
-            kv = kv_src.index_select(0, partners.src_rows) + kv_rel
-            keys, vals = kv.view(r, k, 2 * c).split(c, dim=-1)  # [R, k, C] each
+            # keys and values gathered separately from the small [R, C] / [P, C] tables: no
+            # [R * k, 2C] tensor whose split's backward would copy both gradients into one
+            keys, vals = (
+                (s.index_select(0, partners.src_rows)
+                 + (t if partners.pair_of is None else t.index_select(0, partners.pair_of))).view(r, k, c)
+                for s, t in zip(kv_src.split(c, dim=-1), kv_rel.split(c, dim=-1), strict=True)
+            )  # [R, k, C] each
             # per-head dot products q_h . k_h: channel products summed per head by one [C, h] 0/1 matrix
             logits = ((keys * q[:, None, :]).view(r * k, c) @ heads).view(r, k, h) * (1.0 / math.sqrt(d))
             if partners.bias is not None:
