@@ -497,6 +497,16 @@ def test_zone_gru_equals_nn_gru_on_repeated_inputs():
     _close(got, want, atol=1e-6)
     _close(zone_gru(gru, x, h0, 2, fast=True), want, atol=1e-6)  # the autograd path
     _close(zone_gru(gru, x, h0, 2), want, atol=1e-6)  # the plain path
+    # gradients of the loop (fast, under autograd) and of nn.GRU on the repeated inputs agree
+    g = torch.randn(want.shape)
+    grads = []
+    for fast in (False, True):
+        xi, hi = x.clone().requires_grad_(), h0.clone().requires_grad_()
+        gru.zero_grad(set_to_none=True)
+        (zone_gru(gru, xi, hi, 2, fast=fast) * g).sum().backward()
+        grads.append([xi.grad, hi.grad, *(p.grad for p in gru.parameters())])
+    for a, b in zip(*grads, strict=True):
+        _close(a, b, atol=1e-5)
 
 
 def test_self_attention_paths_agree():

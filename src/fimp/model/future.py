@@ -28,13 +28,20 @@ def zone_gru(gru: nn.GRU, inputs: torch.Tensor, h0: torch.Tensor, repeat: int, f
     """Run a 1-layer GRU over ``inputs`` [R, S, C], each step repeated ``repeat`` times.
 
     Equals ``gru(inputs.repeat_interleave(repeat, 1), h0[None])[0]`` ([R, S * repeat, C]), which
-    is what runs by default. ``fast`` without autograd: the input projection is computed once
-    per distinct input (S instead of S * repeat times) in a plain loop, which is faster on CPU
-    (under autograd ``nn.GRU``'s fused backward is the faster one, so it runs there).
+    is what runs by default. ``fast``: the input projection is computed once per distinct input
+    (S instead of S * repeat times) in a plain loop, which is faster on CPU, with and without
+    autograd (on CPU ``nn.GRU`` is a composite of the same per-step ops under autograd, plus the
+    repeated input projection and its backward: measured at C = 64 on 1 302 rows, GRU_2 fwd + bwd
+    ~145 -> ~97 ms, GRU_1 ~24 -> ~16 ms).
     """
-    if not fast or torch.is_grad_enabled() or gru.num_layers != 1 or gru.bidirectional or not gru.batch_first:
+    if not fast or gru.num_layers != 1 or gru.bidirectional or not gru.batch_first:
         seq = inputs.repeat_interleave(repeat, dim=1) if repeat > 1 else inputs
         return gru(seq, h0[None].contiguous())[0]
+    return _zone_gru_loop(gru, inputs, h0, repeat)
+
+
+def _zone_gru_loop(gru: nn.GRU, inputs: torch.Tensor, h0: torch.Tensor, repeat: int) -> torch.Tensor:
+    """:func:`zone_gru` as a plain loop, the input projection once per distinct input."""
     gi = F.linear(inputs, gru.weight_ih_l0, gru.bias_ih_l0)  # [R, S, 3C]
     w_hh, b_hh = gru.weight_hh_l0, gru.bias_hh_l0
     h = h0
