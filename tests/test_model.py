@@ -525,6 +525,31 @@ def test_self_attention_paths_agree():
     _close(blk(x, None, pos), plain, atol=1e-5)  # matmul path under autograd
 
 
+def test_masked_self_attention_matmul_path_equals_fused_kernel():
+    """Masked self-attention (the motion encoder's): the fast path's batched-matmul attention under
+    autograd gives the plain (fused kernel) outputs and gradients, ``forward`` and ``forward_last``."""
+    from fimp.model.layers import SelfAttentionBlock
+
+    torch.manual_seed(6)
+    blk = SelfAttentionBlock(16, 4, 2, 0.0).eval()
+    x, pos = torch.randn(7, 6, 16), torch.randn(6, 16)
+    mask = torch.rand(7, 6) > 0.5
+    mask[:, -1] = True  # every sequence keeps an attendable key (the token)
+    for last in (False, True):
+        results = []
+        for fast in (False, True):
+            blk.fast = fast
+            blk.zero_grad(set_to_none=True)
+            xi = x.clone().requires_grad_()
+            y = blk.forward_last(xi, mask, pos) if last else blk(xi, mask, pos)
+            (y * torch.linspace(-1, 1, y.numel()).view(y.shape)).sum().backward()
+            results.append((y.detach(), [xi.grad, *(p.grad for p in blk.parameters())]))
+        (y0, g0), (y1, g1) = results
+        _close(y1, y0, atol=1e-5)
+        for a, b in zip(g0, g1, strict=True):
+            _close(b, a, atol=1e-5)
+
+
 def test_fast_dropout_uses_exact_probability():
     """The fast CPU dropout drops with probability p itself (it used p rounded to 1/256: 0.1016)."""
     from fimp.model.layers import Dropout

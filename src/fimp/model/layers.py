@@ -140,6 +140,23 @@ def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tenso
     return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
 
 
+def _bmm_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
+    """:func:`_attend` as batched matmuls with the key mask [R, S_k] as an additive -inf bias.
+
+    q [R, h, S_q, d], k / v [R, h, S_k, d] (contiguous); every row keeps an attendable key. Fast
+    path under autograd for short masked sequences (the motion encoder's steps): its backward is
+    cheaper on CPU than the fused kernel's for heads of 8 channels (measured ~19 -> ~12 ms per layer
+    at C = 64 on 217 agents x 21 steps).
+    """
+    r, h, sq, d = q.shape
+    sk = k.shape[2]
+    bias = torch.zeros(key_mask.shape, dtype=q.dtype, device=q.device).masked_fill_(~key_mask, float("-inf"))
+    bias = bias[:, None, None, :].expand(r, h, sq, sk).reshape(r * h, sq, sk)
+    logits = torch.baddbmm(bias, q.reshape(r * h, sq, d), k.reshape(r * h, sk, d).transpose(1, 2),
+                           alpha=1.0 / math.sqrt(d))
+    return torch.bmm(torch.softmax(logits, dim=-1), v.reshape(r * h, sk, d)).view(r, h, sq, d)
+
+
 def _short_attention(qkv: torch.Tensor, heads: int) -> torch.Tensor:
     """Unmasked multi-head attention over short sequences from a fused projection [R, S, 3C].
 
@@ -181,8 +198,9 @@ class SelfAttentionBlock(nn.Module):
     must keep at least one attendable key (the motion encoder's token always is).
 
     Fast path (``fast``): unmasked attention under autograd uses :func:`_short_attention` (its
-    backward is faster on CPU than the fused kernel's for the Z zones), else one contiguous
-    q/k/v copy for the fused kernel; same function.
+    backward is faster on CPU than the fused kernel's for the Z zones), masked attention under
+    autograd :func:`_bmm_attention`, else one contiguous q/k/v copy for the fused kernel; same
+    function.
     """
 
     def __init__(self, dim: int, heads: int, ffn_ratio: int, dropout: float) -> None:
@@ -207,8 +225,11 @@ class SelfAttentionBlock(nn.Module):
             qkv = self.qkv(self.norm1(x)).reshape(r, n, 3, h, c // h).permute(2, 0, 3, 1, 4)
             if self.fast:
                 qkv = qkv.contiguous()  # the fused kernel is much slower on strided views
-            mask = None if key_mask is None else key_mask[:, None, None, :]
-            o = _merge_heads(_attend(qkv[0], qkv[1], qkv[2], mask))
+            if self.fast and key_mask is not None and torch.is_grad_enabled():
+                o = _merge_heads(_bmm_attention(qkv[0], qkv[1], qkv[2], key_mask))
+            else:
+                mask = None if key_mask is None else key_mask[:, None, None, :]
+                o = _merge_heads(_attend(qkv[0], qkv[1], qkv[2], mask))
         x = x + self.drop(self.out(o))
         return x + self.drop(self.ffn(self.norm2(x)))
 
@@ -227,8 +248,11 @@ class SelfAttentionBlock(nn.Module):
         w, b = self.qkv.weight, self.qkv.bias
         q = F.linear(hx[:, -1:], w[:c], b[:c]).reshape(r, 1, h, c // h).transpose(1, 2)  # [R, h, 1, d]
         kv = F.linear(hx, w[c:], b[c:]).reshape(r, n, 2, h, c // h).permute(2, 0, 3, 1, 4).contiguous()
-        mask = None if key_mask is None else key_mask[:, None, None, :]
-        o = _merge_heads(_attend(q, kv[0], kv[1], mask))  # [R, 1, C]
+        if self.fast and key_mask is not None and torch.is_grad_enabled():
+            o = _merge_heads(_bmm_attention(q.contiguous(), kv[0], kv[1], key_mask))  # [R, 1, C]
+        else:
+            mask = None if key_mask is None else key_mask[:, None, None, :]
+            o = _merge_heads(_attend(q, kv[0], kv[1], mask))  # [R, 1, C]
         y = x[:, -1:] + self.drop(self.out(o))
         return y + self.drop(self.ffn(self.norm2(y)))
 
