@@ -226,7 +226,7 @@ class SelfAttentionBlock(nn.Module):
             if self.fast:
                 qkv = qkv.contiguous()  # the fused kernel is much slower on strided views
             if self.fast and key_mask is not None and torch.is_grad_enabled():
-                o = _merge_heads(_bmm_attention(qkv[0], qkv[1], qkv[2], key_mask))
+                o = _merge_heads(_bmm_attention(*qkv.unbind(0), key_mask))
             else:
                 mask = None if key_mask is None else key_mask[:, None, None, :]
                 o = _merge_heads(_attend(qkv[0], qkv[1], qkv[2], mask))
@@ -249,7 +249,7 @@ class SelfAttentionBlock(nn.Module):
         q = F.linear(hx[:, -1:], w[:c], b[:c]).reshape(r, 1, h, c // h).transpose(1, 2)  # [R, h, 1, d]
         kv = F.linear(hx, w[c:], b[c:]).reshape(r, n, 2, h, c // h).permute(2, 0, 3, 1, 4).contiguous()
         if self.fast and key_mask is not None and torch.is_grad_enabled():
-            o = _merge_heads(_bmm_attention(q.contiguous(), kv[0], kv[1], key_mask))  # [R, 1, C]
+            o = _merge_heads(_bmm_attention(q.contiguous(), *kv.unbind(0), key_mask))  # [R, 1, C]
         else:
             mask = None if key_mask is None else key_mask[:, None, None, :]
             o = _merge_heads(_attend(q, kv[0], kv[1], mask))  # [R, 1, C]
