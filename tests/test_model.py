@@ -776,9 +776,9 @@ def test_neighbour_list_holds_exactly_the_neighbours():
     assert not lst.has[-1]  # the lone agent of scene 1
 
 
-def test_history_interaction_lists_only_without_autograd_and_where_sparse():
-    """The neighbour lists run without autograd where they hold at most half the dense pairs;
-    under autograd and in crowded scenes the dense block runs."""
+def test_history_interaction_lists_only_where_sparse():
+    """The neighbour lists run where they hold at most half the dense pairs, with and without
+    autograd; in crowded scenes the dense block runs."""
     from fimp.data.geometry import agent_neighbours
 
     hist = _model(NEAR).set_fast_path(True).history
@@ -790,7 +790,8 @@ def test_history_interaction_lists_only_without_autograd_and_where_sparse():
     with torch.no_grad():
         assert hist._listed(sparse, am)
         assert not hist._listed(crowded, am)
-    assert not hist._listed(sparse, am)
+    assert hist._listed(sparse, am)
+    assert not hist._listed(crowded, am)
 
 
 @pytest.mark.parametrize("agents", [(1,), (4, 2), (9, 5)])

@@ -149,11 +149,13 @@ class HistoryEncoder(nn.Module):
     def _listed(self, neighbours: torch.Tensor, agent_mask: torch.Tensor) -> bool:
         """History agent-agent over neighbour lists (True) or the dense [B, N, N] block (False).
 
-        Same function. Lists only without autograd (the training path stays dense) and where the
-        padded lists (A rows x the largest neighbour count) hold at most half the dense pairs.
-        Export traces the dense block (its shapes stay dynamic).
+        Same function. Lists where the padded lists (A rows x the largest neighbour count) hold at
+        most half the dense pairs, with and without autograd (training over lists: the per-pair
+        K/V gathered for the listed slots; on SUMO demo batches at C = 64 the history encoder's
+        forward + backward measured ~270 -> ~228 ms). Export traces the dense block (its shapes
+        stay dynamic).
         """
-        if torch.jit.is_tracing() or torch.is_grad_enabled():
+        if torch.jit.is_tracing():
             return False
         b, n = agent_mask.shape
         k = int(neighbours.sum(-1).max()) if neighbours.numel() else 0
