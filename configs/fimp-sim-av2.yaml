@@ -6,14 +6,19 @@
 #   fimp data sim --out data/sim-bench-av2 --preset bench --horizon av2
 #   fimp train --config configs/fimp-sim-av2.yaml
 #
-# The shipped weights come from a second stage on top of this one (docs/pretrained.md): a warm restart on
-# wider data (209 networks instead of 83), 2 480 steps of a 2 600-step cosine (stopped by max_time at 0.5%
-# of the peak learning rate), 1.53 CPU-hours, 3.13 in all; the raw weights of its last step were shipped:
+# The shipped weights come from two more stages on top of this one (docs/pretrained.md), warm restarts on
+# wider data (209 networks instead of 83). Stage 2: 2 480 steps of a 2 600-step cosine (stopped by max_time
+# at 0.5% of the peak learning rate), 1.53 CPU-hours. Stage 3, from stage 2's raw weights with a lower peak:
+# 2 400 steps, 1.46 CPU-hours; 4.58 in all; the raw weights of its last step were shipped:
 #
 #   fimp data sim --out data/sim-wide-av2 --preset bench-wide --horizon av2 --scenes 12000 --seed 11
 #   fimp train --config configs/fimp-sim-av2.yaml --init <stage 1 weights> --seed 1 out=outputs/sim-av2-s2 \
 #       data.train=data/sim-wide-av2/train data.val=data/sim-wide-av2/val \
 #       optim.lr=1.0e-3 optim.warmup_steps=100 trainer.max_steps=2600 trainer.max_time=95.0
+#   fimp pretrained export --ckpt outputs/sim-av2-s2/checkpoints/last.ckpt --weights raw --out s2-raw.pt
+#   fimp train --config configs/fimp-sim-av2.yaml --init s2-raw.pt --seed 2 out=outputs/sim-av2-s3 \
+#       data.train=data/sim-wide-av2/train data.val=data/sim-wide-av2/val \
+#       optim.lr=6.0e-4 optim.warmup_steps=100 trainer.max_steps=2400 trainer.max_time=100.0
 seed: 0
 out: outputs/sim-av2
 model:
