@@ -285,13 +285,15 @@ def _weights_only(src: Path, dst: Path, weights: str = "saved") -> int:
     """
     import torch
 
+    from fimp.pretrained import PretrainedError, checkpoint_weights
+
     ck = torch.load(src, map_location="cpu", weights_only=True)
-    if weights == "raw":
-        if not isinstance(ck.get("current_model_state"), dict):
-            raise AblationError(f"{src} holds no raw weights beside its saved ones (trained without trainer.ema_decay)")
-        ck["state_dict"] = ck["current_model_state"]
+    try:
+        ck["state_dict"], label = checkpoint_weights(ck, weights, src)  # the rule of fimp pretrained export
+    except PretrainedError as e:
+        raise AblationError(str(e)) from None
     if isinstance(ck.get("fimp"), dict):  # the header records which weights these are, as an exported model's does
-        ck["fimp"] = {**ck["fimp"], "weights": weights if "current_model_state" in ck else "saved"}
+        ck["fimp"] = {**ck["fimp"], "weights": label}
     # current_model_state: the raw weights next to the EMA average (trainer.ema_decay), only needed to resume
     for key in ("optimizer_states", "lr_schedulers", "callbacks", "MixedPrecision", "loops", "current_model_state",
                 "averaging_state"):

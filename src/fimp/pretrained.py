@@ -48,6 +48,7 @@ __all__ = [
     "info",
     "path",
     "looks_like_name",
+    "checkpoint_weights",
     "resolve",
     "export_checkpoint",
     "register",
@@ -173,6 +174,26 @@ def resolve(arg: str | Path) -> Path:
 WEIGHT_CHOICES = ("saved", "raw")
 
 
+def checkpoint_weights(ckpt: dict, weights: str, src: str | Path) -> tuple[dict, str]:
+    """The state dict of ``weights`` ("saved" / "raw") in a loaded training checkpoint, and the label
+    its header records ("saved" for a checkpoint without weight averaging).
+
+    Raises:
+        PretrainedError: ``weights="raw"`` on a checkpoint trained without weight averaging, or
+            an unknown ``weights`` value.
+    """
+    if weights not in WEIGHT_CHOICES:
+        raise PretrainedError(f"weights must be one of {', '.join(WEIGHT_CHOICES)}, got {weights!r}")
+    state = ckpt["state_dict"]
+    if weights == "raw":
+        state = ckpt.get("current_model_state")
+        if not isinstance(state, dict):
+            raise PretrainedError(
+                f"{src} has no raw weights beside its saved ones (it was not trained with trainer.ema_decay); "
+                "use weights='saved'")
+    return state, weights if "current_model_state" in ckpt else "saved"
+
+
 def export_checkpoint(src: str | Path, dst: str | Path, extra_meta: dict | None = None,
                       weights: str = "saved") -> Path:
     """Write the inference part of a training checkpoint (``fimp`` header + weights) to ``dst``.
@@ -200,14 +221,7 @@ def export_checkpoint(src: str | Path, dst: str | Path, extra_meta: dict | None 
     meta = dict(ckpt["fimp"])
     if extra_meta:
         meta["pretrained"] = dict(extra_meta)
-    state = ckpt["state_dict"]
-    if weights == "raw":
-        state = ckpt.get("current_model_state")
-        if not isinstance(state, dict):
-            raise PretrainedError(
-                f"{src} has no raw weights beside its saved ones (it was not trained with trainer.ema_decay); "
-                "use weights='saved'")
-    meta["weights"] = weights if "current_model_state" in ckpt else "saved"
+    state, meta["weights"] = checkpoint_weights(ckpt, weights, src)
     weights_ = {k: v for k, v in state.items() if k.startswith("model.")}
     dst = Path(dst)
     dst.parent.mkdir(parents=True, exist_ok=True)
