@@ -42,6 +42,8 @@ def zone_gru(gru: nn.GRU, inputs: torch.Tensor, h0: torch.Tensor, repeat: int, f
 
 def _zone_gru_loop(gru: nn.GRU, inputs: torch.Tensor, h0: torch.Tensor, repeat: int) -> torch.Tensor:
     """:func:`zone_gru` as a plain loop, the input projection once per distinct input."""
+    if not torch.is_grad_enabled() and not torch.jit.is_tracing():
+        return _zone_gru_loop_nograd(gru, inputs, h0, repeat)
     gi = F.linear(inputs, gru.weight_ih_l0, gru.bias_ih_l0)  # [R, S, 3C]
     w_hh, b_hh = gru.weight_hh_l0, gru.bias_hh_l0
     h = h0
@@ -54,6 +56,32 @@ def _zone_gru_loop(gru: nn.GRU, inputs: torch.Tensor, h0: torch.Tensor, repeat: 
             r, z = torch.sigmoid(i_rz + h_rz).chunk(2, -1)  # r and z gates in one op each
             n = torch.tanh(torch.addcmul(i_n, r, h_n))
             h = torch.lerp(n, h, z)  # n + z * (h - n)
+            out.append(h)
+    return torch.stack(out, 1)
+
+
+def _zone_gru_loop_nograd(gru: nn.GRU, inputs: torch.Tensor, h0: torch.Tensor, repeat: int) -> torch.Tensor:
+    """:func:`_zone_gru_loop` without autograd, the new-gate ``tanh`` as ``2 sigmoid(2a) - 1``.
+
+    On CPU ``tanh`` costs about three times a ``sigmoid`` per element (measured ~0.10 vs ~0.03 ms
+    on [180, 128]). The doubled pre-activation ``2a = 2 i_n + r * (2 h_n)`` comes from the n-gate
+    rows of the projections scaled by 2, which is exact in floating point; only ``2 s - 1``
+    rounds differently from ``tanh`` (~1e-7 absolute). GRU_2 at 30 agents: ~18.4 -> ~15.6 CPU ms.
+    """
+    c = h0.shape[-1]
+    scale = torch.ones(3 * c, dtype=inputs.dtype, device=inputs.device)
+    scale[2 * c:] = 2.0
+    gi = F.linear(inputs, gru.weight_ih_l0, gru.bias_ih_l0) * scale  # [R, S, 3C], n part doubled
+    w_hh, b_hh = gru.weight_hh_l0 * scale[:, None], gru.bias_hh_l0 * scale
+    h = h0
+    out = []
+    for s in range(inputs.shape[1]):
+        i_rz, i_n = gi[:, s].split([2 * c, c], -1)
+        for _ in range(repeat):
+            h_rz, h_n = F.linear(h, w_hh, b_hh).split([2 * c, c], -1)
+            r, z = torch.sigmoid(i_rz + h_rz).chunk(2, -1)
+            n = torch.sigmoid(torch.addcmul(i_n, r, h_n)).mul_(2.0).sub_(1.0)  # tanh(i_n + r * h_n)
+            h = torch.lerp(n, h, z)
             out.append(h)
     return torch.stack(out, 1)
 

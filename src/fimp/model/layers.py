@@ -173,6 +173,33 @@ def _short_attention(qkv: torch.Tensor, heads: int) -> torch.Tensor:
     return ((att.reshape(-1, heads) @ ind.t()).view(r, s, s, c) * v[:, None, :, :]).sum(2)
 
 
+#: longest unmasked sequence for :func:`_short_attention_nograd` (measured on the 1-thread dev CPU
+#: at C = 128, 8 heads: S = 5 ~1.5 -> ~0.8 ms per 180 rows; S = 8 slower than the fused kernel)
+SHORT_ATTENTION_MAX = 6
+
+
+def _short_attention_nograd(qkv: torch.Tensor, heads: int) -> torch.Tensor:
+    """:func:`_short_attention` without autograd: the per-head sums as a sum over a [.., heads, d] view.
+
+    Unmasked multi-head attention over short sequences from a fused projection [R, S, 3C], no
+    head split / merge copy; the [R, S, S, C] products are built for blocks of rows that keep
+    them about 2 MB (cache-resident). Returns [R, S, C], heads merged. Faster than the fused
+    kernel for S <= :data:`SHORT_ATTENTION_MAX` (the Z zones of the temporal attention).
+    """
+    r, s, c3 = qkv.shape
+    c = c3 // 3
+    d = c // heads
+    qkv = qkv.reshape(r, s, 3, heads, d)
+    block = max(1, (1 << 19) // (s * s * c))
+    out = []
+    for r0 in range(0, r, block):
+        q, k, v = qkv[r0:r0 + block].unbind(2)  # [n, S, h, d] each
+        logits = (q[:, :, None] * k[:, None]).sum(-1)  # [n, S_q, S_k, h]
+        att = torch.softmax(logits.mul_(1.0 / math.sqrt(d)), dim=2)  # over the keys
+        out.append((att[..., None] * v[:, None]).sum(2).reshape(-1, s, c))
+    return out[0] if len(out) == 1 else torch.cat(out)
+
+
 def _folded(owner: nn.Module, name: str, params: tuple[torch.Tensor, ...], make):
     """``make()``, the weights folded from ``params``, cached on ``owner`` while no gradient is
     recorded (inference calls fold the same weights every time). The cache is keyed by each
@@ -198,7 +225,8 @@ class SelfAttentionBlock(nn.Module):
     must keep at least one attendable key (the motion encoder's token always is).
 
     Fast path (``fast``): unmasked attention under autograd uses :func:`_short_attention` (its
-    backward is faster on CPU than the fused kernel's for the Z zones), masked attention under
+    backward is faster on CPU than the fused kernel's for the Z zones), without autograd over at
+    most :data:`SHORT_ATTENTION_MAX` steps :func:`_short_attention_nograd`, masked attention under
     autograd :func:`_bmm_attention`, else one contiguous q/k/v copy for the fused kernel; same
     function.
     """
@@ -221,6 +249,8 @@ class SelfAttentionBlock(nn.Module):
         h = self.heads
         if self.fast and key_mask is None and torch.is_grad_enabled():
             o = _short_attention(self.qkv(self.norm1(x)), h)
+        elif self.fast and key_mask is None and n <= SHORT_ATTENTION_MAX and not torch.jit.is_tracing():
+            o = _short_attention_nograd(self.qkv(self.norm1(x)), h)
         else:
             qkv = self.qkv(self.norm1(x)).reshape(r, n, 3, h, c // h).permute(2, 0, 3, 1, 4)
             if self.fast:
@@ -465,6 +495,16 @@ class PairAttentionBlock(nn.Module):
             return self._absorbed_pairs(qh, ks, vs, rel_h, allowed, bias)
         kv_rel = F.linear(rel_h, *self._rel_kv())
         kr, vr = (t.reshape(b, n, n, h, d) for t in kv_rel.chunk(2, dim=-1))  # [B, N, N, h, d]
+        if not torch.is_grad_enabled():
+            # in place, the mask as -inf in the (small, per-pair) bias: one pass over the logits
+            # less (the future interaction's [B, M * Z, heads, N, N] logits at 30 agents: ~0.35 ms)
+            add = torch.zeros_like(allowed, dtype=q.dtype) if bias is None else bias
+            add = add.masked_fill(~allowed, float("-inf"))[:, :, None]
+            logits = torch.matmul(qh, ks.transpose(-1, -2))
+            logits.add_(torch.einsum("bghid,bijhd->bghij", qh, kr)).mul_(1.0 / math.sqrt(d)).add_(add)
+            att = torch.softmax(logits, dim=-1)
+            msg = att @ vs
+            return _merge_heads(msg.add_(torch.einsum("bghij,bijhd->bghid", att, vr)))
         logits = qh @ ks.transpose(-1, -2) + torch.einsum("bghid,bijhd->bghij", qh, kr)
         logits = logits * (1.0 / math.sqrt(d))
         if bias is not None:
