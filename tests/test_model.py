@@ -954,3 +954,89 @@ def test_chunk_bounds_are_optimal_runs():
         )
         assert total(runs) == best
     assert chunk_bounds([], 5) == []
+
+
+# --------------------------------------------------------------------------- no-autograd fast paths
+
+
+@pytest.mark.parametrize("steps", [1, 5, 6])
+@pytest.mark.parametrize("rows", [0, 1, 7, 3000])
+def test_short_self_attention_without_autograd_equals_fused_kernel(steps, rows, monkeypatch):
+    """Unmasked self-attention over <= SHORT_ATTENTION_MAX steps without autograd (the temporal
+    attention's Z zones) runs the broadcast-product path, in row blocks (3000 rows: several), and
+    gives the plain block's outputs."""
+    import fimp.model.layers as layers
+
+    torch.manual_seed(7)
+    blk = layers.SelfAttentionBlock(16, 4, 2, 0.0).eval()
+    x, pos = torch.randn(rows, steps, 16) * 3, torch.randn(steps, 16)
+    with torch.no_grad():
+        plain = blk(x, None, pos)
+        calls = []
+        real = layers._short_attention_nograd
+        monkeypatch.setattr(layers, "_short_attention_nograd", lambda *a: calls.append(1) or real(*a))
+        blk.fast = True
+        fast = blk(x, None, pos)
+    assert calls, "the short no-grad path did not run"
+    assert fast.shape == plain.shape
+    _close(fast, plain, atol=1e-5)
+    # longer sequences keep the fused kernel
+    calls.clear()
+    with torch.no_grad():
+        blk(torch.randn(3, layers.SHORT_ATTENTION_MAX + 1, 16))
+    assert not calls
+
+
+@pytest.mark.parametrize("with_bias", [False, True])
+@pytest.mark.parametrize("groups_in_mask", [1, 6])
+def test_pair_attention_without_autograd_equals_plain(with_bias, groups_in_mask):
+    """The dense pair block's no-autograd fast path (per-pair keys, G * heads > C: mask folded into
+    the bias, in-place logits) equals the plain path: with and without bias, a mask shared by all
+    groups or per group, and rows without any partner (returned unchanged)."""
+    torch.manual_seed(8)
+    blk = PairAttentionBlock(16, 4, 2, 0.0).eval()
+    g = 6  # G * heads = 24 > 16: the per-pair K/V branch of _decomposed, not _absorbed_pairs
+    x, rel = torch.randn(2, g, 5, 16), torch.randn(2, 5, 5, 4)
+    mask = torch.rand(2, groups_in_mask, 5, 5) > 0.4
+    mask[0, 0, 2] = False  # an agent without partners
+    bias = torch.randn(2, g, 5, 5) if with_bias else None
+    with torch.no_grad():
+        plain = blk(x, rel, mask, bias)
+        blk.fast = True
+        fast = blk(x, rel, mask, bias)
+    _close(fast, plain, atol=1e-5)
+    assert torch.equal(fast[0, 0, 2], x[0, 0, 2])
+
+
+@pytest.mark.parametrize("scale", [0.1, 1.0, 30.0])
+@pytest.mark.parametrize("rows", [1, 5])
+def test_zone_gru_loop_without_autograd_equals_nn_gru(scale, rows):
+    """The no-autograd GRU loop (new gate as 2 sigmoid(2a) - 1) equals nn.GRU, also where the
+    gates saturate (scale 30) and for one row."""
+    from fimp.model.future import _zone_gru_loop_nograd, zone_gru
+
+    torch.manual_seed(9)
+    gru = torch.nn.GRU(16, 16, batch_first=True)
+    x, h0 = torch.randn(rows, 4, 16) * scale, torch.randn(rows, 16)
+    with torch.no_grad():
+        want = gru(x.repeat_interleave(3, 1), h0[None])[0]
+        _close(_zone_gru_loop_nograd(gru, x, h0, 3), want, atol=1e-6)
+        _close(zone_gru(gru, x, h0, 3, fast=True), want, atol=1e-6)
+
+
+@pytest.mark.parametrize("case", ["one_agent", "no_lanes", "two_scenes"])
+def test_fast_path_without_autograd_equals_plain_float32(case):
+    """Inference (eval, no autograd, float32) of the fast path equals the plain path, including one
+    agent alone and a scene without lanes (the edge cases of the other exactness tests)."""
+    if case == "one_agent":
+        batch = _batch(_scene(0, agents=1))
+    elif case == "no_lanes":
+        batch = _batch(_scene(1, agents=6, lanes=0))
+    else:
+        batch = _pad(_batch(_scene(2, agents=7), _scene(3, agents=4)))
+    plain = _model()
+    fast = _model().set_fast_path(True)
+    a, b = _run(plain, batch), _run(fast, batch)
+    am = batch.agent_mask
+    for name in ("loc", "scale", "pred_error", "prob"):
+        _close(getattr(b, name)[am], getattr(a, name)[am], atol=1e-5)

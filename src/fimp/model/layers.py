@@ -197,6 +197,8 @@ def _short_attention_nograd(qkv: torch.Tensor, heads: int) -> torch.Tensor:
         logits = (q[:, :, None] * k[:, None]).sum(-1)  # [n, S_q, S_k, h]
         att = torch.softmax(logits.mul_(1.0 / math.sqrt(d)), dim=2)  # over the keys
         out.append((att[..., None] * v[:, None]).sum(2).reshape(-1, s, c))
+    if not out:  # no rows
+        return qkv.new_zeros(0, s, c)
     return out[0] if len(out) == 1 else torch.cat(out)
 
 
