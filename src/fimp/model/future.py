@@ -66,22 +66,27 @@ def _zone_gru_loop_nograd(gru: nn.GRU, inputs: torch.Tensor, h0: torch.Tensor, r
     On CPU ``tanh`` costs about three times a ``sigmoid`` per element (measured ~0.10 vs ~0.03 ms
     on [180, 128]). The doubled pre-activation ``2a = 2 i_n + r * (2 h_n)`` comes from the n-gate
     rows of the projections scaled by 2, which is exact in floating point; only ``2 s - 1``
-    rounds differently from ``tanh`` (~1e-7 absolute). GRU_2 at 30 agents: ~18.4 -> ~15.6 CPU ms.
+    rounds differently from ``tanh`` (~1e-7 absolute). Per step one ``addmm`` onto the zone's
+    constant ``[i_rz + b_rz, b_n]`` and six more ops (the per-op overhead dominates small batches).
+    GRU_2 at 30 agents: ~16.2 -> ~14 CPU ms; at 1 agent ~2.7 -> ~1.8 ms.
     """
     c = h0.shape[-1]
     scale = torch.ones(3 * c, dtype=inputs.dtype, device=inputs.device)
     scale[2 * c:] = 2.0
+    w_t = (gru.weight_hh_l0 * scale[:, None]).t()
+    b_hh = gru.bias_hh_l0 * scale
     gi = F.linear(inputs, gru.weight_ih_l0, gru.bias_ih_l0) * scale  # [R, S, 3C], n part doubled
-    w_hh, b_hh = gru.weight_hh_l0 * scale[:, None], gru.bias_hh_l0 * scale
+    base = torch.cat([gi[..., :2 * c] + b_hh[:2 * c], b_hh[2 * c:].expand(*gi.shape[:-1], c)], -1)
+    minus_one, two = inputs.new_full((), -1.0), inputs.new_full((), 2.0)
     h = h0
     out = []
     for s in range(inputs.shape[1]):
-        i_rz, i_n = gi[:, s].split([2 * c, c], -1)
+        const, i_n = base[:, s], gi[:, s, 2 * c:]
         for _ in range(repeat):
-            h_rz, h_n = F.linear(h, w_hh, b_hh).split([2 * c, c], -1)
-            r, z = torch.sigmoid(i_rz + h_rz).chunk(2, -1)
-            n = torch.sigmoid(torch.addcmul(i_n, r, h_n)).mul_(2.0).sub_(1.0)  # tanh(i_n + r * h_n)
-            h = torch.lerp(n, h, z)
+            pre = torch.addmm(const, h, w_t)  # [h_rz + i_rz + b_rz, h_n + b_n]
+            r, z = pre[:, :2 * c].sigmoid_().chunk(2, -1)
+            sig = torch.addcmul(i_n, r, pre[:, 2 * c:]).sigmoid_()
+            h = torch.lerp(torch.addcmul(minus_one, sig, two), h, z)  # n = tanh(i_n + r * h_n)
             out.append(h)
     return torch.stack(out, 1)
 
