@@ -1040,3 +1040,53 @@ def test_fast_path_without_autograd_equals_plain_float32(case):
     am = batch.agent_mask
     for name in ("loc", "scale", "pred_error", "prob"):
         _close(getattr(b, name)[am], getattr(a, name)[am], atol=1e-5)
+
+
+@pytest.mark.parametrize("mode", ["padded_attention", "chunks_from_padded"])
+@pytest.mark.parametrize("distance_bias", [False, True])
+def test_lanes_embedded_padded_without_autograd_equal_plain(mode, distance_bias, monkeypatch):
+    """Inference with the lane keys embedded straight into the padded layout equals the plain
+    path: attending over the padded keys themselves, or over chunks gathered from them; agents
+    without lanes in a region (a scene without lanes, an agent far away) stay unchanged."""
+    import fimp.model.lanes as lanes_mod
+
+    cfg = dataclasses.replace(TINY, lane_distance_bias=distance_bias, lane_radius=15.0)
+    batch = _pad(_batch(_scene(0, agents=6, lanes=60), _scene(1, agents=3, lanes=5), _scene(2, agents=1, lanes=0)))
+    plain = _run(_model(cfg), batch)
+    monkeypatch.setattr(lanes_mod.LaneEncoder, "_embed_padded", lambda self, g, entries: True)
+    monkeypatch.setattr(lanes_mod, "PADDED_SLACK", 1e9 if mode == "padded_attention" else 0.0)
+    model = _model(cfg).set_fast_path(True)
+    with torch.no_grad():
+        lanes = model.lanes(batch)
+        assert lanes.packed["keys"] is None
+        for region in ("history", "future"):
+            ch = lanes.chunks(region)
+            assert not ch.has.all()
+            assert (len(ch.parts) == 1 and ch.parts[0].keys is lanes.keys) == (mode == "padded_attention")
+        fast = model(batch)
+        # the packed keys gathered from the padded ones are the per-entry embedding
+        per_entry = _model(cfg).set_fast_path(True)
+        monkeypatch.setattr(lanes_mod.LaneEncoder, "_embed_padded", lambda self, g, entries: False)
+        _close(lanes.packed_keys(), per_entry.lanes(batch).packed["keys"], atol=1e-6)
+    am = batch.agent_mask
+    for name in ("loc", "scale", "pred_error", "prob"):
+        _close(getattr(fast, name)[am], getattr(plain, name)[am], atol=1e-5)
+
+
+def test_lanes_embedded_padded_only_without_autograd_where_padding_is_small():
+    """The padded embedding runs only on the fast path without autograd, where A * K is at most
+    PADDED_SLACK times the entries (30 agents / 400 lanes: yes; 200 / 2000: no)."""
+    from fimp.model.lanes import PADDED_SLACK
+
+    model = _model().set_fast_path(True)
+    for agents, lanes in ((30, 400), (200, 2000)):
+        batch = _batch(make_synthetic_scene(num_agents=agents, num_lanes=lanes, seed=0))
+        g = model.lanes.gather(batch)
+        small = g.agents * g.k <= PADDED_SLACK * g.agent.numel()
+        assert small == (agents == 30)
+        with torch.no_grad():
+            assert (model.lanes(batch).packed["keys"] is None) == small
+        assert model.lanes(batch).packed["keys"] is not None  # under autograd: per entry
+    model.set_fast_path(False)
+    with torch.no_grad():
+        assert model.lanes(_batch(make_synthetic_scene(num_agents=30, num_lanes=400, seed=0))).packed["keys"] is not None

@@ -207,6 +207,10 @@ class KeyChunks:
 #: cost of one more chunk in the chunked lane attention, in padded key slots (per-op overhead of
 #: the attention forward and backward; 4096 measured best of 1024 - 16384 on the 1-thread dev CPU at C = 64)
 CHUNK_COST_SLOTS = 4096
+#: :meth:`LaneSet.chunks` attends over the padded keys (when built) while their A * K slots are at most
+#: this many times the chunks' slots: a gathered key copy costs about as much as attending over a
+#: slot with the history region's 8 query rows (measured at 30 agents / 400 lanes, C = 128)
+PADDED_SLACK = 1.25
 #: the chunk split is chosen among at most this many cut positions (quantiles of the sorted counts)
 _CHUNK_CUTS = 48
 
@@ -258,18 +262,39 @@ class LaneSet:
             unless ``lane_distance_bias`` is on (and the module exists).
 
     :meth:`chunks` gives a region's key sets without the padding to K (the fast path's attention).
+
+    Without autograd the fast path may embed the lanes straight into the padded layout
+    (``padded_keys``, where padding adds few rows): ``packed["keys"]`` is then None until
+    :meth:`packed_keys` gathers it, and :meth:`chunks` attends over the padded keys themselves
+    where that touches at most :data:`PADDED_SLACK` times the chunks' slots (no gathered copy).
     """
 
-    def __init__(self, index: GatheredIndex, keys: torch.Tensor, proj: nn.Linear | None, history: torch.Tensor | None,
-                 future: torch.Tensor | None, history_dist: torch.Tensor | None = None,
-                 future_dist: torch.Tensor | None = None) -> None:
-        """Args: the gather ``index`` and per-entry values [P, ...] (keys, region masks, distances)."""
+    def __init__(self, index: GatheredIndex, keys: torch.Tensor | None, proj: nn.Linear | None,
+                 history: torch.Tensor | None, future: torch.Tensor | None, history_dist: torch.Tensor | None = None,
+                 future_dist: torch.Tensor | None = None, padded_keys: torch.Tensor | None = None) -> None:
+        """Args: the gather ``index`` and per-entry values [P, ...] (keys, region masks, distances);
+        or ``keys`` None and ``padded_keys`` [A, K, C], the keys already in the padded layout."""
+        if (keys is None) == (padded_keys is None):
+            raise ValueError("give the keys either packed [P, C] or padded [A, K, C]")
         self.index = index
         self.proj = proj
         self.packed = {"keys": keys, "history": history, "future": future, "history_dist": history_dist,
                        "future_dist": future_dist}
         self._layouts: dict[str, torch.Tensor | None] = {}
+        if padded_keys is not None:
+            self._layouts["keys"] = padded_keys
         self._chunks: dict[str, KeyChunks] = {}
+
+    def _flat_entries(self) -> torch.Tensor:
+        """Row of every packed entry in the padded keys viewed as [A * K, C]."""
+        return self.index.agent * int(self.index.k) + self.index.slot
+
+    def packed_keys(self) -> torch.Tensor:
+        """The keys per entry [P, C] (gathered from the padded keys when only those were built)."""
+        if self.packed["keys"] is None:
+            keys = self._layouts["keys"]
+            self.packed["keys"] = keys.reshape(-1, keys.shape[-1]).index_select(0, self._flat_entries())
+        return self.packed["keys"]
 
     def _layout(self, name: str) -> torch.Tensor | None:
         if name not in self._layouts:
@@ -309,6 +334,17 @@ class LaneSet:
         counts = cnt[order].tolist()
         n = sum(1 for x in counts if x > 0)
         bounds = chunk_bounds(counts[:n])
+        padded = self._layouts.get("keys") if self.packed["keys"] is None else None
+        slots = sum((e - s) * counts[s] for s, e in bounds)
+        if padded is not None and bounds and padded.shape[0] * padded.shape[1] <= PADDED_SLACK * slots:
+            # one chunk: the padded keys themselves (no gathered copy); rows without a key in the
+            # region attend to every slot (finite) and are then discarded, as in the padded path
+            has = cnt > 0
+            rows = torch.arange(a, device=dev)
+            mask = self._layout(name) | ~has[:, None]
+            part = KeyChunk(rows, padded, mask, self._layout(f"{name}_dist"))
+            self._chunks[name] = KeyChunks([part], has, rows)
+            return self._chunks[name]
         rows, pos, masks = [], [], []
         for s, e in bounds:
             r = order[s:e]
@@ -324,7 +360,10 @@ class LaneSet:
             sizes = [m.numel() for m in masks]
             # split (not sliced): the backward joins the chunks' gradients in one cat instead of
             # one zero-filled copy of the whole gathered tensor per chunk
-            keys = self.packed["keys"].index_select(0, at).split(sizes)
+            if padded is not None:  # gathered from the padded keys (no packed copy)
+                keys = padded.reshape(-1, padded.shape[-1]).index_select(0, self._flat_entries()[at]).split(sizes)
+            else:
+                keys = self.packed["keys"].index_select(0, at).split(sizes)
             dist = self.packed[f"{name}_dist"]
             dist = [None] * len(sizes) if dist is None else dist.index_select(0, at).split(sizes)
             for r, m, kc, dc in zip(rows, masks, keys, dist, strict=True):
@@ -468,7 +507,12 @@ class LaneEncoder(nn.Module):
             context = ctx[scene, g.lane]
         feats = self.inputs(s_g, v_g, self.onehot(batch.lane_attr[scene, g.lane]), context)
         # the last Linear of the MLP is folded into each attention's K/V projection on the fast path
-        keys = self.mlp.net[:-1](feats) if self.fast else self.mlp(feats)
+        padded_keys = None
+        if self._embed_padded(g, feats.shape[0]):
+            # straight into the padded [A, K] layout (empty slots embed zero features; masked)
+            padded_keys, keys = self.mlp.net[:-1](g.layout(feats)), None
+        else:
+            keys = self.mlp.net[:-1](feats) if self.fast else self.mlp(feats)
         hist, fut = g.history, g.future
         hist_dist = fut_dist = None
         if self.distance_bias:
@@ -477,4 +521,14 @@ class LaneEncoder(nn.Module):
             if fut is not None:
                 shift = self.future_region[1]
                 fut_dist = hist_dist if shift == 0.0 and hist_dist is not None else lane_distance(s_g, v_g, shift)
-        return LaneSet(g, keys, self.mlp.net[-1] if self.fast else None, hist, fut, hist_dist, fut_dist)
+        return LaneSet(g, keys, self.mlp.net[-1] if self.fast else None, hist, fut, hist_dist, fut_dist, padded_keys)
+
+    def _embed_padded(self, g: GatheredIndex, entries: int) -> bool:
+        """Embed the lanes into the padded layout (True) or per entry (False); same keys.
+
+        Fast path without autograd (and not traced) only, where the padding adds at most
+        ``PADDED_SLACK - 1`` of the entries as rows: the attention then reads the padded keys
+        without gathering them per region (:meth:`LaneSet.chunks`)."""
+        if not self.fast or torch.is_grad_enabled() or torch.jit.is_tracing():
+            return False
+        return int(g.agents) * int(g.k) <= PADDED_SLACK * entries
