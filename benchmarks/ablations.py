@@ -36,7 +36,9 @@ rewritten, so hand-written notes survive).
 
 The code lives in the package ``benchmarks/ablation/`` (variants, jobs, evaluation, report, cli);
 this file is its entry point. It imports nothing of fimp before the pinned copy of ``src/fimp``
-is on ``sys.path`` (see ``ablation.jobs.pin_code``).
+is on ``sys.path`` (see ``ablation.jobs.pin_code``). The driver itself is not pinned: where the pinned
+copy lacks a fimp name the driver imports (it predates it), the run stops at once and says which
+commit's driver to run instead (``git worktree add DIR COMMIT``, then ``DIR/benchmarks/ablations.py``).
 """
 
 from __future__ import annotations

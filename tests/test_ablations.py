@@ -264,6 +264,30 @@ def test_pin_code_snapshots_src_and_refuses_after_fimp_import(abl, tmp_path):
     assert sys.path == before
 
 
+def test_driver_uses_only_fimp_names_its_own_checkout_defines(abl):
+    wanted = jobs.driver_fimp_imports()
+    assert "checkpoint_weights" in wanted["fimp.pretrained"] and "analyse_models" in wanted["fimp.analysis"]
+    assert jobs.missing_fimp_api(ROOT / "src") == []
+
+
+def test_pin_older_than_the_driver_is_refused_before_any_job(abl, tmp_path):
+    """A pinned copy that lacks what the driver imports fails at the start, not after a job's training."""
+    import shutil
+
+    snap = common.Paths(tmp_path).runs / "_code"
+    shutil.copytree(ROOT / "src" / "fimp", snap / "src" / "fimp", ignore=shutil.ignore_patterns("__pycache__"))
+    (snap / "COMMIT").write_text("0123abc\n")
+    pre = snap / "src" / "fimp" / "pretrained.py"
+    pre.write_text(pre.read_text().replace("def checkpoint_weights(", "def _older_name("))
+    assert jobs.missing_fimp_api(snap / "src") == ["fimp.pretrained.checkpoint_weights"]
+    shutil.rmtree(snap / "src" / "fimp" / "analysis")
+    assert jobs.missing_fimp_api(snap / "src") == ["fimp.analysis", "fimp.pretrained.checkpoint_weights"]
+    before = list(sys.path)
+    with pytest.raises(common.AblationError, match=r"commit 0123abc\) lacks fimp.analysis, fimp.pretrained.checkpoint_weights"):
+        jobs.pin_code(tmp_path, create=False)
+    assert sys.path == before
+
+
 def test_gpu_accelerator_without_cuda_is_a_clear_error(abl, capsys):
     if torch.cuda.is_available():
         pytest.skip("this machine has CUDA; the error path is for machines without it")

@@ -35,6 +35,7 @@ from .variants import HEADLINE, PRIORITY, VARIANTS
 
 __all__ = ["base_config", "job_config", "make_budget", "budget_key", "data_fingerprint", "load_result",
            "pending_jobs", "train_job", "evaluate_checkpoint", "select_weights", "run_job", "run_pool", "pin_code",
+           "missing_fimp_api", "driver_fimp_imports",
            "machine", "data_info", "train_loss_tail", "recipe_ema", "weights_mode", "val_split",
            "SELECT_METRIC", "SELECT_KEYS", "SELECT_SCENES"]
 
@@ -563,10 +564,68 @@ def pin_code(out: Path, create: bool) -> str | None:
         except (OSError, subprocess.CalledProcessError):
             head, dirty = "unknown", ""
         (snap / "COMMIT").write_text(head + (" + uncommitted changes in src/fimp" if dirty else "") + "\n")
+    commit = (snap / "COMMIT").read_text().strip() if (snap / "COMMIT").is_file() else "unknown"
+    missing = missing_fimp_api(src)
+    if missing:
+        # the driver itself is not pinned: it must not call fimp code newer than the pin, and finding
+        # out after a job's training (an ImportError at its end) costs the whole job
+        raise AblationError(
+            f"the fimp code pinned at {snap} (commit {commit}) lacks {', '.join(missing)}, which this driver "
+            f"uses; run the driver of that commit (git worktree add DIR {commit.split()[0]}; python "
+            f"DIR/benchmarks/ablations.py ...) to go on with the pinned runs, or delete {Paths(out).runs} to "
+            "start over with the current code, or pass --no-pin")
     if any(m == "fimp" or m.startswith("fimp.") for m in sys.modules):
         raise AblationError("fimp was imported before the pinned code could be put on sys.path")
-    if not (src / "fimp" / "analysis" / "__init__.py").is_file():
-        raise AblationError(f"the fimp code pinned at {snap} predates fimp.analysis (the ablation package needs it); "
-                            f"delete {Paths(out).runs} to start over with the current code, or pass --no-pin")
     sys.path.insert(0, str(src))
-    return (snap / "COMMIT").read_text().strip() if (snap / "COMMIT").is_file() else "unknown"
+    return commit
+
+
+def _defined_names(path: Path) -> set[str] | None:
+    """Top-level names a module file defines or imports (None: it star-imports, so anything may be there)."""
+    import ast
+
+    names: set[str] = set()
+    for node in ast.parse(path.read_text()).body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            names.add(node.name)
+        elif isinstance(node, ast.Assign):
+            names.update(t.id for t in node.targets if isinstance(t, ast.Name))
+        elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            names.add(node.target.id)
+        elif isinstance(node, (ast.Import, ast.ImportFrom)):
+            for alias in node.names:
+                if alias.name == "*":
+                    return None
+                names.add(alias.asname or alias.name.split(".")[0])
+    return names
+
+
+def driver_fimp_imports() -> dict[str, set[str]]:
+    """``{module: names}`` of every ``from fimp.X import ...`` in this driver package's own source."""
+    import ast
+
+    wanted: dict[str, set[str]] = {}
+    for path in sorted(Path(__file__).parent.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module and node.module.split(".")[0] == "fimp":
+                wanted.setdefault(node.module, set()).update(a.name for a in node.names)
+    return wanted
+
+
+def missing_fimp_api(src: Path) -> list[str]:
+    """What the driver imports from fimp that the fimp source under ``src`` does not define, sorted.
+
+    Read from the files (no import), so it can check a pinned copy from inside a process that
+    already runs another fimp.
+    """
+    missing = []
+    for module, names in sorted(driver_fimp_imports().items()):
+        base = src.joinpath(*module.split("."))
+        path = base / "__init__.py" if (base / "__init__.py").is_file() else base.with_suffix(".py")
+        if not path.is_file():
+            missing.append(module)
+            continue
+        defined = _defined_names(path)
+        if defined is not None:
+            missing += [f"{module}.{n}" for n in sorted(names - defined)]
+    return missing
