@@ -6,10 +6,11 @@
 #   fimp data sim --out data/sim-bench-av2 --preset bench --horizon av2
 #   fimp train --config configs/fimp-sim-av2.yaml
 #
-# The shipped weights come from two more stages on top of this one (docs/pretrained.md), warm restarts on
+# The shipped weights come from three more stages on top of this one (docs/pretrained.md), warm restarts on
 # wider data (209 networks instead of 83). Stage 2: 2 480 steps of a 2 600-step cosine (stopped by max_time
 # at 0.5% of the peak learning rate), 1.53 CPU-hours. Stage 3, from stage 2's raw weights with a lower peak:
-# 2 400 steps, 1.46 CPU-hours; 4.58 in all; the raw weights of its last step were shipped:
+# 2 400 steps, 1.46 CPU-hours. Stage 4, the same from stage 3's raw weights (seed 3, max_time 110): 2 400
+# steps, 1.48 CPU-hours; 6.05 in all; the raw weights of its last step were shipped:
 #
 #   fimp data sim --out data/sim-wide-av2 --preset bench-wide --horizon av2 --scenes 12000 --seed 11
 #   fimp train --config configs/fimp-sim-av2.yaml --init <stage 1 weights> --seed 1 out=outputs/sim-av2-s2 \
@@ -19,6 +20,10 @@
 #   fimp train --config configs/fimp-sim-av2.yaml --init s2-raw.pt --seed 2 out=outputs/sim-av2-s3 \
 #       data.train=data/sim-wide-av2/train data.val=data/sim-wide-av2/val \
 #       optim.lr=6.0e-4 optim.warmup_steps=100 trainer.max_steps=2400 trainer.max_time=100.0
+#   fimp pretrained export --ckpt outputs/sim-av2-s3/checkpoints/last.ckpt --weights raw --out s3-raw.pt
+#   fimp train --config configs/fimp-sim-av2.yaml --init s3-raw.pt --seed 3 out=outputs/sim-av2-s4 \
+#       data.train=data/sim-wide-av2/train data.val=data/sim-wide-av2/val \
+#       optim.lr=6.0e-4 optim.warmup_steps=100 trainer.max_steps=2400 trainer.max_time=110.0
 seed: 0
 out: outputs/sim-av2
 model:
