@@ -280,6 +280,10 @@ def test_pin_older_than_the_driver_is_refused_before_any_job(abl, tmp_path):
     pre = snap / "src" / "fimp" / "pretrained.py"
     pre.write_text(pre.read_text().replace("def checkpoint_weights(", "def _older_name("))
     assert jobs.missing_fimp_api(snap / "src") == ["fimp.pretrained.checkpoint_weights"]
+    pre.write_text(pre.read_text() + "\ntry:\n    pass\nexcept ImportError:\n    def checkpoint_weights():\n        pass\n")
+    assert jobs.missing_fimp_api(snap / "src") == []  # defined inside a top-level try block counts
+    pre.write_text(pre.read_text().replace("def checkpoint_weights():", "def _still_older():"))
+    assert jobs.missing_fimp_api(snap / "src") == ["fimp.pretrained.checkpoint_weights"]
     shutil.rmtree(snap / "src" / "fimp" / "analysis")
     assert jobs.missing_fimp_api(snap / "src") == ["fimp.analysis", "fimp.pretrained.checkpoint_weights"]
     before = list(sys.path)

@@ -581,12 +581,17 @@ def pin_code(out: Path, create: bool) -> str | None:
 
 
 def _defined_names(path: Path) -> set[str] | None:
-    """Top-level names a module file defines or imports (None: it star-imports, so anything may be there)."""
+    """Top-level names a module file defines or imports, also inside top-level ``if`` / ``try`` blocks
+    (None: it star-imports or has a module ``__getattr__``, so anything may be there)."""
     import ast
 
     names: set[str] = set()
-    for node in ast.parse(path.read_text()).body:
+    todo = list(ast.parse(path.read_text()).body)
+    while todo:
+        node = todo.pop()
         if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            if node.name == "__getattr__":
+                return None
             names.add(node.name)
         elif isinstance(node, ast.Assign):
             names.update(t.id for t in node.targets if isinstance(t, ast.Name))
@@ -597,6 +602,10 @@ def _defined_names(path: Path) -> set[str] | None:
                 if alias.name == "*":
                     return None
                 names.add(alias.asname or alias.name.split(".")[0])
+        elif isinstance(node, (ast.If, ast.Try)):
+            todo += node.body + node.orelse + getattr(node, "finalbody", [])
+            for handler in getattr(node, "handlers", []):
+                todo += handler.body
     return names
 
 
