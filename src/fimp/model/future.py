@@ -18,7 +18,7 @@ from fimp.data.features import Batch
 from fimp.model.config import FIMPConfig
 from fimp.model.history import to_dense
 from fimp.model.lanes import LaneSet
-from fimp.model.layers import CrossAttentionBlock, MultiMLP, PairAttentionBlock, SelfAttentionBlock
+from fimp.model.layers import CrossAttentionBlock, MultiMLP, PairAttentionBlock, SelfAttentionBlock, _folded
 from fimp.model.matching import FutureMatching, Matches, partner_list
 
 __all__ = ["FutureDecoder", "TemporalAttention", "zone_gru"]
@@ -71,11 +71,16 @@ def _zone_gru_loop_nograd(gru: nn.GRU, inputs: torch.Tensor, h0: torch.Tensor, r
     GRU_2 at 30 agents: ~16.2 -> ~14 CPU ms; at 1 agent ~2.7 -> ~1.8 ms.
     """
     c = h0.shape[-1]
-    scale = torch.ones(3 * c, dtype=inputs.dtype, device=inputs.device)
-    scale[2 * c:] = 2.0
-    w_t = (gru.weight_hh_l0 * scale[:, None]).t()
-    b_hh = gru.bias_hh_l0 * scale
-    gi = F.linear(inputs, gru.weight_ih_l0, gru.bias_ih_l0) * scale  # [R, S, 3C], n part doubled
+
+    def scaled():  # the n-gate rows doubled, once per set of weights (the fast path's fold cache)
+        scale = torch.ones(3 * c, dtype=gru.weight_hh_l0.dtype, device=gru.weight_hh_l0.device)
+        scale[2 * c:] = 2.0
+        return ((gru.weight_hh_l0 * scale[:, None]).t(), gru.bias_hh_l0 * scale,
+                gru.weight_ih_l0 * scale[:, None], gru.bias_ih_l0 * scale)
+
+    params = (gru.weight_hh_l0, gru.bias_hh_l0, gru.weight_ih_l0, gru.bias_ih_l0)
+    w_t, b_hh, w_ih, b_ih = _folded(gru, "zone_gru_x2", params, scaled)
+    gi = F.linear(inputs, w_ih, b_ih)  # [R, S, 3C], n part doubled
     base = torch.cat([gi[..., :2 * c] + b_hh[:2 * c], b_hh[2 * c:].expand(*gi.shape[:-1], c)], -1)
     minus_one, two = inputs.new_full((), -1.0), inputs.new_full((), 2.0)
     h = h0
