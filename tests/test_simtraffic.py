@@ -16,8 +16,9 @@ from fimp.data.simtraffic import PRESETS, GridlockError, NoScenarioError, SimErr
 from fimp.data.simtraffic.demand import Demand, VType, write_vtypes
 from fimp.data.simtraffic.lanes import extract_lanes
 from fimp.data.simtraffic.simulate import SimStats, check_gridlock, parse_statistics, read_tracks, run_sumo
-from fimp.data.simtraffic.slicing import SliceConfig, slice_scenes
+from fimp.data.simtraffic.slicing import SliceConfig, agent_reach, slice_scenes
 from fimp.data.simtraffic.sumo_env import binary, run
+from fimp.metrics import distance_to_segments
 
 TINY = PRESETS["tiny"]
 
@@ -224,12 +225,22 @@ def test_tiny_shard_scenes_are_physical(tiny_shard):
         if s.av_index is not None:
             assert s.av_index != fi and a.valid[s.av_index].all()
         assert a.is_scored[fi] and (a.valid[a.is_scored].all(axis=1)).all()
-        # everything lies within 100 m of the focal's current position
+        # agents come within 100 m of the focal's current position; lanes lie within 100 m of it or
+        # within the reach of an agent observed now (generator version 4), which covers where they end
         p0 = a.position[fi, s.current_step]
         mids = 0.5 * (s.lanes.start + s.lanes.end)
-        assert len(s.lanes) > 0 and (np.hypot(*(mids - p0).T) <= 100.0 + 1e-6).all()
+        now = a.valid[:, s.current_step]
+        near_focal = np.hypot(*(mids - p0).T) <= 100.0 + 1e-6
+        reach = agent_reach(np.full(now.sum(), 40.0), 3.0, 2.0, 10.0)  # 40 m/s is faster than any SUMO car here
+        near_agent = (np.hypot(*(mids[:, None] - a.position[now, s.current_step][None]).transpose(2, 0, 1))
+                      <= reach[None] + 1e-6).any(1)
+        assert len(s.lanes) > 0 and (near_focal | near_agent).all()
         dist = np.where(a.valid, np.hypot(*(a.position - p0).transpose(2, 0, 1)), np.inf)
         assert (dist.min(axis=1) <= 100.0 + 1e-6).all()
+        end = a.position[a.is_scored, -1]
+        d_end = distance_to_segments(end[None], s.lanes.start[None], s.lanes.end[None],
+                                     np.ones((1, len(s.lanes)), bool))[0]
+        assert (d_end <= 2.5).mean() >= 0.95, (s.scene_id, d_end)
     assert res.stats["scenes"] == len(res.scenes)
 
 
@@ -292,7 +303,7 @@ def test_generate_writes_splits_summary_and_resumes(tmp_path):
     n_all = np.asarray([len(sc.agents) for split in ("train", "val", "test") for sc in SceneCache(out / split)])
     assert summary["agents_per_scene"]["share_more_than_11"] == round(float((n_all > 11).mean()), 4)
     # the settings are recorded: generator version and every preset field (the data fingerprint reads them)
-    assert summary["generator_version"] == 3 and summary["preset_settings"]["radius"] == TINY.radius
+    assert summary["generator_version"] == 4 and summary["preset_settings"]["radius"] == TINY.radius
     assert summary["generation_time_s"]["cpu_sum_over_shards"] > 0
     for split in ("train", "val", "test"):  # every focal has exactly one primary category
         assert sum(summary["focal_primary_category_by_split"][split].values()) == pytest.approx(1.0, abs=1e-3)
@@ -304,6 +315,15 @@ def test_generate_writes_splits_summary_and_resumes(tmp_path):
     assert s2["generation_time_s"]["wall"] == s["generation_time_s"]["wall"] > 0
     with pytest.raises(SimError, match="other settings"):
         generate(out, TINY, scenes=6, workers=1, seed=6, progress=False)
+    # --splits test: only the test networks, the same scenes as the whole dataset's test split
+    alone = tmp_path / "test-only"
+    s3 = generate(alone, TINY, scenes=6, workers=1, seed=5, progress=False, splits=["test"])
+    assert s3["scenes"]["test"] == s["scenes"]["test"] and s3["scenes"]["train"] == s3["scenes"]["val"] == 0
+    assert s3["splits_generated"] == ["test"] and s["splits_generated"] == ["train", "val", "test"]
+    assert not (alone / "train").exists() and not (alone / "val").exists()
+    assert all(x.equals(y) for x, y in zip(SceneCache(out / "test"), SceneCache(alone / "test"), strict=True))
+    with pytest.raises(SimError, match="unknown split"):
+        generate(alone, TINY, scenes=6, workers=1, seed=5, progress=False, splits=["tset"])
 
 
 def test_bench_dense_preset_is_denser_and_recorded_in_the_config():

@@ -36,6 +36,12 @@ def register(dsub: argparse._SubParsersAction) -> None:
         default="av1",
         help="av1: 20 history + 30 future steps at 10 Hz (default); av2: 50 + 60",
     )
+    p.add_argument(
+        "--splits",
+        default="train,val,test",
+        help="comma-separated splits to generate (default: all); e.g. `--splits test` simulates only the test "
+             "networks, the same scenes as the test split of the whole dataset; a later run without it adds the rest",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_sim)
 
@@ -55,6 +61,7 @@ def run_sim(args: argparse.Namespace) -> int:
             seed=args.seed,
             horizon=args.horizon,
             progress=not args.no_progress,
+            splits=[x.strip() for x in args.splits.split(",") if x.strip()],
         )
     except SimError as e:
         raise UserError(str(e)) from None

@@ -23,6 +23,7 @@ import shutil
 import sys
 import time
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -47,7 +48,8 @@ _SPLIT_CODE = {"train": 0, "val": 1, "test": 2}
 _WORK = ".sim-work"
 #: bump whenever a change makes the generator write other scenes for the same settings, so that
 #: a folder written by an older version is never resumed (mixed) by a newer one
-GENERATOR_VERSION = 3  # 3: agents selected from the history steps only (issue 12 item 9)
+#: 3: agents selected from the history steps only (issue 12 item 9); 4: lanes also within each agent's reach
+GENERATOR_VERSION = 4
 #: summary.json reports the share of scenes with more than this many agents: the model's top-k
 #: future interaction (k = 10) only has to choose when a scene holds more than k + 1 agents
 TOPK_CHOICE_AGENTS = 11
@@ -228,7 +230,8 @@ def _summary(out: Path, jobs: list[ShardJob], config: dict, wall_s: float, versi
     agents_by_split: dict[str, list[int]] = {s: [] for s in SPLITS}
     prim_by_split: dict[str, Counter] = {s: Counter() for s in SPLITS}
     cats, prim, otypes, kinds = Counter(), Counter(), Counter(), Counter()
-    teleports = dropped = no_av = peds_nets = 0
+    teleports = dropped = no_av = peds_nets = written = 0
+    done_splits: set[str] = set()
     shard_time = shard_cpu = 0.0
     stage = Counter()
     for job in jobs:
@@ -241,6 +244,8 @@ def _summary(out: Path, jobs: list[ShardJob], config: dict, wall_s: float, versi
         if st.get("skipped"):
             skipped.append({"shard": job.key, "reason": st["skipped"]})
             continue
+        written += 1
+        done_splits.add(job.split)
         per_split[job.split] += st["scenes"]
         agents += st["agents_per_scene"]
         agents_by_split[job.split] += st["agents_per_scene"]
@@ -270,7 +275,8 @@ def _summary(out: Path, jobs: list[ShardJob], config: dict, wall_s: float, versi
         "num_future": HORIZONS[config["horizon"]][1],
         "dt": DT,
         "scenes": {**per_split, "total": total},
-        "shards": {"planned": len(jobs), "written": len(jobs) - len(skipped), "skipped": skipped},
+        "shards": {"planned": len(jobs), "written": written, "skipped": skipped},
+        "splits_generated": [sp for sp in SPLITS if sp in done_splits],
         "networks": dict(kinds),
         "networks_with_peds_bikes": peds_nets,
         "agents_per_scene": _agent_stats(agents),
@@ -301,9 +307,13 @@ def generate(
     seed: int = 0,
     horizon: str = "av1",
     progress: bool = True,
+    splits: Sequence[str] | None = None,
 ) -> dict:
     """Generate a SUMO dataset into ``out`` (train/val/test caches plus summary.json); returns the summary.
 
+    ``splits`` (default: all three) generates only those splits' shards; each shard is seeded by
+    ``(seed, split, index)`` alone, so a test split generated alone holds the same scenes as the
+    test split of the whole dataset, and a later run without ``splits`` adds the others.
     Resumable: shards already written (or recorded as skipped) are not redone. Raises
     :class:`SimError` with a one-line message for a missing SUMO, an unwritable folder, a
     folder generated with other settings, or a dataset in which a split got no scene.
@@ -317,16 +327,20 @@ def generate(
         raise SimError(f"--scenes must be at least 1, got {pr.scenes}")
     if workers < 1:
         raise SimError(f"--workers must be at least 1, got {workers}")
+    wanted = tuple(SPLITS) if splits is None else tuple(dict.fromkeys(splits))
+    bad = [sp for sp in wanted if sp not in SPLITS]
+    if bad or not wanted:
+        raise SimError(f"unknown split(s) {', '.join(map(repr, bad)) or '(none given)'}; choose from {', '.join(SPLITS)}")
     out = Path(out)
     config = _config(pr, seed, horizon)
     check_writable(out, SimError)
     # one writer per folder: the dataset folder and each split (so that a `prepare` into a split waits too)
-    locks = [OutputLock(out)] + [OutputLock(out / s) for s in SPLITS]
+    locks = [OutputLock(out)] + [OutputLock(out / s) for s in wanted]
     with sigterm_as_interrupt():
         try:
             for lock in locks:
                 lock.acquire()
-            return _generate(out, pr, config, seed, horizon, workers, progress, t0)
+            return _generate(out, pr, config, seed, horizon, workers, progress, t0, wanted)
         except PrepareError as e:
             raise SimError(str(e)) from None
         finally:
@@ -335,7 +349,7 @@ def generate(
 
 
 def _generate(out: Path, pr: Preset, config: dict, seed: int, horizon: str, workers: int, progress: bool,
-              t0: float) -> dict:
+              t0: float, wanted: tuple[str, ...] = SPLITS) -> dict:
     th, tf = HORIZONS[horizon]
     _check_out(out, config)
     version = sumo_version()
@@ -343,9 +357,10 @@ def _generate(out: Path, pr: Preset, config: dict, seed: int, horizon: str, work
     shutil.rmtree(work, ignore_errors=True)  # leftovers of a killed run (no live writer: we hold the lock)
     # a folder of this run only, so that anything a killed earlier run left behind cannot collide with it
     workroot = work / f"run-{os.getpid()}"
-    jobs = plan_shards(pr, th, tf, seed, workroot.resolve())
+    planned = plan_shards(pr, th, tf, seed, workroot.resolve())
+    jobs = [j for j in planned if j.split in wanted]
     try:
-        writers = {s: CacheWriter(out / s, "sumo", th, tf) for s in SPLITS}
+        writers = {s: CacheWriter(out / s, "sumo", th, tf) for s in wanted}
     except CacheError as e:
         raise SimError(str(e)) from None
     by_key = {j.key: j for j in jobs}
@@ -378,12 +393,12 @@ def _generate(out: Path, pr: Preset, config: dict, seed: int, horizon: str, work
         if bar is not None:
             bar.close()
         shutil.rmtree(work, ignore_errors=True)
-    for s in SPLITS:
+    for s in wanted:
         if not any(writers[s].has_shard(j.key) for j in jobs if j.split == s):
             raise SimError(f"split {s}: every network was skipped (gridlock or no valid scenario); see "
                            f"{out / s}/stats-*.json")
         writers[s].finalize(extra={"generator": "fimp.data.simtraffic", **config, "split": s})
-    summary = _summary(out, jobs, config, time.perf_counter() - t0, version, did_work=bool(todo))
+    summary = _summary(out, planned, config, time.perf_counter() - t0, version, did_work=bool(todo))
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     return summary
 

@@ -12,12 +12,17 @@ turning) 0.5, plus a random term of up to 0.3; the best-scoring candidates at le
 
 A scene holds every agent that comes within ``radius`` of the focal's current position at
 an observed (history) step, and every lane segment whose midpoint lies within ``radius`` of
-it; with ``max_agents`` set, only that many of them, the focal, the AV and then the nearest
+it or within *reach* of a kept agent observed at the current step: ``v T + a T^2 / 2 +
+reach_margin`` around its current position, with v its current speed, T the future's duration
+and a = ``reach_accel``, so that the map covers where the agents can go within the horizon
+(generator version 4; versions <= 3 kept only the lanes around the focal, and about 16% of the
+scored agents' true AV2-horizon endpoints lay beyond every lane of their scene). With ``max_agents`` set, only that many of them, the focal, the AV and then the nearest
 (by their nearest history distance to the focal). Which agents a scene holds, their order (focal, AV, then by their nearest history
 distance to the focal) and the choice of the AV (the nearest other vehicle observed over the
 whole history, within ``av_radius`` at the current step) use the history steps only: an
 agent's presence or position in the list must not tell the model that it will come near
 (generator version 3; versions <= 2 kept agents that came within the radius in the future).
+The lane reach uses the current step's speed only, so the map does not tell the future either.
 Scenes where a kept agent teleports (a gap inside its track or a step longer than physically
 possible) are dropped.
 """
@@ -58,6 +63,11 @@ class SliceConfig:
     av_radius: float = 50.0
     min_focal_motion: float = 2.0
     max_agents: int | None = None  # keep at most this many agents per scene (focal, AV, then nearest)
+    #: lanes within reach of each kept agent: v T + reach_accel T^2 / 2 + reach_margin (m) around it;
+    #: 2 m/s^2 is about the mean acceleration of SUMO's passenger types (drawn around 2.6, see demand.py)
+    lane_reach: bool = True
+    reach_accel: float = 2.0
+    reach_margin: float = 10.0
 
     @property
     def window(self) -> int:
@@ -209,6 +219,21 @@ def slice_scenes(
     return scenes, stats
 
 
+def agent_reach(speed: np.ndarray, horizon_s: float, accel: float, margin: float) -> np.ndarray:
+    """How far (m) an agent at ``speed`` (m/s) may get within ``horizon_s``: ``v T + a T^2 / 2 + margin``."""
+    return np.asarray(speed, np.float64) * horizon_s + 0.5 * accel * horizon_s ** 2 + margin
+
+
+def _reach_lanes(tracks: Tracks, lane_tree: cKDTree, cfg: SliceConfig, rows: np.ndarray, cur: int) -> np.ndarray:
+    """Lane segments (midpoints) within reach of every kept agent observed at the current step."""
+    now = rows[tracks.valid[rows, cur]]
+    if len(now) == 0:
+        return np.zeros(0, np.int64)
+    reach = agent_reach(np.abs(tracks.speed[now, cur]), cfg.num_future * DT, cfg.reach_accel, cfg.reach_margin)
+    hits = lane_tree.query_ball_point(tracks.position[now, cur], reach)
+    return np.unique(np.concatenate([np.asarray(h, np.int64) for h in hits]))
+
+
 def _make_scene(tracks: Tracks, lanes: NetLanes, lane_tree: cKDTree | None, cfg: SliceConfig,
                 present: np.ndarray, f: int, s: int, e: int, cur: int, full: np.ndarray, affected: np.ndarray,
                 scene_id: str, city: str) -> Scene | None:
@@ -248,6 +273,8 @@ def _make_scene(tracks: Tracks, lanes: NetLanes, lane_tree: cKDTree | None, cfg:
     )
     if lane_tree is not None:
         seg = np.asarray(lane_tree.query_ball_point(fpos, cfg.radius), np.int64)
+        if cfg.lane_reach:
+            seg = np.union1d(seg, _reach_lanes(tracks, lane_tree, cfg, rows, cur))
         lane_segs = lanes.select(seg)
     else:
         lane_segs = lanes.select(np.zeros(0, np.int64))
