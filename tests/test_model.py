@@ -294,6 +294,20 @@ def test_affinity_decomposition_equals_naive_distance():
     assert torch.allclose(pairwise_affinity(fa), naive, atol=1e-10)
 
 
+def test_in_place_affinity_is_bitwise_the_out_of_place_formula_with_the_same_gradient():
+    torch.manual_seed(0)
+    fa = torch.randn(2, 5, 9, 32, requires_grad=True)
+    ref_in = fa.detach().clone().requires_grad_(True)
+    sq = (ref_in * ref_in).sum(-1)
+    ref = 2.0 * (ref_in @ ref_in.transpose(-1, -2)) - sq[..., :, None] - sq[..., None, :]
+    got = pairwise_affinity(fa)
+    assert torch.equal(got, ref)  # float32, not approximately: same operations in the same order
+    w = torch.randn_like(ref)
+    (got * w).sum().backward()
+    (ref * w).sum().backward()
+    assert torch.allclose(fa.grad, ref_in.grad, rtol=1e-5, atol=1e-5)
+
+
 def test_select_topk_equals_brute_force():
     torch.manual_seed(0)
     mask_agents = torch.tensor([[1, 1, 1, 1, 1, 1], [1, 1, 1, 0, 0, 0]], dtype=torch.bool)
