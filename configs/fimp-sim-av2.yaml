@@ -10,7 +10,9 @@
 # wider data (209 networks instead of 83). Stage 2: 2 480 steps of a 2 600-step cosine (stopped by max_time
 # at 0.5% of the peak learning rate), 1.53 CPU-hours. Stage 3, from stage 2's raw weights with a lower peak:
 # 2 400 steps, 1.46 CPU-hours. Stage 4, the same from stage 3's raw weights (seed 3, max_time 110): 2 400
-# steps, 1.48 CPU-hours; 6.05 in all; the raw weights of its last step were shipped:
+# steps, 1.48 CPU-hours. Stage 5, the same from stage 4's raw weights (seed 4, max_time 120; killed by the
+# end of a session and resumed with --resume): 2 400 steps, 1.79 CPU-hours; 7.84 in all; the raw weights of
+# its last step were shipped:
 #
 #   fimp data sim --out data/sim-wide-av2 --preset bench-wide --horizon av2 --scenes 12000 --seed 11
 #   fimp train --config configs/fimp-sim-av2.yaml --init <stage 1 weights> --seed 1 out=outputs/sim-av2-s2 \
@@ -24,6 +26,10 @@
 #   fimp train --config configs/fimp-sim-av2.yaml --init s3-raw.pt --seed 3 out=outputs/sim-av2-s4 \
 #       data.train=data/sim-wide-av2/train data.val=data/sim-wide-av2/val \
 #       optim.lr=6.0e-4 optim.warmup_steps=100 trainer.max_steps=2400 trainer.max_time=110.0
+#   fimp pretrained export --ckpt outputs/sim-av2-s4/checkpoints/last.ckpt --weights raw --out s4-raw.pt
+#   fimp train --config configs/fimp-sim-av2.yaml --init s4-raw.pt --seed 4 out=outputs/sim-av2-s5 \
+#       data.train=data/sim-wide-av2/train data.val=data/sim-wide-av2/val \
+#       optim.lr=6.0e-4 optim.warmup_steps=100 trainer.max_steps=2400 trainer.max_time=120.0
 seed: 0
 out: outputs/sim-av2
 model:
