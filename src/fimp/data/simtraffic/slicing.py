@@ -16,8 +16,9 @@ it or within *reach* of a kept agent observed at the current step: ``v T + a T^2
 reach_margin`` around its current position, with v its current speed, T the future's duration
 and a = ``reach_accel``, so that the map covers where the agents can go within the horizon
 (generator version 4; versions <= 3 kept only the lanes around the focal, and about 16% of the
-scored agents' true AV2-horizon endpoints lay beyond every lane of their scene). With ``max_agents`` set, only that many of them, the focal, the AV and then the nearest
-(by their nearest history distance to the focal). Which agents a scene holds, their order (focal, AV, then by their nearest history
+scored agents' true AV2-horizon endpoints lay beyond every lane of their scene). With
+``max_agents`` set, only that many of them, the focal, the AV and then the nearest (by their
+nearest history distance to the focal). Which agents a scene holds, their order (focal, AV, then by their nearest history
 distance to the focal) and the choice of the AV (the nearest other vehicle observed over the
 whole history, within ``av_radius`` at the current step) use the history steps only: an
 agent's presence or position in the list must not tell the model that it will come near
@@ -224,13 +225,15 @@ def agent_reach(speed: np.ndarray, horizon_s: float, accel: float, margin: float
     return np.asarray(speed, np.float64) * horizon_s + 0.5 * accel * horizon_s ** 2 + margin
 
 
-def _reach_lanes(tracks: Tracks, lane_tree: cKDTree, cfg: SliceConfig, rows: np.ndarray, cur: int) -> np.ndarray:
-    """Lane segments (midpoints) within reach of every kept agent observed at the current step."""
-    now = rows[tracks.valid[rows, cur]]
-    if len(now) == 0:
-        return np.zeros(0, np.int64)
-    reach = agent_reach(np.abs(tracks.speed[now, cur]), cfg.num_future * DT, cfg.reach_accel, cfg.reach_margin)
-    hits = lane_tree.query_ball_point(tracks.position[now, cur], reach)
+def _scene_lanes(tracks: Tracks, lane_tree: cKDTree, cfg: SliceConfig, rows: np.ndarray, f: int, cur: int) -> np.ndarray:
+    """Lane segments (midpoints) within ``radius`` of the focal and, with ``lane_reach``, within reach of
+    every kept agent observed at the current step: one ball query with a radius per centre."""
+    centres, radii = tracks.position[[f], cur], np.array([cfg.radius])
+    if cfg.lane_reach:
+        now = rows[tracks.valid[rows, cur]]
+        reach = agent_reach(np.abs(tracks.speed[now, cur]), cfg.num_future * DT, cfg.reach_accel, cfg.reach_margin)
+        centres, radii = np.concatenate([centres, tracks.position[now, cur]]), np.concatenate([radii, reach])
+    hits = lane_tree.query_ball_point(centres, radii)
     return np.unique(np.concatenate([np.asarray(h, np.int64) for h in hits]))
 
 
@@ -272,10 +275,7 @@ def _make_scene(tracks: Tracks, lanes: NetLanes, lane_tree: cKDTree | None, cfg:
         valid=v.copy(),
     )
     if lane_tree is not None:
-        seg = np.asarray(lane_tree.query_ball_point(fpos, cfg.radius), np.int64)
-        if cfg.lane_reach:
-            seg = np.union1d(seg, _reach_lanes(tracks, lane_tree, cfg, rows, cur))
-        lane_segs = lanes.select(seg)
+        lane_segs = lanes.select(_scene_lanes(tracks, lane_tree, cfg, rows, f, cur))
     else:
         lane_segs = lanes.select(np.zeros(0, np.int64))
     return Scene(scene_id=scene_id, source="sumo", city=city, dt=DT, num_history=cfg.num_history,
