@@ -6,6 +6,9 @@
   focal minFDE, overlap of the most probable world, paired statistics).
 * :mod:`fimp.analysis.mapuse`: how a model uses the map (lane sets, lane attention by forward hooks,
   lane-embedding sensitivity, inference ablations); used by ``benchmarks/map_use.py``.
+* :mod:`fimp.analysis.offroad`: where and why the most probable endpoint leaves the map (per-agent
+  records of the ``offroad_rate`` metric and their breakdown by category); used by
+  ``benchmarks/offroad.py``.
 * :func:`analyse_models` / :func:`hit_rates_of_models`: both over an iterable of batches.
 * :func:`scene_size_stats`: agents per scene and the share of scenes where top-k has a choice.
 
