@@ -11,8 +11,9 @@
 # at 0.5% of the peak learning rate), 1.53 CPU-hours. Stage 3, from stage 2's raw weights with a lower peak:
 # 2 400 steps, 1.46 CPU-hours. Stage 4, the same from stage 3's raw weights (seed 3, max_time 110): 2 400
 # steps, 1.48 CPU-hours. Stage 5, the same from stage 4's raw weights (seed 4, max_time 120; killed by the
-# end of a session and resumed with --resume): 2 400 steps, 1.79 CPU-hours; 7.84 in all; the raw weights of
-# its last step were shipped:
+# end of a session and resumed with --resume): 2 400 steps, 1.79 CPU-hours. Stage 6, from stage 5's raw weights
+# on the same wide scenes from generator version 4 (the lanes within every agent's reach; seed 5): 2 000 steps,
+# 1.41 CPU-hours; 9.25 in all; the raw weights of its last step are shipped:
 #
 #   fimp data sim --out data/sim-wide-av2 --preset bench-wide --horizon av2 --scenes 12000 --seed 11
 #   fimp train --config configs/fimp-sim-av2.yaml --init <stage 1 weights> --seed 1 out=outputs/sim-av2-s2 \
@@ -30,6 +31,11 @@
 #   fimp train --config configs/fimp-sim-av2.yaml --init s4-raw.pt --seed 4 out=outputs/sim-av2-s5 \
 #       data.train=data/sim-wide-av2/train data.val=data/sim-wide-av2/val \
 #       optim.lr=6.0e-4 optim.warmup_steps=100 trainer.max_steps=2400 trainer.max_time=120.0
+#   fimp pretrained export --ckpt outputs/sim-av2-s5/checkpoints/last.ckpt --weights raw --out s5-raw.pt
+#   fimp data sim --out data/sim-wide-av2-v4 --preset bench-wide --horizon av2 --scenes 12000 --seed 11
+#   fimp train --config configs/fimp-sim-av2.yaml --init s5-raw.pt --seed 5 out=outputs/sim-av2-s6 \
+#       data.train=data/sim-wide-av2-v4/train data.val=data/sim-wide-av2-v4/val \
+#       optim.lr=6.0e-4 optim.warmup_steps=100 trainer.max_steps=2000 trainer.max_time=110.0
 seed: 0
 out: outputs/sim-av2
 model:
