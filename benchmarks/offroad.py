@@ -88,7 +88,7 @@ TITLES = {
     "turning": "True future turns or goes straight",
     "speed": "Current speed [m/s]",
     "travel": "Travel of the top mode against the truth (displacement at the last true step)",
-    "another_mode": "Does another mode end on the map?",
+    "another_mode": "Which modes end on the map?",
     "nearest_lane": "Lane nearest to the top endpoint",
 }
 

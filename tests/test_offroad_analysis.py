@@ -110,6 +110,10 @@ def test_another_mode_on_the_map_and_its_probability():
     s = summarise_offroad(r2)
     assert s["another_mode_on_map_share"] == 0.0 and s["bins"]["another_mode"]["no mode on the map"]["offroad"] == 1
     assert summarise_offroad(r)["another_mode_on_map_share"] == 1.0
+    # the middle bin holds only offroad agents (their top mode is off, so the on-map mode is another one)
+    mid = s["bins"]["another_mode"]["top mode off, another mode on the map"]
+    assert mid["agents"] == mid["offroad"] == int((r2.offroad & r2.any_mode_on_map).sum())
+    assert s["bins"]["another_mode"]["top mode on the map"]["offroad"] == 0
 
 
 def test_past_the_map_edge_and_beyond_the_map():

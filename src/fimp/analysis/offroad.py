@@ -224,7 +224,6 @@ def offroad_records(batch: Batch, loc: torch.Tensor, prob: torch.Tensor, dt: flo
     })
 
 
-
 def _edges_label(lo: float, hi: float) -> str:
     return f">{lo:g}" if math.isinf(hi) else f"{lo:g}-{hi:g}"
 
@@ -297,7 +296,9 @@ def summarise_offroad(records: OffroadRecords) -> dict[str, Any]:
                    f"undershoot (< -{TRAVEL_TOLERANCE:.0%})": moving & (ratio < 1 - TRAVEL_TOLERANCE),
                    "about right": moving & (np.abs(ratio - 1) <= TRAVEL_TOLERANCE),
                    f"truth stands (< {MIN_TRAVEL_M:g} m)": ~moving})
-    add("another_mode", {"another mode on the map": r.any_mode_on_map, "no mode on the map": ~r.any_mode_on_map})
+    # the top mode counts among "any mode": split so that the middle bin is really "another" mode
+    add("another_mode", {"top mode on the map": ~off, "top mode off, another mode on the map": off & r.any_mode_on_map,
+                         "no mode on the map": ~r.any_mode_on_map})
     add("nearest_lane", {"intersection": r.nearest_is_intersection, "not intersection": ~r.nearest_is_intersection})
 
     def errors(sel: np.ndarray) -> dict[str, float]:
