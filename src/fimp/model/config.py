@@ -127,6 +127,12 @@ class FIMPConfig:
     #: truth itself is that close (fimp.train.loss.collision_loss)
     collision_weight: float = 0.0
     collision_radius: float = 0.5
+    #: weight of the optional off-road penalty (0 = off, the paper's training): every mode's location
+    #: at the zones' last steps farther than offroad_margin (m) from every lane centerline of the
+    #: scene is pulled back, except where the ground truth itself is that far
+    #: (fimp.train.loss.offroad_loss)
+    offroad_weight: float = 0.0
+    offroad_margin: float = 1.5
 
     def __post_init__(self) -> None:
         if self.num_history < 2 or self.num_future < 1:
@@ -141,6 +147,9 @@ class FIMPConfig:
         if self.collision_weight < 0 or self.collision_radius <= 0:
             raise ValueError(f"need collision_weight >= 0 and collision_radius > 0 (metres), got "
                              f"{self.collision_weight}, {self.collision_radius}")
+        if self.offroad_weight < 0 or self.offroad_margin < 0:
+            raise ValueError(f"need offroad_weight >= 0 and offroad_margin >= 0 (metres), got "
+                             f"{self.offroad_weight}, {self.offroad_margin}")
         if self.hidden % self.heads != 0:
             raise ValueError(f"hidden={self.hidden} must be divisible by heads={self.heads}")
         if self.matching not in MATCHING_STRATEGIES:

@@ -18,6 +18,10 @@ the model's :class:`~fimp.model.FIMPConfig`.
   future agent-agent interaction passes messages exactly within mode m; the scene term trains
   mode m as one joint world of the scene (the world that joint metrics such as the collision
   and overlap rates score).
+* Optional (``offroad_weight`` w > 0, not in the paper; an off-road loss in the sense of Niedoba et
+  al., 2019): ``off``, every mode's distance beyond ``offroad_margin`` from the lanes at the zones'
+  last steps (:func:`offroad_loss`), added as ``w * off``. The regression trains only the winning
+  mode; this term also reaches the modes that end between the branches of a junction.
 * Optional (``aux_weight > 0``, not in the paper): ``aff``, the auxiliary affinity loss of
   :func:`affinity_aux_loss`, added as ``aux_weight * aff``.
 
@@ -37,7 +41,7 @@ from fimp.model.config import FIMPConfig, zone_end_steps
 from fimp.model.fimp import FIMPOutput
 from fimp.model.matching import candidate_mask
 
-__all__ = ["laplace_nll", "mode_ade", "wta_best_mode", "scene_best_mode", "endpoint_error", "affinity_aux_loss", "fimp_loss", "model_loss"]
+__all__ = ["laplace_nll", "mode_ade", "wta_best_mode", "scene_best_mode", "endpoint_error", "affinity_aux_loss", "lane_distance", "offroad_loss", "fimp_loss", "model_loss"]
 
 
 def laplace_nll(loc: torch.Tensor, scale: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -166,6 +170,96 @@ def collision_loss(out: FIMPOutput, batch: Batch, radius: float) -> torch.Tensor
     return pen.sum() / rows.clamp_min(1)
 
 
+
+def lane_distance(points: torch.Tensor, scene: torch.Tensor, start: torch.Tensor, end: torch.Tensor,
+                  mask: torch.Tensor, candidates: int = 8) -> torch.Tensor:
+    """Distance of every point to the nearest real lane segment of its scene, differentiable in ``points``.
+
+    The nearest segment is searched without autograd and exactly: per scene, the ``candidates``
+    segments with the nearest midpoints, then (only for the points where that could have missed
+    one, i.e. where the last candidate's midpoint is closer than the best candidate's distance
+    plus half the scene's longest segment) every segment. The returned distance to the segment
+    found is exact and carries the gradient (the unit vector from the segment's closest point).
+
+    Args:
+        points: [P, 2]; scene: long [P] scene of every point; start / end: [B, L, 2] segment end
+            points and mask: bool [B, L] real segments (one common frame per scene).
+    Returns:
+        [P]; ``inf`` for points of scenes without any real segment.
+    """
+    p = points.shape[0]
+    seg_all = end - start  # [B, L, 2]
+    len2_all = (seg_all * seg_all).sum(-1).clamp_min(1e-12)  # a zero-length segment is its start point
+    idx = torch.zeros(p, dtype=torch.long, device=points.device)  # flat index b * L + l of the nearest
+    has = torch.zeros(p, dtype=torch.bool, device=points.device)
+    n_lanes = start.shape[1]
+
+    def seg_dist2(q: torch.Tensor, s0: torch.Tensor, sv: torch.Tensor, l2: torch.Tensor) -> torch.Tensor:
+        u = (((q - s0) * sv).sum(-1) / l2).clamp(0.0, 1.0)
+        return (q - s0 - u[..., None] * sv).square().sum(-1)
+
+    with torch.no_grad():
+        pts = points.detach()
+        for b in torch.unique(scene).tolist():
+            real = mask[b].nonzero()[:, 0]
+            if real.numel() == 0:
+                continue
+            rows = (scene == b).nonzero()[:, 0]
+            q = pts[rows]  # [r, 2]
+            s0, sv, l2 = start[b, real], seg_all[b, real], len2_all[b, real]
+            k = min(candidates, real.numel())
+            mid_d, cand = torch.cdist(q, s0 + 0.5 * sv).topk(k, dim=-1, largest=False)  # [r, k]
+            d2 = seg_dist2(q[:, None], s0[cand], sv[cand], l2[cand])  # [r, k]
+            best_d2, j = d2.min(-1)
+            near = cand.gather(1, j[:, None])[:, 0]
+            if k < real.numel():  # a segment beyond the candidates is nearer only if its midpoint is within d + len / 2
+                unsure = mid_d[:, -1] <= best_d2.sqrt() + 0.5 * l2.sqrt().max()
+                for part in unsure.nonzero()[:, 0].split(256):
+                    full = seg_dist2(q[part, None], s0[None], sv[None], l2[None])  # [r', L_b]
+                    near[part] = full.argmin(-1)
+            idx[rows] = b * n_lanes + real[near]
+            has[rows] = True
+    s0 = start.reshape(-1, 2)[idx]
+    sv = seg_all.reshape(-1, 2)[idx]
+    u = (((points - s0) * sv).sum(-1) / len2_all.reshape(-1)[idx]).clamp(0.0, 1.0)
+    d = torch.sqrt((points - s0 - u[..., None] * sv).square().sum(-1) + 1e-12)  # never sqrt(0)
+    return d.masked_fill(~has, math.inf)
+
+
+def offroad_loss(out: FIMPOutput, batch: Batch, margin: float = 1.5, steps: list[int] | None = None) -> torch.Tensor:
+    """Penalty on predicted locations that leave the lanes (not in the paper).
+
+    For every predicted agent (``predict_mask``), every mode m and every step t of ``steps`` (default:
+    the last step), with d the scene-frame distance of mode m's location at t to the nearest lane
+    centerline segment of the scene (:func:`lane_distance`), the penalty is ``max(0, d - margin)``
+    metres. Rows are exempt where the ground truth at t is missing or is itself farther than
+    ``margin`` from every segment (an agent off the mapped lanes: a pedestrian beside the road, a car
+    leaving a parking lot), so the term never argues against the data; scenes without lanes carry
+    none. Returns the penalty averaged over the (agent, mode, step) rows that carry it (0, still
+    attached to ``out.loc``, when none does).
+    """
+    b, n, m, t, _ = out.loc.shape
+    sel = torch.tensor([t - 1] if steps is None else list(steps), dtype=torch.long, device=out.loc.device)
+    if sel.numel() == 0 or int(sel.min()) < 0 or int(sel.max()) >= t:
+        raise ValueError(f"offroad steps {sel.tolist()} must be a non-empty list within the {t} future steps")
+    zero = out.loc.sum() * 0.0
+    rows = (batch.fut_mask[:, :, sel] & (batch.predict_mask & batch.agent_mask)[..., None]
+            & batch.lane_mask.any(1)[:, None, None])  # [B, N, S]
+    if not bool(rows.any()):
+        return zero
+    lanes = (batch.lane_start.to(out.loc.dtype), batch.lane_end.to(out.loc.dtype), batch.lane_mask)
+    where = rows.nonzero()  # [R, 3]: scene, agent, step index
+    gt = batch.agent_to_scene(batch.fut[:, :, sel]).to(out.loc.dtype)[rows]  # [R, 2]
+    ok = lane_distance(gt, where[:, 0], *lanes) <= margin
+    if not bool(ok.any()):
+        return zero
+    where = where[ok]
+    pred = batch.agent_to_scene(out.loc[:, :, :, sel]).to(out.loc.dtype)  # [B, N, M, S, 2], differentiable
+    pts = pred[where[:, 0], where[:, 1], :, where[:, 2]]  # [R', M, 2]
+    d = lane_distance(pts.reshape(-1, 2), where[:, 0].repeat_interleave(m), *lanes)
+    return zero + torch.relu(d - margin).mean()
+
+
 def fimp_loss(
     out: FIMPOutput,
     batch: Batch,
@@ -177,6 +271,9 @@ def fimp_loss(
     joint_weight: float = 0.0,
     collision_weight: float = 0.0,
     collision_radius: float = 0.5,
+    offroad_weight: float = 0.0,
+    offroad_margin: float = 1.5,
+    offroad_steps: list[int] | None = None,
 ) -> dict[str, torch.Tensor]:
     """Loss of a :class:`~fimp.model.FIMPOutput` against ``batch.fut``; see the module docstring.
 
@@ -184,7 +281,7 @@ def fimp_loss(
     passes 1 / sqrt(C)).
 
     Returns a dict of scalar tensors: ``loss``, ``reg``, ``cls`` (and ``aff`` when
-    ``aux_weight > 0``, ``reg_agent`` and ``reg_joint`` when ``joint_weight > 0``).
+    ``aux_weight > 0``, ``col`` / ``off`` with the collision / off-road terms, ``reg_agent`` and ``reg_joint`` when ``joint_weight > 0``).
     """
     if not 0.0 <= joint_weight <= 1.0:
         raise ValueError(f"joint_weight must lie in [0, 1], got {joint_weight}")
@@ -197,6 +294,8 @@ def fimp_loss(
         result = {"loss": zero, "reg": zero.detach(), "cls": zero.detach()}
         if joint_weight > 0:
             result.update(reg_agent=zero.detach(), reg_joint=zero.detach())
+        if offroad_weight > 0:
+            result["off"] = zero.detach()
         if aux_weight > 0:
             if out.affinity is None:
                 raise ValueError("aux_weight > 0 needs the model's affinity (matching='affinity')")
@@ -226,6 +325,10 @@ def fimp_loss(
         col = collision_loss(out, batch, collision_radius)
         result["loss"] = result["loss"] + collision_weight * col
         result["col"] = col.detach()
+    if offroad_weight > 0:
+        off = offroad_loss(out, batch, offroad_margin, offroad_steps)
+        result["loss"] = result["loss"] + offroad_weight * off
+        result["off"] = off.detach()
     if aux_weight > 0:
         if out.affinity is None:
             raise ValueError("aux_weight > 0 needs the model's affinity (matching='affinity')")
@@ -239,7 +342,7 @@ def fimp_loss(
 
 def model_loss(out: FIMPOutput, batch: Batch, cfg: FIMPConfig) -> dict[str, torch.Tensor]:
     """:func:`fimp_loss` with the weights of a model's config (``reg_weight``, ``cls_weight``,
-    ``joint_weight``, ``affinity_aux_weight`` / ``_temperature``; affinity logits scaled by 1 / sqrt(C))."""
+    ``joint_weight``, ``collision_*``, ``offroad_*`` (at the zones' last steps), ``affinity_aux_weight`` / ``_temperature``; affinity logits scaled by 1 / sqrt(C))."""
     return fimp_loss(
         out,
         batch,
@@ -251,4 +354,7 @@ def model_loss(out: FIMPOutput, batch: Batch, cfg: FIMPConfig) -> dict[str, torc
         joint_weight=cfg.joint_weight,
         collision_weight=cfg.collision_weight,
         collision_radius=cfg.collision_radius,
+        offroad_weight=cfg.offroad_weight,
+        offroad_margin=cfg.offroad_margin,
+        offroad_steps=cfg.zone_end_steps(),
     )
