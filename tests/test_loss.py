@@ -4,14 +4,26 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 
 from fimp.data.features import collate, scene_to_features
 from fimp.data.synthetic import make_synthetic_scene
-from fimp.model import FIMPOutput
-from fimp.train.loss import collision_loss, endpoint_error, fimp_loss, laplace_nll, scene_best_mode, wta_best_mode
+from fimp.metrics import distance_to_segments
+from fimp.model import FIMPConfig, FIMPOutput
+from fimp.train.loss import (
+    collision_loss,
+    endpoint_error,
+    fimp_loss,
+    lane_distance,
+    laplace_nll,
+    model_loss,
+    offroad_loss,
+    scene_best_mode,
+    wta_best_mode,
+)
 
 
 def test_laplace_nll_equals_torch_distribution():
@@ -236,3 +248,124 @@ def test_collision_loss_pushes_agents_apart_and_only_within_a_mode():
     base = fimp_loss(out, batch)["loss"]
     with_col = fimp_loss(out, batch, collision_weight=2.0, collision_radius=radius)
     assert float(with_col["loss"]) == pytest.approx(float(base) + 2.0 * float(with_col["col"]), rel=1e-5)
+
+
+# --- off-road loss --------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("candidates", [1, 8])
+def test_lane_distance_is_exact(candidates):
+    # short and long segments, crowded scenes (the candidate search must fall back), a lane-less scene
+    g = torch.Generator().manual_seed(3)
+    b, lanes = 3, 300
+    start = torch.rand(b, lanes, 2, generator=g, dtype=torch.float64) * 200 - 100
+    length = torch.where(torch.rand(b, lanes, generator=g) < 0.2, 40.0, 3.0).double()
+    ang = torch.rand(b, lanes, generator=g, dtype=torch.float64) * 6.3
+    end = start + length[..., None] * torch.stack([ang.cos(), ang.sin()], -1)
+    end[0, :5] = start[0, :5]  # zero-length segments count as points
+    mask = torch.rand(b, lanes, generator=g) < 0.7
+    mask[2] = False
+    pts = torch.rand(b, 400, 2, generator=g, dtype=torch.float64) * 260 - 130
+    d = lane_distance(pts.reshape(-1, 2), torch.arange(b).repeat_interleave(400), start, end, mask,
+                      candidates=candidates).reshape(b, 400)
+    want = distance_to_segments(pts.numpy(), start.numpy(), end.numpy(), mask.numpy())
+    assert torch.isinf(d[2]).all() and np.isinf(want[2]).all()
+    assert np.allclose(d[:2].numpy(), want[:2], atol=1e-6)
+
+
+def test_lane_distance_gradient_points_away_from_the_lane():
+    start, end = torch.tensor([[[0.0, 0.0]]]), torch.tensor([[[10.0, 0.0]]])
+    pts = torch.tensor([[4.0, 3.0], [13.0, 4.0]], requires_grad=True)  # above the middle, past the end
+    d = lane_distance(pts, torch.zeros(2, dtype=torch.long), start, end, torch.ones(1, 1, dtype=torch.bool))
+    assert torch.allclose(d, torch.tensor([3.0, 5.0]))
+    d.sum().backward()
+    assert torch.allclose(pts.grad, torch.tensor([[0.0, 1.0], [0.6, 0.8]]), atol=1e-6)
+
+
+def _scene_to_agent(batch, pts):
+    """Agent-frame points [B, N, ..., 2] that land on the scene-frame ``pts`` (same shape)."""
+    h = batch.heading.double()
+    extra = pts.dim() - 3
+    c = torch.cos(h).view(*h.shape, *([1] * extra))
+    s = torch.sin(h).view(*h.shape, *([1] * extra))
+    q = pts.double() - batch.pos.double().view(*h.shape, *([1] * extra), 2)
+    return torch.stack([c * q[..., 0] + s * q[..., 1], -s * q[..., 0] + c * q[..., 1]], -1).float()
+
+
+def _lane_batch():
+    """Two synthetic scenes whose only lane is the scene-frame x axis; every true future on it,
+    except agent 2 of scene 0, which stays 10 m beside it."""
+    batch = _batch()
+    b, n, t = batch.fut.shape[:3]
+    lane_start = torch.tensor([[-500.0, 0.0]]).expand(b, 1, 2).clone()
+    lane_end = torch.tensor([[500.0, 0.0]]).expand(b, 1, 2).clone()
+    gt = torch.zeros(b, n, t, 2, dtype=torch.float64)
+    gt[..., 0] = torch.linspace(-20, 20, t, dtype=torch.float64)
+    gt[0, 2, :, 1] = 10.0
+    return dataclasses.replace(batch, lane_start=lane_start, lane_end=lane_end,
+                               lane_mask=torch.ones(b, 1, dtype=torch.bool), lane_attr=torch.zeros(b, 1, 4, dtype=torch.long),
+                               fut=_scene_to_agent(batch, gt))
+
+
+def test_offroad_loss_by_hand_and_exemptions():
+    batch = _lane_batch()
+    b, n, t = batch.fut.shape[:3]
+    pts = torch.zeros(b, n, 3, t, 2, dtype=torch.float64)
+    pts[:, :, 1, :, 1] = 4.0  # 4 m beside the lane: 2.5 m beyond the 1.5 m margin
+    pts[:, :, 2, :, 1] = -1.0  # within the margin: no penalty
+    out = _outputs(batch)
+    out = dataclasses.replace(out, loc=_scene_to_agent(batch, pts))
+    pm = batch.predict_mask & batch.agent_mask & batch.fut_mask[:, :, -1]
+    carried = pm.clone()
+    carried[0, 2] = False  # its ground truth is off the lane itself
+    assert carried.sum() < pm.sum()
+    # per carried row the modes' excess is 0, 2.5, 0: the mean over (agent, mode) is 2.5 / 3
+    assert float(offroad_loss(out, batch, margin=1.5)) == pytest.approx(2.5 / 3, rel=1e-5)
+    # the exempt agent's modes do not count, however far they are
+    far = pts.clone()
+    far[0, 2] = 50.0
+    far_out = dataclasses.replace(out, loc=_scene_to_agent(batch, far))
+    assert float(offroad_loss(far_out, batch, margin=1.5)) == pytest.approx(2.5 / 3, rel=1e-5)
+    # a non-predicted agent does not count either
+    not_pred = dataclasses.replace(batch, predict_mask=batch.predict_mask & ~carried.new_zeros(b, n).index_fill_(1, torch.tensor([0]), True))
+    far2 = pts.clone()
+    far2[:, 0] = 80.0
+    assert float(offroad_loss(dataclasses.replace(out, loc=_scene_to_agent(batch, far2)), not_pred, margin=1.5)) == pytest.approx(2.5 / 3, rel=1e-5)
+    # a wider margin forgives the 4 m mode
+    assert float(offroad_loss(out, batch, margin=4.5)) == 0.0
+    # several steps: the same excess at every step gives the same mean
+    assert float(offroad_loss(out, batch, margin=1.5, steps=[4, 9, t - 1])) == pytest.approx(2.5 / 3, rel=1e-5)
+    with pytest.raises(ValueError, match="offroad steps"):
+        offroad_loss(out, batch, steps=[t])
+
+
+def test_offroad_loss_pulls_modes_back_and_wires_into_the_loss():
+    batch = _lane_batch()
+    out = _outputs(batch, m=3)
+    b, n, t = batch.fut.shape[:3]
+    pts = batch.agent_to_scene(out.loc) + torch.tensor([0.0, 6.0], dtype=torch.float64)  # everyone 6 m beside
+    loc = _scene_to_agent(batch, pts).requires_grad_(True)
+    moved_out = dataclasses.replace(out, loc=loc)
+    off = offroad_loss(moved_out, batch)
+    off.backward()
+    assert off.item() > 0 and loc.grad.abs().max() > 0
+    stepped = dataclasses.replace(out, loc=(loc - 0.5 * loc.grad / loc.grad.abs().max()).detach())
+    assert float(offroad_loss(stepped, batch)) < off.item()
+    # the config weight and margin reach fimp_loss through model_loss
+    cfg = FIMPConfig(num_history=batch.num_history, num_future=t, num_modes=3, num_zones=1,
+                     offroad_weight=2.0, offroad_margin=1.0)
+    base = fimp_loss(moved_out, batch)["loss"]
+    res = model_loss(moved_out, batch, cfg)
+    assert float(res["off"]) == pytest.approx(float(offroad_loss(moved_out, batch, margin=1.0, steps=[t - 1])), rel=1e-6)
+    assert float(res["loss"]) == pytest.approx(float(base) + 2.0 * float(res["off"]), rel=1e-5)
+    with pytest.raises(ValueError, match="offroad_weight"):
+        FIMPConfig(offroad_weight=-1.0)
+
+
+def test_offroad_loss_without_lanes_is_zero_and_attached():
+    batch = _lane_batch()
+    batch = dataclasses.replace(batch, lane_mask=torch.zeros_like(batch.lane_mask))
+    out = _outputs(batch, requires_grad=True)
+    off = offroad_loss(out, batch)
+    assert float(off) == 0.0
+    off.backward()
+    assert out.loc.grad is not None and float(out.loc.grad.abs().max()) == 0.0
