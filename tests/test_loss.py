@@ -269,6 +269,9 @@ def test_lane_distance_is_exact(candidates):
                       candidates=candidates).reshape(b, 400)
     want = distance_to_segments(pts.numpy(), start.numpy(), end.numpy(), mask.numpy())
     assert torch.isinf(d[2]).all() and np.isinf(want[2]).all()
+    empty = torch.zeros(b, 0, 2, dtype=torch.float64)
+    none = lane_distance(pts[0], torch.zeros(400, dtype=torch.long), empty, empty, torch.zeros(b, 0, dtype=torch.bool))
+    assert none.shape == (400,) and torch.isinf(none).all()
     assert np.allclose(d[:2].numpy(), want[:2], atol=1e-6)
 
 

@@ -188,6 +188,8 @@ def lane_distance(points: torch.Tensor, scene: torch.Tensor, start: torch.Tensor
         [P]; ``inf`` for points of scenes without any real segment.
     """
     p = points.shape[0]
+    if start.shape[1] == 0:  # no lane slot at all (collate pads to one, a hand-made batch may not)
+        return points.new_full((p,), math.inf) + points.sum() * 0.0
     seg_all = end - start  # [B, L, 2]
     len2_all = (seg_all * seg_all).sum(-1).clamp_min(1e-12)  # a zero-length segment is its start point
     idx = torch.zeros(p, dtype=torch.long, device=points.device)  # flat index b * L + l of the nearest
