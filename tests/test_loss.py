@@ -339,6 +339,17 @@ def test_offroad_loss_by_hand_and_exemptions():
     assert float(offroad_loss(out, batch, margin=1.5, steps=[4, 9, t - 1])) == pytest.approx(2.5 / 3, rel=1e-5)
     with pytest.raises(ValueError, match="offroad steps"):
         offroad_loss(out, batch, steps=[t])
+    # probability weighting: the expected excess, 2.5 m times mode 1's probability, averaged over the rows
+    prob = torch.tensor([0.2, 0.5, 0.3]).expand(b, n, 3)
+    weighted = dataclasses.replace(out, prob=prob)
+    assert float(offroad_loss(weighted, batch, margin=1.5, modes="probability")) == pytest.approx(2.5 * 0.5, rel=1e-5)
+    uneven = prob.clone()
+    uneven[1, :] = torch.tensor([0.9, 0.05, 0.05])  # scene 1's rows put little weight on the far mode
+    rows = [int(carried[k].sum()) for k in range(b)]
+    want = 2.5 * (0.5 * rows[0] + 0.05 * rows[1]) / sum(rows)
+    assert float(offroad_loss(dataclasses.replace(out, prob=uneven), batch, margin=1.5, modes="probability")) == pytest.approx(want, rel=1e-5)
+    with pytest.raises(ValueError, match="offroad modes"):
+        offroad_loss(out, batch, modes="top")
 
 
 def test_offroad_loss_pulls_modes_back_and_wires_into_the_loss():
@@ -362,6 +373,13 @@ def test_offroad_loss_pulls_modes_back_and_wires_into_the_loss():
     assert float(res["loss"]) == pytest.approx(float(base) + 2.0 * float(res["off"]), rel=1e-5)
     with pytest.raises(ValueError, match="offroad_weight"):
         FIMPConfig(offroad_weight=-1.0)
+    with pytest.raises(ValueError, match="offroad_modes"):
+        FIMPConfig(offroad_modes="top")
+    # the probability weights are detached: the ranking gets no gradient from the term
+    prob = torch.softmax(torch.randn(b, n, 3), -1).requires_grad_(True)
+    loc2 = loc.detach().clone().requires_grad_(True)
+    offroad_loss(dataclasses.replace(out, loc=loc2, prob=prob), batch, modes="probability").backward()
+    assert prob.grad is None and loc2.grad.abs().max() > 0
 
 
 def test_offroad_loss_without_lanes_is_zero_and_attached():

@@ -133,6 +133,10 @@ class FIMPConfig:
     #: (fimp.train.loss.offroad_loss)
     offroad_weight: float = 0.0
     offroad_margin: float = 1.5
+    #: which modes carry it: "all" (each mode alike) or "probability" (each mode's penalty weighted
+    #: by its detached probability: the expected excess under the predicted mode distribution, so
+    #: the modes the model ranks low stay free to cover other futures)
+    offroad_modes: str = "all"
 
     def __post_init__(self) -> None:
         if self.num_history < 2 or self.num_future < 1:
@@ -150,6 +154,8 @@ class FIMPConfig:
         if self.offroad_weight < 0 or self.offroad_margin < 0:
             raise ValueError(f"need offroad_weight >= 0 and offroad_margin >= 0 (metres), got "
                              f"{self.offroad_weight}, {self.offroad_margin}")
+        if self.offroad_modes not in ("all", "probability"):
+            raise ValueError(f"offroad_modes must be 'all' or 'probability', got {self.offroad_modes!r}")
         if self.hidden % self.heads != 0:
             raise ValueError(f"hidden={self.hidden} must be divisible by heads={self.heads}")
         if self.matching not in MATCHING_STRATEGIES:

@@ -228,7 +228,8 @@ def lane_distance(points: torch.Tensor, scene: torch.Tensor, start: torch.Tensor
     return d.masked_fill(~has, math.inf)
 
 
-def offroad_loss(out: FIMPOutput, batch: Batch, margin: float = 1.5, steps: list[int] | None = None) -> torch.Tensor:
+def offroad_loss(out: FIMPOutput, batch: Batch, margin: float = 1.5, steps: list[int] | None = None,
+                 modes: str = "all") -> torch.Tensor:
     """Penalty on predicted locations that leave the lanes (not in the paper).
 
     For every predicted agent (``predict_mask``), every mode m and every step t of ``steps`` (default:
@@ -238,8 +239,13 @@ def offroad_loss(out: FIMPOutput, batch: Batch, margin: float = 1.5, steps: list
     ``margin`` from every segment (an agent off the mapped lanes: a pedestrian beside the road, a car
     leaving a parking lot), so the term never argues against the data; scenes without lanes carry
     none. Returns the penalty averaged over the (agent, mode, step) rows that carry it (0, still
-    attached to ``out.loc``, when none does).
+    attached to ``out.loc``, when none does). ``modes="probability"`` weights mode m's penalty by
+    its probability ``out.prob`` (detached: the term moves trajectories, not the ranking) and
+    averages the weighted sum over the (agent, step) rows, i.e. the expected excess under the
+    predicted mode distribution.
     """
+    if modes not in ("all", "probability"):
+        raise ValueError(f"offroad modes must be 'all' or 'probability', got {modes!r}")
     b, n, m, t, _ = out.loc.shape
     sel = torch.tensor([t - 1] if steps is None else list(steps), dtype=torch.long, device=out.loc.device)
     if sel.numel() == 0 or int(sel.min()) < 0 or int(sel.max()) >= t:
@@ -258,8 +264,11 @@ def offroad_loss(out: FIMPOutput, batch: Batch, margin: float = 1.5, steps: list
     where = where[ok]
     pred = batch.agent_to_scene(out.loc[:, :, :, sel]).to(out.loc.dtype)  # [B, N, M, S, 2], differentiable
     pts = pred[where[:, 0], where[:, 1], :, where[:, 2]]  # [R', M, 2]
-    d = lane_distance(pts.reshape(-1, 2), where[:, 0].repeat_interleave(m), *lanes)
-    return zero + torch.relu(d - margin).mean()
+    excess = torch.relu(lane_distance(pts.reshape(-1, 2), where[:, 0].repeat_interleave(m), *lanes) - margin)
+    if modes == "all":
+        return zero + excess.mean()
+    w = out.prob.detach()[where[:, 0], where[:, 1]].to(excess.dtype)  # [R', M]
+    return zero + (w * excess.reshape(-1, m)).sum(-1).mean()
 
 
 def fimp_loss(
@@ -276,6 +285,7 @@ def fimp_loss(
     offroad_weight: float = 0.0,
     offroad_margin: float = 1.5,
     offroad_steps: list[int] | None = None,
+    offroad_modes: str = "all",
 ) -> dict[str, torch.Tensor]:
     """Loss of a :class:`~fimp.model.FIMPOutput` against ``batch.fut``; see the module docstring.
 
@@ -328,7 +338,7 @@ def fimp_loss(
         result["loss"] = result["loss"] + collision_weight * col
         result["col"] = col.detach()
     if offroad_weight > 0:
-        off = offroad_loss(out, batch, offroad_margin, offroad_steps)
+        off = offroad_loss(out, batch, offroad_margin, offroad_steps, offroad_modes)
         result["loss"] = result["loss"] + offroad_weight * off
         result["off"] = off.detach()
     if aux_weight > 0:
@@ -359,4 +369,5 @@ def model_loss(out: FIMPOutput, batch: Batch, cfg: FIMPConfig) -> dict[str, torc
         offroad_weight=cfg.offroad_weight,
         offroad_margin=cfg.offroad_margin,
         offroad_steps=cfg.zone_end_steps(),
+        offroad_modes=cfg.offroad_modes,
     )

@@ -79,7 +79,7 @@ def _max_time(minutes: Any) -> timedelta | None:
 #: confidence weight); every other field must equal the checkpoint's
 RETUNABLE = frozenset({
     "agent_radius", "lane_radius", "future_lane_radius", "future_lane_shift", "match_radius", "top_k",
-    "dropout", "cls_weight", "reg_weight", "joint_weight", "collision_weight", "collision_radius", "offroad_weight", "offroad_margin",
+    "dropout", "cls_weight", "reg_weight", "joint_weight", "collision_weight", "collision_radius", "offroad_weight", "offroad_margin", "offroad_modes",
     "affinity_aux_weight", "affinity_aux_temperature",
 })
 
