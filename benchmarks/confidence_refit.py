@@ -65,7 +65,7 @@ import torch.nn.functional as F
 
 if str(Path(__file__).resolve().parent) not in sys.path:  # the shared helpers of benchmarks/ablation
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-from ablation.common import atomic_json, clean  # noqa: E402
+from ablation.common import write_results  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "benchmarks" / "results"
@@ -363,8 +363,6 @@ def markdown(res: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from fimp.commands.bench import machine_description
-    from fimp.data.cache import atomic_write_text
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ckpt", required=True, help="shipped model name or checkpoint file")
@@ -386,13 +384,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"confidence_refit: note: {args.val} is a test split; by convention this is measured on validation data",
               file=sys.stderr)
     res = run(args)
-    res["machine"] = f"{machine_description()}, 1 torch thread"
-    args.out.mkdir(parents=True, exist_ok=True)
-    atomic_json(args.out / f"{args.name}.json", clean(res))
-    md = markdown(res)
-    atomic_write_text(args.out / f"{args.name}.md", md)
-    print(md)
-    print(f"wrote {args.out / args.name}.json and .md")
+    write_results(args.out, args.name, res, markdown)
     return 0
 
 

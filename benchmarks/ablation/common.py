@@ -70,6 +70,21 @@ def atomic_json(path: Path, obj: Any) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, allow_nan=False) + "\n")
 
 
+def write_results(out: Path, name: str, res: dict, render: Any) -> None:
+    """``OUT/NAME.json`` (with the machine, one torch thread) and ``OUT/NAME.md`` (``render(res)``, which may read
+    the machine) of an analysis benchmark; prints the table."""
+    from fimp.commands.bench import machine_description
+    from fimp.data.cache import atomic_write_text
+
+    res["machine"] = f"{machine_description()}, 1 torch thread"
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_json(out / f"{name}.json", clean(res))
+    md = render(res)
+    atomic_write_text(out / f"{name}.md", md)
+    print(md)
+    print(f"wrote {out / name}.json and .md")
+
+
 def rel(path: str | Path) -> str:
     """A path relative to the repository when it lies inside it."""
     try:
