@@ -6,14 +6,16 @@
 #   fimp data sim --out data/sim-bench-av2 --preset bench --horizon av2
 #   fimp train --config configs/fimp-sim-av2.yaml
 #
-# The shipped weights come from three more stages on top of this one (docs/pretrained.md), warm restarts on
+# The shipped weights come from six more stages on top of this one (docs/pretrained.md), warm restarts on
 # wider data (209 networks instead of 83). Stage 2: 2 480 steps of a 2 600-step cosine (stopped by max_time
 # at 0.5% of the peak learning rate), 1.53 CPU-hours. Stage 3, from stage 2's raw weights with a lower peak:
 # 2 400 steps, 1.46 CPU-hours. Stage 4, the same from stage 3's raw weights (seed 3, max_time 110): 2 400
 # steps, 1.48 CPU-hours. Stage 5, the same from stage 4's raw weights (seed 4, max_time 120; killed by the
 # end of a session and resumed with --resume): 2 400 steps, 1.79 CPU-hours. Stage 6, from stage 5's raw weights
 # on the same wide scenes from generator version 4 (the lanes within every agent's reach; seed 5): 2 000 steps,
-# 1.41 CPU-hours; 9.25 in all; the raw weights of its last step are shipped:
+# 1.41 CPU-hours. Stage 8 (stage 7 was tried and not shipped), from stage 6's raw weights with the
+# probability-weighted off-road loss (seed 7): 2 000 steps, 1.32 CPU-hours; 10.57 in all; the raw weights of its
+# last step are shipped:
 #
 #   fimp data sim --out data/sim-wide-av2 --preset bench-wide --horizon av2 --scenes 12000 --seed 11
 #   fimp train --config configs/fimp-sim-av2.yaml --init <stage 1 weights> --seed 1 out=outputs/sim-av2-s2 \
@@ -36,6 +38,11 @@
 #   fimp train --config configs/fimp-sim-av2.yaml --init s5-raw.pt --seed 5 out=outputs/sim-av2-s6 \
 #       data.train=data/sim-wide-av2-v4/train data.val=data/sim-wide-av2-v4/val \
 #       optim.lr=6.0e-4 optim.warmup_steps=100 trainer.max_steps=2000 trainer.max_time=110.0
+#   fimp pretrained export --ckpt outputs/sim-av2-s6/checkpoints/last.ckpt --weights raw --out s6-raw.pt
+#   fimp train --config configs/fimp-sim-av2.yaml --init s6-raw.pt --seed 7 out=outputs/sim-av2-s8 \
+#       data.train=data/sim-wide-av2-v4/train data.val=data/sim-wide-av2-v4/val \
+#       optim.lr=6.0e-4 optim.warmup_steps=100 trainer.max_steps=2000 trainer.max_time=110.0 \
+#       model.offroad_weight=0.5 model.offroad_margin=1.5 model.offroad_modes=probability
 seed: 0
 out: outputs/sim-av2
 model:
