@@ -20,6 +20,8 @@ whose weights do not fit its config, fails with a message saying so.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,7 +34,7 @@ from fimp.checkpoint import CheckpointError, read_checkpoint
 from fimp.data.features import Batch, collate, scene_to_features
 from fimp.data.scene import Scene, SceneError
 
-__all__ = ["BACKENDS", "CheckpointError", "Prediction", "Predictor"]
+__all__ = ["BACKENDS", "CheckpointError", "Prediction", "Predictor", "apply_map_prior"]
 
 #: inference backends of :class:`Predictor` (``torchscript`` / ``onnxruntime`` run the model
 #: traced by :mod:`fimp.export`, which checks nothing here: ``fimp export`` is the checked path)
@@ -92,18 +94,66 @@ def load_checkpoint(path: str | Path) -> dict:
     return read_checkpoint(path)
 
 
+def apply_map_prior(batch: Batch, out: Any, weight: float = 0.0, radius: float = 2.5) -> Any:
+    """Re-weight the mode probabilities by a map prior (inference only; not in the paper).
+
+    A mode whose endpoint lies farther than ``radius`` metres from every lane centerline segment of
+    its scene has its probability multiplied by ``weight``; each agent's probabilities are then
+    renormalised. ``weight=0`` ranks every mode that ends on the map above every mode that does not
+    (the trajectories are unchanged, so minADE_6 / minFDE_6 are too); an agent with no mode on the map,
+    and every agent of a scene without lanes, keeps the model's probabilities. The default radius is
+    the ``offroad_rate`` metric's threshold (:data:`fimp.metrics.OFFROAD_THRESHOLD`).
+
+    Args:
+        batch: the collated batch the output belongs to.
+        out: a FIMPOutput (``loc`` [B, N, M, T, 2] agent frame, ``prob`` [B, N, M]).
+        weight: factor in [0, 1] for the modes that end off the map (1: no change).
+        radius: metres from the nearest centerline beyond which an endpoint is off the map (> 0).
+    Returns:
+        a copy of ``out`` with the new ``prob`` (same dtype and device).
+    """
+    from fimp.train.loss import lane_distance
+
+    if not (0.0 <= weight <= 1.0) or not math.isfinite(weight):
+        raise ValueError(f"map prior weight must be within [0, 1], got {weight}")
+    if not (radius > 0.0) or not math.isfinite(radius):
+        raise ValueError(f"map prior radius must be a positive number of metres, got {radius}")
+    if weight == 1.0:
+        return out
+    b, n, m, t, _ = out.loc.shape
+    end = batch.agent_to_scene(out.loc[:, :, :, t - 1:t]).float()[:, :, :, 0]  # [B, N, M, 2] scene frame
+    scene = torch.arange(b, device=end.device)[:, None, None].expand(b, n, m).reshape(-1)
+    dist = lane_distance(end.reshape(-1, 2), scene, batch.lane_start.float(), batch.lane_end.float(),
+                         batch.lane_mask)  # inf in scenes without lanes
+    off = (dist > radius).reshape(b, n, m) & torch.isfinite(dist).reshape(b, n, m)
+    prob = out.prob.float() * torch.where(off, weight, 1.0)
+    total = prob.sum(-1, keepdim=True)
+    # every mode off the map: nothing to prefer, keep the model's ranking
+    prob = torch.where(total > 0, prob / total.clamp_min(torch.finfo(prob.dtype).tiny), out.prob.float())
+    return dataclasses.replace(out, prob=prob.to(out.prob.dtype))
+
+
 class Predictor:
     """A trained model in eval mode plus the scene -> prediction plumbing the CLI uses.
 
     ``backend`` (one of :data:`BACKENDS`) picks what runs the forward pass: ``torch`` (the
     module itself), ``torchscript`` or ``onnxruntime`` (the model traced once at construction
     by :mod:`fimp.export`; onnxruntime needs ``pip install 'fimp[export]'`` and the CPU).
-    ``self.model`` is always the PyTorch module.
+    ``self.model`` is always the PyTorch module. ``map_prior`` (a weight in [0, 1], None = off)
+    re-weights the probabilities of modes that end off the map after every forward pass
+    (:func:`apply_map_prior`, radius ``map_prior_radius``).
     """
 
     def __init__(
-        self, model: torch.nn.Module, meta: dict, device: str | torch.device = "cpu", backend: str = "torch"
+        self, model: torch.nn.Module, meta: dict, device: str | torch.device = "cpu", backend: str = "torch",
+        map_prior: float | None = None, map_prior_radius: float = 2.5,
     ) -> None:
+        if map_prior is not None and not (0.0 <= map_prior <= 1.0):
+            raise ValueError(f"map prior weight must be within [0, 1], got {map_prior}")
+        if not (map_prior_radius > 0.0):
+            raise ValueError(f"map prior radius must be a positive number of metres, got {map_prior_radius}")
+        self.map_prior = map_prior
+        self.map_prior_radius = map_prior_radius
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
         self.model = model.eval().to(device)
@@ -126,9 +176,11 @@ class Predictor:
         device: str | torch.device = "cpu",
         model_factory: Callable[[dict], torch.nn.Module] | None = None,
         backend: str = "torch",
+        map_prior: float | None = None,
+        map_prior_radius: float = 2.5,
     ) -> Predictor:
         """Load a ``fimp train`` checkpoint (``best.ckpt`` / ``last.ckpt``) or a shipped model by name;
-        see the class for ``backend``."""
+        see the class for ``backend`` and ``map_prior``."""
         from fimp.checkpoint import build_model
 
         ckpt = load_checkpoint(path)
@@ -152,10 +204,11 @@ class Predictor:
                 f"(missing {list(result.missing_keys)[:5]}, unexpected {list(result.unexpected_keys)[:5]}); "
                 "the checkpoint comes from another model version"
             )
-        return cls(model, meta, device, backend)
+        return cls(model, meta, device, backend, map_prior=map_prior, map_prior_radius=map_prior_radius)
 
     @classmethod
-    def from_pretrained(cls, name: str, device: str | torch.device = "cpu", backend: str = "torch") -> Predictor:
+    def from_pretrained(cls, name: str, device: str | torch.device = "cpu", backend: str = "torch",
+                        map_prior: float | None = None, map_prior_radius: float = 2.5) -> Predictor:
         """Load a shipped model by name (``fimp.pretrained.available()`` lists them)."""
         from fimp import pretrained
 
@@ -163,7 +216,8 @@ class Predictor:
             p = pretrained.path(name)
         except pretrained.PretrainedError as e:
             raise CheckpointError(str(e)) from None
-        return cls.from_checkpoint(p, device=device, backend=backend)
+        return cls.from_checkpoint(p, device=device, backend=backend, map_prior=map_prior,
+                                   map_prior_radius=map_prior_radius)
 
     # ---- batches ---------------------------------------------------------------------------
     def check_scene(self, scene: Scene) -> None:
@@ -183,14 +237,21 @@ class Predictor:
 
     @torch.no_grad()
     def run(self, batch: Batch) -> Any:
-        """Model output (FIMPOutput) for a collated batch, on this predictor's device."""
-        return self.runner(batch.to(self.device))
+        """Model output (FIMPOutput) for a collated batch, on this predictor's device (map prior applied)."""
+        batch = batch.to(self.device)
+        return self._forward(batch)
+
+    def _forward(self, batch: Batch) -> Any:
+        out = self.runner(batch)
+        if self.map_prior is not None:
+            out = apply_map_prior(batch, out, self.map_prior, self.map_prior_radius)
+        return out
 
     @torch.no_grad()
     def predict_batch(self, batch: Batch) -> tuple[Any, list[Prediction]]:
         """(raw output, one Prediction per scene) for a collated batch."""
         batch = batch.to(self.device)
-        out = self.runner(batch)
+        out = self._forward(batch)
         world = batch.agent_to_world(out.loc.float()).cpu().numpy()
         prob = out.prob.float().cpu().numpy()
         _check_finite(batch, world, prob)

@@ -25,20 +25,39 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--limit", type=positive_int, help="evaluate only the first N scenes")
     p.add_argument("--batch-size", type=positive_int, default=32, help="scenes per forward pass (default 32)")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
+    add_map_prior_argument(p)
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
     p.add_argument("--sampled-cv", action=argparse.BooleanOptionalAction, default=None,
                    help="also evaluate M-sample constant velocity (default: for models with more than 6 modes)")
     p.set_defaults(func=run)
 
 
-def load_predictor(ckpt: Path, device: str = "cpu", backend: str = "torch"):
+def add_map_prior_argument(p: argparse.ArgumentParser) -> None:
+    """The ``--map-prior`` option of the commands that run a model on scenes."""
+    p.add_argument("--map-prior", type=_unit_weight, metavar="WEIGHT", default=None,
+                   help="multiply the probability of every mode whose endpoint is more than 2.5 m from every "
+                        "lane centerline by WEIGHT in [0, 1] and renormalise (0: modes on the map rank first); "
+                        "trajectories are unchanged; default: off (docs/usage.md, 'Map prior')")
+
+
+def _unit_weight(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
+    return v
+
+
+def load_predictor(ckpt: Path, device: str = "cpu", backend: str = "torch", map_prior: float | None = None):
     """Predictor.from_checkpoint with errors turned into one-line UserErrors."""
     from fimp.cli import UserError
     from fimp.export import ExportError
     from fimp.predict import CheckpointError, Predictor
 
     try:
-        return Predictor.from_checkpoint(ckpt, device=device, backend=backend)
+        return Predictor.from_checkpoint(ckpt, device=device, backend=backend, map_prior=map_prior)
     except (CheckpointError, ExportError) as e:
         raise UserError(str(e)) from None
 
@@ -50,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
 
     check_output_file(args.json, "--json")
     check_output_file(args.markdown, "--markdown")
-    predictor = load_predictor(args.ckpt, args.device)
+    predictor = load_predictor(args.ckpt, args.device, map_prior=args.map_prior)
     if str(args.device).startswith("cpu"):
         from fimp._malloc import tune_glibc_malloc
 

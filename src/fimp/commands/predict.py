@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from fimp.commands._checks import check_output_file, positive_int
+from fimp.commands.eval import add_map_prior_argument
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -24,6 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--limit", type=positive_int, help="only the first N scenes")
     p.add_argument("--batch-size", type=positive_int, default=32, help="scenes per forward pass (default 32)")
     p.add_argument("--device", default="cpu", help="torch device")
+    add_map_prior_argument(p)
     p.add_argument(
         "--backend", default="torch", choices=("torch", "torchscript", "onnxruntime"),
         help="what runs the model: torch (default), torchscript or onnxruntime (traced at load; CPU; pip install 'fimp[export]')",
@@ -44,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
 
     check_output_file(args.out, "--out")
     check_output_file(args.json, "--json")
-    predictor = load_predictor(args.ckpt, args.device, args.backend)
+    predictor = load_predictor(args.ckpt, args.device, args.backend, map_prior=args.map_prior)
     tables, scenes, agents = [], 0, 0
     try:
         for _, _, preds in predictor.iter_cache(args.data, batch_size=args.batch_size, limit=args.limit):

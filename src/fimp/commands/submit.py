@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from fimp.commands._checks import check_output_file, positive_int
+from fimp.commands.eval import add_map_prior_argument
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -28,6 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--limit", type=positive_int, help="only the first N scenes (for trying it out)")
     p.add_argument("--batch-size", type=positive_int, default=32, help="scenes per forward pass (default 32)")
     p.add_argument("--device", default="cpu", help="torch device")
+    add_map_prior_argument(p)
     p.add_argument("--json", type=Path, metavar="PATH", help="write a summary as JSON")
     p.set_defaults(func=run)
 
@@ -40,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
 
     check_output_file(args.out, "--out")
     check_output_file(args.json, "--json")
-    predictor = load_predictor(args.ckpt, args.device)
+    predictor = load_predictor(args.ckpt, args.device, map_prior=args.map_prior)
     try:
         summary = submit(predictor, args.data, args.format, args.out, batch_size=args.batch_size,
                          tracks=args.tracks, limit=args.limit)

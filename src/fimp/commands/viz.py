@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from fimp.commands._checks import check_output_file, positive_float, positive_int, safe_file_name
+from fimp.commands.eval import add_map_prior_argument
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -31,6 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fps", type=positive_int, default=5, help="GIF frames per second (default 5)")
     p.add_argument("--radius", type=positive_float, default=60.0, help="half-width of the view in metres (default 60)")
     p.add_argument("--device", default="cpu", help="torch device")
+    add_map_prior_argument(p)
     p.set_defaults(func=run)
 
 
@@ -54,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
         from fimp.commands.eval import load_predictor
         from fimp.data.features import collate, scene_to_features
 
-        predictor = load_predictor(args.ckpt, args.device)
+        predictor = load_predictor(args.ckpt, args.device, map_prior=args.map_prior)
         try:
             predictor.check_scene(scene)
         except ValueError as e:
