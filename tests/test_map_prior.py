@@ -75,8 +75,9 @@ def test_map_prior_leaves_scenes_without_lanes_and_refuses_bad_values():
     for w in (-0.1, 1.5, float("nan")):
         with pytest.raises(ValueError, match="map prior weight"):
             apply_map_prior(batch, out, w)
-    with pytest.raises(ValueError, match="map prior radius"):
-        apply_map_prior(batch, out, 0.0, radius=0.0)
+    for r in (0.0, -1.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="map prior radius"):
+            apply_map_prior(batch, out, 0.0, radius=r)
 
 
 def test_predictor_with_map_prior_ranks_on_map_modes_first():

@@ -33,6 +33,7 @@ import torch
 from fimp.checkpoint import CheckpointError, read_checkpoint
 from fimp.data.features import Batch, collate, scene_to_features
 from fimp.data.scene import Scene, SceneError
+from fimp.metrics import OFFROAD_THRESHOLD
 
 __all__ = ["BACKENDS", "CheckpointError", "Prediction", "Predictor", "apply_map_prior"]
 
@@ -94,7 +95,14 @@ def load_checkpoint(path: str | Path) -> dict:
     return read_checkpoint(path)
 
 
-def apply_map_prior(batch: Batch, out: Any, weight: float = 0.0, radius: float = 2.5) -> Any:
+def _check_map_prior(weight: float | None, radius: float) -> None:
+    if weight is not None and not (0.0 <= weight <= 1.0):  # NaN fails the comparison too
+        raise ValueError(f"map prior weight must be within [0, 1], got {weight}")
+    if not (0.0 < radius < math.inf):
+        raise ValueError(f"map prior radius must be a positive number of metres, got {radius}")
+
+
+def apply_map_prior(batch: Batch, out: Any, weight: float = 0.0, radius: float = OFFROAD_THRESHOLD) -> Any:
     """Re-weight the mode probabilities by a map prior (inference only; not in the paper).
 
     A mode whose endpoint lies farther than ``radius`` metres from every lane centerline segment of
@@ -114,10 +122,7 @@ def apply_map_prior(batch: Batch, out: Any, weight: float = 0.0, radius: float =
     """
     from fimp.train.loss import lane_distance
 
-    if not (0.0 <= weight <= 1.0) or not math.isfinite(weight):
-        raise ValueError(f"map prior weight must be within [0, 1], got {weight}")
-    if not (radius > 0.0) or not math.isfinite(radius):
-        raise ValueError(f"map prior radius must be a positive number of metres, got {radius}")
+    _check_map_prior(weight, radius)
     if weight == 1.0:
         return out
     b, n, m, t, _ = out.loc.shape
@@ -146,12 +151,9 @@ class Predictor:
 
     def __init__(
         self, model: torch.nn.Module, meta: dict, device: str | torch.device = "cpu", backend: str = "torch",
-        map_prior: float | None = None, map_prior_radius: float = 2.5,
+        map_prior: float | None = None, map_prior_radius: float = OFFROAD_THRESHOLD,
     ) -> None:
-        if map_prior is not None and not (0.0 <= map_prior <= 1.0):
-            raise ValueError(f"map prior weight must be within [0, 1], got {map_prior}")
-        if not (map_prior_radius > 0.0):
-            raise ValueError(f"map prior radius must be a positive number of metres, got {map_prior_radius}")
+        _check_map_prior(map_prior, map_prior_radius)
         self.map_prior = map_prior
         self.map_prior_radius = map_prior_radius
         if backend not in BACKENDS:
@@ -177,7 +179,7 @@ class Predictor:
         model_factory: Callable[[dict], torch.nn.Module] | None = None,
         backend: str = "torch",
         map_prior: float | None = None,
-        map_prior_radius: float = 2.5,
+        map_prior_radius: float = OFFROAD_THRESHOLD,
     ) -> Predictor:
         """Load a ``fimp train`` checkpoint (``best.ckpt`` / ``last.ckpt``) or a shipped model by name;
         see the class for ``backend`` and ``map_prior``."""
@@ -208,7 +210,7 @@ class Predictor:
 
     @classmethod
     def from_pretrained(cls, name: str, device: str | torch.device = "cpu", backend: str = "torch",
-                        map_prior: float | None = None, map_prior_radius: float = 2.5) -> Predictor:
+                        map_prior: float | None = None, map_prior_radius: float = OFFROAD_THRESHOLD) -> Predictor:
         """Load a shipped model by name (``fimp.pretrained.available()`` lists them)."""
         from fimp import pretrained
 
