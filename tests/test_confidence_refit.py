@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from tiny_checkpoint import tiny_model, write_checkpoint
 
 from fimp.data.scene import Scene
 from fimp.data.synthetic import make_synthetic_scene
@@ -43,25 +44,14 @@ def bench():
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     """A tiny untrained 3-mode checkpoint and synthetic train (8 scenes) / val (5 scenes) caches."""
-    from fimp import __version__
-    from fimp.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_FORMAT_VERSION
     from fimp.data.cache import CacheWriter
-    from fimp.model import FIMP, FIMPConfig
 
     root = tmp_path_factory.mktemp("crefit")
     for split, n, base in (("train", 8, 100), ("val", 5, 0)):
         w = CacheWriter(root / split, "synthetic", TH, TF)
         w.write("000", [_scene(base + k, f"{split}{k}", num_agents=6, num_lanes=20) for k in range(n)])
         w.finalize()
-    torch.manual_seed(0)
-    cfg = FIMPConfig(hidden=16, heads=2, ffn_ratio=2, dropout=0.0, num_modes=3, num_zones=5, encoder_layers=1,
-                     history_agent_layers=1, future_agent_layers=1, temporal_layers=1, top_k=3,
-                     num_history=TH, num_future=TF)
-    model = FIMP(cfg)
-    meta = {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_FORMAT_VERSION, "fimp_version": __version__,
-            "model_config": cfg.to_dict(), "data": {}, "run_config": {}}
-    ckpt = root / "m.ckpt"
-    torch.save({"fimp": meta, "state_dict": {f"model.{k}": v for k, v in model.state_dict().items()}}, ckpt)
+    ckpt = write_checkpoint(tiny_model(TH, TF), root / "m.ckpt")
     return root, ckpt
 
 

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from tiny_checkpoint import write_checkpoint
 
-from fimp import __version__
 from fimp.cli import main
 from fimp.data.features import collate, scene_to_features
 from fimp.data.synthetic import make_synthetic_scene
@@ -42,16 +42,6 @@ def tiny_model(seed: int = 0, fast_path: bool = True, **over) -> FIMP:
     with torch.no_grad():
         model.head.laplace.net[-1].weight.mul_(40.0)
     return model
-
-
-def write_checkpoint(model: FIMP, path: Path) -> Path:
-    """A checkpoint in the layout `fimp train` writes (header + model.* weights)."""
-    from fimp.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_FORMAT_VERSION
-
-    meta = {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_FORMAT_VERSION, "fimp_version": __version__,
-            "model_config": model.cfg.to_dict(), "data": {}, "run_config": {}}
-    torch.save({"fimp": meta, "state_dict": {f"model.{k}": v for k, v in model.state_dict().items()}}, path)
-    return path
 
 
 SIZES = [(1, 0), (1, 25), (2, 0), (4, 60), (17, 150)]

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from tiny_checkpoint import tiny_model, write_checkpoint
 
 from fimp.analysis.offroad import concat_records, offroad_records, summarise_offroad
 from fimp.data.features import collate, scene_to_features
@@ -191,24 +192,13 @@ def _bench():
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
-    from fimp import __version__
-    from fimp.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_FORMAT_VERSION
     from fimp.data.cache import CacheWriter
-    from fimp.model import FIMP, FIMPConfig
 
     root = tmp_path_factory.mktemp("offroad")
     w = CacheWriter(root / "val", "synthetic", TH, TF)
     w.write("000", [make_synthetic_scene(num_agents=5, num_lanes=20, seed=k, scene_id=f"v{k}") for k in range(5)])
     w.finalize()
-    torch.manual_seed(0)
-    cfg = FIMPConfig(hidden=16, heads=2, ffn_ratio=2, dropout=0.0, num_modes=3, num_zones=5, encoder_layers=1,
-                     history_agent_layers=1, future_agent_layers=1, temporal_layers=1, top_k=3,
-                     num_history=TH, num_future=TF)
-    model = FIMP(cfg)
-    meta = {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_FORMAT_VERSION, "fimp_version": __version__,
-            "model_config": cfg.to_dict(), "data": {}, "run_config": {}}
-    ckpt = root / "m.ckpt"
-    torch.save({"fimp": meta, "state_dict": {f"model.{k}": v for k, v in model.state_dict().items()}}, ckpt)
+    ckpt = write_checkpoint(tiny_model(TH, TF), root / "m.ckpt")
     return root, ckpt
 
 
