@@ -356,10 +356,10 @@ def _sim_preset(sim: str | None) -> str:
         return ""
 
 
-def _machine() -> str:
+def _machine(note: str) -> str:
     from fimp.commands.bench import cpu_model
 
-    return f"{os.cpu_count()}-core {cpu_model()}, {platform.system()} (shared dev machine, other jobs running)"
+    return f"{os.cpu_count()}-core {cpu_model()}, {platform.system()} ({note})"
 
 
 def _threads_label(row: dict) -> str:
@@ -441,6 +441,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-2threads", action="store_true")
     ap.add_argument("--no-ddp", action="store_true", help="skip the rows of 2 DDP processes x 1 thread")
+    ap.add_argument("--machine-note", default="shared dev machine, other jobs running",
+                    help="how loaded the machine was, for the results header")
     ap.add_argument("--out", default=str(RESULTS / "train_throughput"))
     ap.add_argument("--breakdown", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--breakdown-only", action="store_true",
@@ -491,7 +493,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{row['speedup_quartiles'][0]:.2f}-{row['speedup_quartiles'][1]:.2f}; {row['speedup_cpu']:.2f}x CPU)",
               flush=True)
     result = {
-        "machine": _machine(),
+        "machine": _machine(args.machine_note),
         "baseline_label": args.baseline_label,
         "batch_size": args.batch_size,
         "steps": args.steps,
