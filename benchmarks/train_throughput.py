@@ -40,6 +40,7 @@ import platform
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -189,10 +190,12 @@ def serve(args: argparse.Namespace) -> None:
     each command on to the other ranks; only rank 0 prints."""
     import torch
 
+    import fimp
+
     tr = _Trainer(args)
     shape = tr.shape()
     if tr.rank == 0:
-        print(json.dumps({"ready": True, **shape}), flush=True)
+        print(json.dumps({"ready": True, "fimp": str(Path(fimp.__file__).resolve().parent), **shape}), flush=True)
     while True:
         cmd = -1
         if tr.rank == 0:
@@ -288,9 +291,16 @@ def _start_server(src: Path, width: int, threads: int, kind: str, args: argparse
         cmd += ["--sim", args.sim]
     if processes > 1:
         env.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(_free_port()), WORLD_SIZE=str(processes))
-    return [subprocess.Popen(cmd, env=dict(env, RANK=str(r)), stdin=subprocess.PIPE if r == 0 else subprocess.DEVNULL,
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            for r in range(processes)]
+    procs = []
+    for r in range(processes):
+        # stderr into an unnamed temporary file, not a pipe: a worker that warns a lot must not
+        # block on a full pipe that nobody reads while the driver waits for its stdout
+        err = tempfile.TemporaryFile(mode="w+")
+        p = subprocess.Popen(cmd, env=dict(env, RANK=str(r)), stdin=subprocess.PIPE if r == 0 else subprocess.DEVNULL,
+                             stdout=subprocess.PIPE, stderr=err, text=True)
+        p.errlog = err  # type: ignore[attr-defined]
+        procs.append(p)
+    return procs
 
 
 def _reply(procs: list[subprocess.Popen], what: str) -> dict:
@@ -298,7 +308,11 @@ def _reply(procs: list[subprocess.Popen], what: str) -> dict:
     if not line:
         for p in procs:
             p.kill()
-        err = "".join(p.stderr.read() for p in procs)
+        err = ""
+        for p in procs:
+            p.wait()
+            p.errlog.seek(0)
+            err += p.errlog.read()
         raise SystemExit(f"lockstep worker died ({what}):\n{err[-3000:]}")
     return json.loads(line)
 
@@ -313,6 +327,12 @@ def _lockstep(width: int, threads: int, kind: str, args: argparse.Namespace, ste
                "current": _start_server(HERE_SRC, width, threads, kind, args, processes)}
     try:
         shapes = {k: _reply(v, f"{k} start") for k, v in servers.items()}
+        for name, src in (("baseline", Path(args.baseline)), ("current", HERE_SRC)):
+            # an installed fimp would otherwise be measured in place of a mistyped --baseline
+            got = Path(shapes[name].pop("fimp"))
+            if got != (src / "fimp").resolve():
+                raise SystemExit(f"the {name} worker imported fimp from {got}, not from {src}: "
+                                 "--baseline must be the src folder of a checkout (holding fimp/)")
         wall: dict[str, list[float]] = {"baseline": [], "current": []}
         cpu: dict[str, list[float]] = {"baseline": [], "current": []}
         for step in range(args.warmup + steps):
