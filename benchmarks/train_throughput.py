@@ -266,15 +266,20 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _worker_command(mode: str, src: Path, width: int, threads: int, kind: str,
+                    args: argparse.Namespace) -> tuple[list[str], dict[str, str]]:
+    """Command line and environment of a ``--worker`` / ``--serve`` process of the code in ``src``."""
+    env = dict(os.environ, PYTHONPATH=str(src), OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+    cmd = [sys.executable, __file__, mode, "--width", str(width), "--threads", str(threads), "--batches", kind,
+           "--n-batches", str(args.n_batches), "--batch-size", str(args.batch_size), "--seed", str(args.seed)]
+    return cmd + (["--sim", args.sim] if args.sim else []), env
+
+
 def _run_worker(src: Path, width: int, threads: int, kind: str, args: argparse.Namespace, steps: int,
                 breakdown: bool = False) -> dict:
     """One configuration timed alone in a fresh subprocess (:func:`worker`; the breakdown uses it)."""
-    env = dict(os.environ, PYTHONPATH=str(src), OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
-    cmd = [sys.executable, __file__, "--worker", "--width", str(width), "--threads", str(threads), "--batches", kind,
-           "--steps", str(steps), "--warmup", str(args.warmup), "--n-batches", str(args.n_batches),
-           "--batch-size", str(args.batch_size), "--seed", str(args.seed)] + (["--breakdown"] if breakdown else [])
-    if args.sim:
-        cmd += ["--sim", args.sim]
+    cmd, env = _worker_command("--worker", src, width, threads, kind, args)
+    cmd += ["--steps", str(steps), "--warmup", str(args.warmup)] + (["--breakdown"] if breakdown else [])
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     if res.returncode != 0:
         raise SystemExit(f"worker failed ({src}, C={width}, {threads} thr, {kind}):\n{res.stderr[-3000:]}")
@@ -284,11 +289,7 @@ def _run_worker(src: Path, width: int, threads: int, kind: str, args: argparse.N
 def _start_server(src: Path, width: int, threads: int, kind: str, args: argparse.Namespace,
                   processes: int) -> list[subprocess.Popen]:
     """A lockstep worker (:func:`serve`) of the code in ``src``: one process, or ``processes`` DDP ranks."""
-    env = dict(os.environ, PYTHONPATH=str(src), OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
-    cmd = [sys.executable, __file__, "--serve", "--width", str(width), "--threads", str(threads), "--batches", kind,
-           "--n-batches", str(args.n_batches), "--batch-size", str(args.batch_size), "--seed", str(args.seed)]
-    if args.sim:
-        cmd += ["--sim", args.sim]
+    cmd, env = _worker_command("--serve", src, width, threads, kind, args)
     if processes > 1:
         env.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(_free_port()), WORLD_SIZE=str(processes))
     procs = []
