@@ -1,10 +1,12 @@
 """Argument checks shared by the commands: run them before any long work starts.
 
-* :func:`positive_int` / :func:`positive_float`: argparse types (``--limit -1`` is a usage error).
+* :func:`positive_int` / :func:`positive_float` / :func:`unit_float`: argparse types (``--limit -1``
+  is a usage error).
 * :func:`check_output_file`: the file can be created (its folder is created; the probe is a
   fresh ``O_EXCL`` temporary name, so a planted symlink is never followed), so that a command
   does not fail only after its whole run.
 * :func:`safe_file_name`: a file name derived from data (a scene id) that stays in its folder.
+* :func:`add_map_prior_argument`: the ``--map-prior`` option of every command that runs a model.
 """
 
 from __future__ import annotations
@@ -15,7 +17,8 @@ import re
 import tempfile
 from pathlib import Path
 
-__all__ = ["positive_int", "positive_float", "check_output_file", "safe_file_name"]
+__all__ = ["positive_int", "positive_float", "unit_float", "check_output_file", "safe_file_name",
+           "add_map_prior_argument"]
 
 
 def positive_int(text: str) -> int:
@@ -35,6 +38,17 @@ def positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
     if not (v > 0 and v < float("inf")):
         raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return v
+
+
+def unit_float(text: str) -> float:
+    """A number in [0, 1] (NaN refused)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
     return v
 
 
@@ -68,3 +82,11 @@ def safe_file_name(text: str, suffix: str, limit: int = 120) -> str:
     ``../../etc/x`` or ``/tmp/y`` can therefore never place the file outside its folder."""
     name = re.sub(r"[^A-Za-z0-9._-]", "_", str(text)).lstrip(".")[:limit]
     return (name or "scene") + suffix
+
+
+def add_map_prior_argument(p: argparse.ArgumentParser) -> None:
+    """The ``--map-prior`` option of the commands that run a model on scenes."""
+    p.add_argument("--map-prior", type=unit_float, metavar="WEIGHT", default=None,
+                   help="multiply the probability of every mode whose endpoint is more than 2.5 m from every "
+                        "lane centerline by WEIGHT in [0, 1] and renormalise (0: modes on the map rank first); "
+                        "trajectories are unchanged; default: off (docs/usage.md, 'Map prior')")

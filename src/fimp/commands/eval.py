@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from fimp.commands._checks import check_output_file, positive_int
+from fimp.commands._checks import add_map_prior_argument, check_output_file, positive_int
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,24 +30,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sampled-cv", action=argparse.BooleanOptionalAction, default=None,
                    help="also evaluate M-sample constant velocity (default: for models with more than 6 modes)")
     p.set_defaults(func=run)
-
-
-def add_map_prior_argument(p: argparse.ArgumentParser) -> None:
-    """The ``--map-prior`` option of the commands that run a model on scenes."""
-    p.add_argument("--map-prior", type=_unit_weight, metavar="WEIGHT", default=None,
-                   help="multiply the probability of every mode whose endpoint is more than 2.5 m from every "
-                        "lane centerline by WEIGHT in [0, 1] and renormalise (0: modes on the map rank first); "
-                        "trajectories are unchanged; default: off (docs/usage.md, 'Map prior')")
-
-
-def _unit_weight(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
-    if not 0.0 <= v <= 1.0:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
-    return v
 
 
 def load_predictor(ckpt: Path, device: str = "cpu", backend: str = "torch", map_prior: float | None = None):

@@ -6,8 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from fimp.commands._checks import check_output_file, positive_int
-from fimp.commands.eval import add_map_prior_argument
+from fimp.commands._checks import add_map_prior_argument, check_output_file, positive_int
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -5,8 +5,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from fimp.commands._checks import check_output_file, positive_float, positive_int, safe_file_name
-from fimp.commands.eval import add_map_prior_argument
+from fimp.commands._checks import (
+    add_map_prior_argument,
+    check_output_file,
+    positive_float,
+    positive_int,
+    safe_file_name,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
