@@ -8,12 +8,18 @@ benchmarks/results/latency.md (a short table against the HiVT reference targets)
     python benchmarks/latency.py --threads 1     # only the 1-thread rows
     python benchmarks/latency.py --baseline /tmp/base75/src   # this code vs another checkout
     python benchmarks/latency.py --render        # rewrite that section from latency_vs_baseline.json
+    python benchmarks/latency.py --ops           # op-level profile at 30 / 400 and 200 / 2000 (latency_ops.json)
 
 ``--baseline SRC`` (the ``src`` folder of another checkout, e.g. ``git worktree add /tmp/base75
 75cbeaf``) times batch-1 forward passes of the paper preset at 30 / 400, 50 / 800, 100 / 2000,
 200 / 2000 and 400 / 2000 agents / lane segments, this code and the baseline back to back, plus a
 per-module breakdown of the forward CPU time, into ``latency_vs_baseline.json`` and a section of
 ``latency.md``.
+
+``--ops`` profiles batch-1 forwards of the paper preset (``torch.profiler``, self CPU time per op)
+and counts their FLOPs (``torch.utils.flop_counter``), then times the forward's largest matrix
+products alone in a loop: whether the matrix products run at the core's own speed inside the model
+and how much of the forward is everything else (``latency_ops.json``, a section of ``latency.md``).
 
 Every configuration runs in its own process, so the peak memory (max RSS) is its own.
 Targets (1 thread, this machine kind, HiVT official code at the same sizes): paper preset
@@ -35,6 +41,10 @@ from pathlib import Path
 RESULTS = Path(__file__).resolve().parent / "results"
 HERE_SRC = Path(__file__).resolve().parents[1] / "src"
 SECTION = "<!-- latency vs baseline (benchmarks/latency.py --baseline) -->"
+OPS_SECTION = "<!-- op profile (benchmarks/latency.py --ops) -->"
+#: the ops that are matrix products (their FLOPs are what torch.utils.flop_counter counts)
+MATRIX_OPS = ("aten::addmm", "aten::mm", "aten::bmm", "aten::_scaled_dot_product_flash_attention_for_cpu",
+              "aten::baddbmm")
 #: module groups of the breakdown: (label, module names in this layout, names in the flat format-1 layout)
 MODULES = [
     ("lane gathering + Eq. 7 embedding", ["lanes"], ["lane_encoder"]),
@@ -242,9 +252,178 @@ def render(out_dir: Path) -> int:
     return 0
 
 
+def _matrix_flops(name: str, shapes: list) -> float:
+    """FLOPs of one call of a matrix op from its recorded input shapes (2 per multiply-add)."""
+    import math
+
+    if name == "aten::addmm" and len(shapes) >= 3 and len(shapes[1]) == 2 and len(shapes[2]) == 2:
+        return 2.0 * shapes[1][0] * shapes[1][1] * shapes[2][1]
+    if name == "aten::mm" and len(shapes[0]) == 2 and len(shapes[1]) == 2:
+        return 2.0 * shapes[0][0] * shapes[0][1] * shapes[1][1]
+    if name in ("aten::bmm", "aten::baddbmm"):
+        a, b = (shapes[0], shapes[1]) if name == "aten::bmm" else (shapes[1], shapes[2])
+        return 2.0 * a[0] * a[1] * a[2] * b[2]
+    if name == "aten::_scaled_dot_product_flash_attention_for_cpu":
+        q, k = shapes[0], shapes[1]  # [B, H, L, E] and [B, H, S, E]: QK^T and PV
+        return 4.0 * math.prod(q[:-1]) * k[-2] * q[-1]
+    return 0.0
+
+
+def _alone_ms(name: str, shapes: list, reps: int = 30) -> float:
+    """CPU ms of one call of the matrix op at ``shapes``, timed alone in a loop (median of 5)."""
+    import statistics
+
+    import torch
+    import torch.nn.functional as F
+
+    ts = [torch.randn(*s) if s else None for s in shapes]
+    if name == "aten::addmm":
+        run = lambda: torch.addmm(ts[0], ts[1], ts[2])  # noqa: E731
+    elif name == "aten::mm":
+        run = lambda: torch.mm(ts[0], ts[1])  # noqa: E731
+    elif name == "aten::bmm":
+        run = lambda: torch.bmm(ts[0], ts[1])  # noqa: E731
+    else:
+        mask = ts[3] > 0 if len(ts) > 3 and ts[3] is not None else None
+        run = lambda: F.scaled_dot_product_attention(ts[0], ts[1], ts[2], attn_mask=mask)  # noqa: E731
+    run()
+    per = []
+    for _ in range(5):
+        t0 = time.process_time()
+        for _ in range(reps):
+            run()
+        per.append((time.process_time() - t0) / reps * 1000.0)
+    return statistics.median(per)
+
+
+def ops_worker(agents: int, lanes: int, runs: int) -> dict:
+    """Op-level profile of batch-1 forwards (paper preset, no grad, 1 thread) of the code on sys.path."""
+    import torch
+    from torch.profiler import ProfilerActivity, profile
+
+    from fimp._malloc import tune_glibc_malloc
+    from fimp.commands.bench import machine_description
+    from fimp.data.features import collate, scene_to_features
+    from fimp.data.synthetic import make_synthetic_scene
+    from fimp.model import FIMP, FIMPConfig
+
+    tune_glibc_malloc()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    model = FIMP(FIMPConfig.preset("paper"), fast_path=True).eval()
+    batch = collate([scene_to_features(make_synthetic_scene(num_agents=agents, num_lanes=lanes, seed=0))])
+    with torch.no_grad():
+        for _ in range(3):
+            model(batch)
+        t0 = time.process_time()
+        for _ in range(runs):
+            model(batch)
+        total = (time.process_time() - t0) / runs * 1000.0
+        with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+            for _ in range(runs):
+                model(batch)
+    by_op: dict[str, dict] = {}
+    shapes: dict[tuple, dict] = {}
+    calls = 0
+    for e in prof.key_averages(group_by_input_shape=True):
+        calls += e.count
+        row = by_op.setdefault(e.key, {"self_cpu_ms": 0.0, "calls": 0, "gflop": 0.0})
+        row["self_cpu_ms"] += e.self_cpu_time_total / 1000.0 / runs
+        row["calls"] += e.count / runs
+        if e.key in MATRIX_OPS:
+            f = _matrix_flops(e.key, e.input_shapes) * e.count / runs / 1e9
+            row["gflop"] += f
+            key = (e.key, json.dumps(e.input_shapes))
+            s = shapes.setdefault(key, {"op": e.key, "shapes": e.input_shapes, "self_cpu_ms": 0.0, "calls": 0,
+                                        "gflop": 0.0})
+            s["self_cpu_ms"] += e.self_cpu_time_total / 1000.0 / runs
+            s["calls"] += e.count / runs
+            s["gflop"] += f
+    top = sorted(shapes.values(), key=lambda s: -s["self_cpu_ms"])[:6]
+    for s in top:
+        s["alone_ms_per_call"] = _alone_ms(s["op"], s["shapes"])
+        s["in_model_ms_per_call"] = s["self_cpu_ms"] / s["calls"]
+    profiled = sum(r["self_cpu_ms"] for r in by_op.values())
+    return {"agents": agents, "lanes": lanes, "machine": machine_description(), "total_cpu_ms": total,
+            "profiled_cpu_ms": profiled, "ops_per_forward": calls / runs, "by_op": by_op, "top_matrix_shapes": top}
+
+
+def ops(out_dir: Path, runs: int) -> int:
+    """``--ops``: :func:`ops_worker` at 30 / 400 and 200 / 2000 in fresh processes, then :func:`render_ops`."""
+    sizes = []
+    for agents, lanes in [(30, 400), (200, 2000)]:
+        w = [str(Path(__file__).resolve()), "--ops-worker", str(agents), str(lanes), str(runs if agents < 200 else 3)]
+        sizes.append(_sub(HERE_SRC, w, 3600))
+        print(f"{agents} agents / {lanes} lanes: {sizes[-1]['total_cpu_ms']:.1f} CPU ms per forward", flush=True)
+    result = {"machine": sizes[0]["machine"], "loadavg_end": os.getloadavg(), "sizes": sizes}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "latency_ops.json").write_text(json.dumps(result, indent=2) + "\n")
+    return render_ops(out_dir)
+
+
+def render_ops(out_dir: Path) -> int:
+    """(Re)write latency.md's op-profile section (before the comparison section) from latency_ops.json."""
+    result = json.loads((out_dir / "latency_ops.json").read_text())
+    lines = [OPS_SECTION, "## Where a batch-1 forward's time goes, op by op (paper preset, 1 thread)", "",
+             f"Written by `python benchmarks/latency.py --ops`; machine: {result['machine']}; load average (1 min) at "
+             f"the end {result['loadavg_end'][0]:.1f}. Self CPU time per op (`torch.profiler`, mean per forward), "
+             "FLOPs of the matrix products from their recorded shapes, synthetic AV1-sized scenes."]
+    for sz in result["sizes"]:
+        by_op = sz["by_op"]
+        mat = {k: v for k, v in by_op.items() if k in MATRIX_OPS}
+        mat_ms = sum(v["self_cpu_ms"] for v in mat.values())
+        mat_gf = sum(v["gflop"] for v in mat.values())
+        prof = sz["profiled_cpu_ms"]
+        lines += ["", f"### {sz['agents']} agents / {sz['lanes']} lanes: {sz['total_cpu_ms']:.1f} CPU ms per forward "
+                  f"(unprofiled), {sz['ops_per_forward']:.0f} op calls", "",
+                  "| op | self CPU ms | share | calls | GFLOP | GFLOP/s |", "|---|---|---|---|---|---|"]
+        for name, v in sorted(by_op.items(), key=lambda kv: -kv[1]["self_cpu_ms"])[:10]:
+            rate = f"{v['gflop'] / v['self_cpu_ms'] * 1e3:.0f}" if v["gflop"] else "-"
+            gf = f"{v['gflop']:.2f}" if v["gflop"] else "-"
+            lines.append(f"| `{name}` | {v['self_cpu_ms']:.1f} | {v['self_cpu_ms'] / prof:.0%} | {v['calls']:.0f} | "
+                         f"{gf} | {rate} |")
+        lines.append(f"| all matrix products | {mat_ms:.1f} | {mat_ms / prof:.0%} | "
+                     f"{sum(v['calls'] for v in mat.values()):.0f} | {mat_gf:.2f} | {mat_gf / mat_ms * 1e3:.0f} |")
+        lines.append(f"| everything else | {prof - mat_ms:.1f} | {(prof - mat_ms) / prof:.0%} | "
+                     f"{sz['ops_per_forward'] - sum(v['calls'] for v in mat.values()):.0f} | - | - |")
+        lines += ["", "The largest matrix products, in the model and alone (the same op and shapes in a loop):", "",
+                  "| op | input shapes | calls | ms per call in the model | alone | GFLOP/s in the model | alone |",
+                  "|---|---|---|---|---|---|---|"]
+        for s in sz["top_matrix_shapes"]:
+            per_gf = s["gflop"] / s["calls"]
+            shp = " ".join("x".join(map(str, x)) for x in s["shapes"] if x)
+            lines.append(f"| `{s['op']}` | {shp} | {s['calls']:.0f} | {s['in_model_ms_per_call']:.2f} | "
+                         f"{s['alone_ms_per_call']:.2f} | {per_gf / s['in_model_ms_per_call'] * 1e3:.0f} | "
+                         f"{per_gf / s['alone_ms_per_call'] * 1e3:.0f} |")
+    section = "\n".join(lines) + "\n"
+    md = out_dir / "latency.md"
+    text = md.read_text() if md.is_file() else ""
+    head, tail = text, ""
+    if SECTION in text:
+        head, tail = text.split(SECTION, 1)
+        tail = SECTION + tail
+    if OPS_SECTION in head:
+        head = head.split(OPS_SECTION, 1)[0]
+    md.write_text(head.rstrip() + "\n\n" + section + ("\n" + tail if tail else ""))
+    print(f"wrote {out_dir / 'latency_ops.json'} and the op-profile section of {md}")
+    return 0
+
+
+def sections_after_table(text: str) -> str:
+    """What the sweep keeps of an old latency.md: everything from its first section on (hand-written
+    analyses, the ``--ops`` and ``--baseline`` sections), with a blank line in front; the sweep owns
+    only the title and the table above them."""
+    cuts = [i for i in (text.find("\n## "), text.find("\n<!-- ")) if i >= 0]
+    return "\n" + text[min(cuts) + 1:] if cuts else ""
+
+
 def main() -> int:
     if len(sys.argv) > 1 and sys.argv[1] == "--breakdown-worker":
         res = breakdown_worker(int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]))
+        Path(sys.argv[sys.argv.index("--json") + 1]).write_text(json.dumps(res))
+        return 0
+    if len(sys.argv) > 1 and sys.argv[1] == "--ops-worker":
+        res = ops_worker(int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]))
         Path(sys.argv[sys.argv.index("--json") + 1]).write_text(json.dumps(res))
         return 0
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -263,9 +442,17 @@ def main() -> int:
                     "comparison (figures: median over the rounds)")
     ap.add_argument("--render", action="store_true", help="only rewrite latency.md's comparison section from "
                     "latency_vs_baseline.json")
+    ap.add_argument("--ops", action="store_true", help="op-level profile of batch-1 forwards at 30 / 400 and 200 / 2000 "
+                    "(latency_ops.json and a section of latency.md)")
+    ap.add_argument("--render-ops", action="store_true", help="only rewrite latency.md's op-profile section from "
+                    "latency_ops.json")
     args = ap.parse_args()
     if args.render:
         return render(args.out)
+    if args.render_ops:
+        return render_ops(args.out)
+    if args.ops:
+        return ops(args.out, args.runs)
     if args.baseline:
         return compare(args.baseline, args.baseline_label, args.out, args.runs, args.rounds)
     threads = args.threads or sorted({1, os.cpu_count() or 1})
@@ -338,9 +525,7 @@ def main() -> int:
         "faults of re-allocating large activations every training step.",
     ]
     md = args.out / "latency.md"
-    kept = md.read_text().split(SECTION, 1) if md.is_file() else [""]
-    tail = "\n" + SECTION + kept[1] if len(kept) > 1 else ""
-    md.write_text("\n".join(lines) + "\n" + tail)
+    md.write_text("\n".join(lines) + "\n" + sections_after_table(md.read_text() if md.is_file() else ""))
     print(f"wrote {args.out / 'latency.json'} and {args.out / 'latency.md'}")
     return 0
 

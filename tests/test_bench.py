@@ -79,3 +79,36 @@ def test_latency_comparison_takes_medians_over_rounds_and_states_the_targets(tmp
     assert "| GFLOP per forward (torch.utils.flop_counter) | 4.00 | 4.00 |" in md
     assert "| effective GFLOP/s (GFLOP / total CPU s) | 40 | 40 |" in md
     assert "200 -> 400 agents (2000 lanes): 2.12x (<= 2.00x, linear): **not met** (baseline 3.00x)" in md
+
+
+def test_latency_op_profile_counts_matrix_flops_and_keeps_the_other_sections(tmp_path):
+    """benchmarks/latency.py --ops: FLOPs from the recorded shapes, GFLOP/s in the model and alone,
+    its section replaced in place before the comparison section; the sweep keeps every section."""
+    lat = _latency_script()
+    assert lat._matrix_flops("aten::addmm", [[512], [900, 128], [128, 512], [], []]) == 2 * 900 * 128 * 512
+    assert lat._matrix_flops("aten::bmm", [[240, 30, 16], [240, 16, 30]]) == 2 * 240 * 30 * 16 * 30
+    sdpa = [[30, 1, 48, 128], [30, 1, 400, 128], [30, 1, 400, 128], [], [], [30, 1, 1, 400], []]
+    assert lat._matrix_flops("aten::_scaled_dot_product_flash_attention_for_cpu", sdpa) == 4 * 30 * 48 * 400 * 128
+    assert lat._matrix_flops("aten::mul", [[3, 3], [3, 3]]) == 0.0
+    assert lat._alone_ms("aten::addmm", [[8], [16, 4], [4, 8], [], []], reps=2) > 0.0
+
+    size = {"agents": 30, "lanes": 400, "machine": "m", "total_cpu_ms": 100.0, "profiled_cpu_ms": 100.0,
+            "ops_per_forward": 1000.0,
+            "by_op": {"aten::addmm": {"self_cpu_ms": 60.0, "calls": 100.0, "gflop": 4.8},
+                      "aten::copy_": {"self_cpu_ms": 40.0, "calls": 900.0, "gflop": 0.0}},
+            "top_matrix_shapes": [{"op": "aten::addmm", "shapes": [[512], [900, 128], [128, 512], [], []], "calls": 7.0,
+                                   "self_cpu_ms": 14.0, "gflop": 0.8, "alone_ms_per_call": 1.0,
+                                   "in_model_ms_per_call": 2.0}]}
+    (tmp_path / "latency_ops.json").write_text(json.dumps({"machine": "m", "loadavg_end": [1, 1, 1], "sizes": [size]}))
+    (tmp_path / "latency.md").write_text(f"# head\n\n## by hand\n\ntext\n\n{lat.SECTION}\n## comparison\n")
+    for _ in range(2):  # rerendering replaces the section, never duplicates it
+        assert lat.render_ops(tmp_path) == 0
+    md = (tmp_path / "latency.md").read_text()
+    assert md.count(lat.OPS_SECTION) == 1 and md.index("## by hand") < md.index(lat.OPS_SECTION) < md.index(lat.SECTION)
+    assert "| `aten::addmm` | 60.0 | 60% | 100 | 4.80 | 80 |" in md
+    assert "| all matrix products | 60.0 | 60% | 100 | 4.80 | 80 |" in md
+    assert "| everything else | 40.0 | 40% | 900 | - | - |" in md
+    assert "| `aten::addmm` | 512 900x128 128x512 | 7 | 2.00 | 1.00 | 57 | 114 |" in md
+    kept = lat.sections_after_table(md)
+    assert kept.startswith("\n## by hand") and lat.OPS_SECTION in kept and lat.SECTION in kept
+    assert lat.sections_after_table("# only a title\n| a |\n") == ""
