@@ -283,9 +283,13 @@ def _alone_ms(name: str, shapes: list, reps: int = 30) -> float:
         run = lambda: torch.mm(ts[0], ts[1])  # noqa: E731
     elif name == "aten::bmm":
         run = lambda: torch.bmm(ts[0], ts[1])  # noqa: E731
-    else:
+    elif name == "aten::baddbmm":
+        run = lambda: torch.baddbmm(ts[0], ts[1], ts[2])  # noqa: E731
+    elif name == "aten::_scaled_dot_product_flash_attention_for_cpu":
         mask = ts[3] > 0 if len(ts) > 3 and ts[3] is not None else None
         run = lambda: F.scaled_dot_product_attention(ts[0], ts[1], ts[2], attn_mask=mask)  # noqa: E731
+    else:
+        raise ValueError(f"no stand-alone timing for {name}")
     run()
     per = []
     for _ in range(5):

@@ -91,6 +91,9 @@ def test_latency_op_profile_counts_matrix_flops_and_keeps_the_other_sections(tmp
     assert lat._matrix_flops("aten::_scaled_dot_product_flash_attention_for_cpu", sdpa) == 4 * 30 * 48 * 400 * 128
     assert lat._matrix_flops("aten::mul", [[3, 3], [3, 3]]) == 0.0
     assert lat._alone_ms("aten::addmm", [[8], [16, 4], [4, 8], [], []], reps=2) > 0.0
+    assert lat._alone_ms("aten::baddbmm", [[2, 3, 5], [2, 3, 4], [2, 4, 5], [], []], reps=2) > 0.0
+    with pytest.raises(ValueError, match="no stand-alone timing"):
+        lat._alone_ms("aten::mul", [[3], [3]])
 
     size = {"agents": 30, "lanes": 400, "machine": "m", "total_cpu_ms": 100.0, "profiled_cpu_ms": 100.0,
             "ops_per_forward": 1000.0,
