@@ -9,6 +9,7 @@ benchmarks/results/latency.md (a short table against the HiVT reference targets)
     python benchmarks/latency.py --baseline /tmp/base75/src   # this code vs another checkout
     python benchmarks/latency.py --render        # rewrite that section from latency_vs_baseline.json
     python benchmarks/latency.py --ops           # op-level profile at 30 / 400 and 200 / 2000 (latency_ops.json)
+    python benchmarks/latency.py --compile       # torch.compile vs eager over changing scene sizes (latency_compile.json)
 
 ``--baseline SRC`` (the ``src`` folder of another checkout, e.g. ``git worktree add /tmp/base75
 75cbeaf``) times batch-1 forward passes of the paper preset at 30 / 400, 50 / 800, 100 / 2000,
@@ -20,6 +21,11 @@ per-module breakdown of the forward CPU time, into ``latency_vs_baseline.json`` 
 and counts their FLOPs (``torch.utils.flop_counter``), then times the forward's largest matrix
 products alone in a loop: whether the matrix products run at the core's own speed inside the model
 and how much of the forward is everything else (``latency_ops.json``, a section of ``latency.md``).
+
+``--compile`` times ``torch.compile`` (inductor, a cold cache in a temporary folder) against eager
+PyTorch at batch 1 as a driving stack would meet it: scene sizes that change from call to call
+(static shapes: 30 / 400, 31 / 420, 50 / 800, then 30 / 400 again; and ``dynamic=True`` at 30 / 400),
+with the compile time of every first call (``latency_compile.json``, a section of ``latency.md``).
 
 Every configuration runs in its own process, so the peak memory (max RSS) is its own.
 Targets (1 thread, this machine kind, HiVT official code at the same sizes): paper preset
@@ -42,6 +48,9 @@ RESULTS = Path(__file__).resolve().parent / "results"
 HERE_SRC = Path(__file__).resolve().parents[1] / "src"
 SECTION = "<!-- latency vs baseline (benchmarks/latency.py --baseline) -->"
 OPS_SECTION = "<!-- op profile (benchmarks/latency.py --ops) -->"
+COMPILE_SECTION = "<!-- torch.compile (benchmarks/latency.py --compile) -->"
+#: the generated sections, in their order at the end of latency.md
+GENERATED = (OPS_SECTION, COMPILE_SECTION, SECTION)
 #: the ops that are matrix products (their FLOPs are what torch.utils.flop_counter counts)
 MATRIX_OPS = ("aten::addmm", "aten::mm", "aten::bmm", "aten::_scaled_dot_product_flash_attention_for_cpu",
               "aten::baddbmm")
@@ -130,8 +139,8 @@ def breakdown_worker(agents: int, lanes: int, runs: int) -> dict:
             "gflop": counter.get_total_flops() / 1e9}
 
 
-def _sub(src: Path, args: list[str], timeout: float) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(src), OMP_NUM_THREADS="1")
+def _sub(src: Path, args: list[str], timeout: float, env: dict[str, str] | None = None) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(src), OMP_NUM_THREADS="1", **(env or {}))
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "r.json"
         subprocess.run([sys.executable, *args, "--json", str(out)], check=True, timeout=timeout, env=env)
@@ -243,11 +252,8 @@ def render(out_dir: Path) -> int:
         gb = base_cpu[(400, 2000)] / base_cpu[(200, 2000)]
         lines.append(f"- 200 -> 400 agents (2000 lanes): {g:.2f}x (<= 2.00x, linear): "
                      f"{'met' if g <= 2.0 else '**not met**'} (baseline {gb:.2f}x)")
-    section = "\n".join(lines) + "\n"
     md = out_dir / "latency.md"
-    text = md.read_text() if md.is_file() else ""
-    text = (text.split(SECTION)[0].rstrip() + "\n\n" if SECTION in text or text else "") + section
-    md.write_text(text)
+    put_section(md, SECTION, "\n".join(lines) + "\n")
     print(f"wrote {out_dir / 'latency_vs_baseline.json'} and the section of {md}")
     return 0
 
@@ -399,17 +405,112 @@ def render_ops(out_dir: Path) -> int:
             lines.append(f"| `{s['op']}` | {shp} | {s['calls']:.0f} | {s['in_model_ms_per_call']:.2f} | "
                          f"{s['alone_ms_per_call']:.2f} | {per_gf / s['in_model_ms_per_call'] * 1e3:.0f} | "
                          f"{per_gf / s['alone_ms_per_call'] * 1e3:.0f} |")
-    section = "\n".join(lines) + "\n"
     md = out_dir / "latency.md"
-    text = md.read_text() if md.is_file() else ""
-    head, tail = text, ""
-    if SECTION in text:
-        head, tail = text.split(SECTION, 1)
-        tail = SECTION + tail
-    if OPS_SECTION in head:
-        head = head.split(OPS_SECTION, 1)[0]
-    md.write_text(head.rstrip() + "\n\n" + section + ("\n" + tail if tail else ""))
+    put_section(md, OPS_SECTION, "\n".join(lines) + "\n")
     print(f"wrote {out_dir / 'latency_ops.json'} and the op-profile section of {md}")
+    return 0
+
+
+def put_section(md: Path, marker: str, section: str) -> None:
+    """Write a generated ``section`` (it starts with ``marker``, one of :data:`GENERATED`) into ``md``:
+    in place of its older copy, in the order of :data:`GENERATED` at the end of the file; the
+    hand-written text before the generated sections and the other generated sections stay."""
+    text = md.read_text() if md.is_file() else ""
+    parts = {}
+    for m in reversed(GENERATED):  # peel the generated sections off the end, last first
+        if m in text:
+            text, parts[m] = text.split(m, 1)
+            parts[m] = m + parts[m]
+    parts[marker] = section
+    body = text.rstrip()
+    for m in GENERATED:
+        if m in parts:
+            body = (body.rstrip() + "\n\n" if body else "") + parts[m].rstrip() + "\n"
+    md.write_text(body)
+
+
+def compile_worker(sizes: list[tuple[int, int]], dynamic: bool, runs: int) -> dict:
+    """torch.compile vs eager on a sequence of scene sizes (paper preset, batch 1, no grad, 1 thread)."""
+    import statistics
+
+    import torch
+    import torch._dynamo
+
+    from fimp._malloc import tune_glibc_malloc
+    from fimp.commands.bench import machine_description
+    from fimp.data.features import collate, scene_to_features
+    from fimp.data.synthetic import make_synthetic_scene
+    from fimp.model import FIMP, FIMPConfig
+
+    tune_glibc_malloc()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    # the fast path's fold cache guards one entry per cached name: the default limit (8) would make
+    # dynamo fall back to eager for it
+    torch._dynamo.config.recompile_limit = 256
+    model = FIMP(FIMPConfig.preset("paper"), fast_path=True).eval()
+    compiled = torch.compile(model, dynamic=dynamic)
+
+    def cpu_ms(f, batch) -> float:
+        ts = []
+        for _ in range(runs):
+            t0 = time.process_time()
+            f(batch)
+            ts.append((time.process_time() - t0) * 1000.0)
+        return statistics.median(ts)
+
+    rows = []
+    with torch.no_grad():
+        for agents, lanes in sizes:
+            batch = collate([scene_to_features(make_synthetic_scene(num_agents=agents, num_lanes=lanes, seed=0))])
+            t0 = time.time()
+            out = compiled(batch)
+            first_s = time.time() - t0
+            ref = model(batch)
+            rows.append({"agents": agents, "lanes": lanes, "first_call_s": first_s,
+                         "eager_cpu_ms": cpu_ms(model, batch), "compiled_cpu_ms": cpu_ms(compiled, batch),
+                         "max_abs_diff_m": float((out.loc - ref.loc).abs().max())})
+    return {"dynamic": dynamic, "machine": machine_description(), "torch": torch.__version__, "rows": rows}
+
+
+def compile_bench(out_dir: Path, runs: int) -> int:
+    """``--compile``: :func:`compile_worker` with static and with dynamic shapes, each in a fresh process
+    with a cold inductor cache, then :func:`render_compile`."""
+    plans = [(False, [(30, 400), (31, 420), (50, 800), (30, 400)]), (True, [(30, 400)])]
+    results = []
+    for dynamic, sizes in plans:
+        with tempfile.TemporaryDirectory() as cache:
+            spec = ";".join(f"{a}x{la}" for a, la in sizes)
+            w = [str(Path(__file__).resolve()), "--compile-worker", spec, "1" if dynamic else "0", str(runs)]
+            results.append(_sub(HERE_SRC, w, 3600, {"TORCHINDUCTOR_CACHE_DIR": cache}))
+        for r in results[-1]["rows"]:
+            print(f"dynamic={dynamic} {r['agents']} / {r['lanes']}: first call {r['first_call_s']:.0f} s, eager "
+                  f"{r['eager_cpu_ms']:.1f} ms, compiled {r['compiled_cpu_ms']:.1f} ms", flush=True)
+    result = {"loadavg_end": os.getloadavg(), "runs": results}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "latency_compile.json").write_text(json.dumps(result, indent=2) + "\n")
+    return render_compile(out_dir)
+
+
+def render_compile(out_dir: Path) -> int:
+    """(Re)write latency.md's torch.compile section from latency_compile.json."""
+    result = json.loads((out_dir / "latency_compile.json").read_text())
+    runs = result["runs"]
+    lines = [COMPILE_SECTION, "## torch.compile against eager PyTorch on changing scene sizes (paper preset, batch 1, 1 thread)",
+             "", f"Written by `python benchmarks/latency.py --compile`; machine: {runs[0]['machine']}; torch "
+             f"{runs[0]['torch']}; load average (1 min) at the end {result['loadavg_end'][0]:.1f}. One process per "
+             "row group, a cold inductor cache each; the scenes in the order of the rows; CPU ms = median process "
+             "CPU time per forward.", "",
+             "| shapes | agents | lanes | first call s (compile) | eager CPU ms | compiled CPU ms | ratio | max abs diff m |",
+             "|---|---|---|---|---|---|---|---|"]
+    for run in runs:
+        for r in run["rows"]:
+            lines.append(f"| {'dynamic' if run['dynamic'] else 'static'} | {r['agents']} | {r['lanes']} | "
+                         f"{r['first_call_s']:.1f} | {r['eager_cpu_ms']:.1f} | {r['compiled_cpu_ms']:.1f} | "
+                         f"{r['compiled_cpu_ms'] / r['eager_cpu_ms']:.2f}x | {r['max_abs_diff_m']:.1e} |")
+    md = out_dir / "latency.md"
+    put_section(md, COMPILE_SECTION, "\n".join(lines) + "\n")
+    print(f"wrote {out_dir / 'latency_compile.json'} and the torch.compile section of {md}")
     return 0
 
 
@@ -424,6 +525,11 @@ def sections_after_table(text: str) -> str:
 def main() -> int:
     if len(sys.argv) > 1 and sys.argv[1] == "--breakdown-worker":
         res = breakdown_worker(int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]))
+        Path(sys.argv[sys.argv.index("--json") + 1]).write_text(json.dumps(res))
+        return 0
+    if len(sys.argv) > 1 and sys.argv[1] == "--compile-worker":
+        sizes = [tuple(int(v) for v in s.split("x")) for s in sys.argv[2].split(";")]
+        res = compile_worker(sizes, sys.argv[3] == "1", int(sys.argv[4]))
         Path(sys.argv[sys.argv.index("--json") + 1]).write_text(json.dumps(res))
         return 0
     if len(sys.argv) > 1 and sys.argv[1] == "--ops-worker":
@@ -450,11 +556,15 @@ def main() -> int:
                     "(latency_ops.json and a section of latency.md)")
     ap.add_argument("--render-ops", action="store_true", help="only rewrite latency.md's op-profile section from "
                     "latency_ops.json")
+    ap.add_argument("--compile", action="store_true", help="torch.compile vs eager over changing scene sizes "
+                    "(latency_compile.json and a section of latency.md; ~10 min)")
     args = ap.parse_args()
     if args.render:
         return render(args.out)
     if args.render_ops:
         return render_ops(args.out)
+    if args.compile:
+        return compile_bench(args.out, args.runs)
     if args.ops:
         return ops(args.out, args.runs)
     if args.baseline:

@@ -115,3 +115,22 @@ def test_latency_op_profile_counts_matrix_flops_and_keeps_the_other_sections(tmp
     kept = lat.sections_after_table(md)
     assert kept.startswith("\n## by hand") and lat.OPS_SECTION in kept and lat.SECTION in kept
     assert lat.sections_after_table("# only a title\n| a |\n") == ""
+
+
+def test_latency_compile_section_keeps_the_generated_sections_in_order(tmp_path):
+    """benchmarks/latency.py --compile: one row per scene call with its ratio to eager; the three
+    generated sections of latency.md stay in their order whichever is rewritten last."""
+    lat = _latency_script()
+    rows = [{"agents": 30, "lanes": 400, "first_call_s": 100.0, "eager_cpu_ms": 120.0, "compiled_cpu_ms": 90.0,
+             "max_abs_diff_m": 1e-6}]
+    run = {"dynamic": False, "machine": "m", "torch": "t", "rows": rows}
+    (tmp_path / "latency_compile.json").write_text(json.dumps({"loadavg_end": [1, 1, 1], "runs": [run]}))
+    (tmp_path / "latency.md").write_text(f"# head\n\n## by hand\n\n{lat.SECTION}\n## comparison\n")
+    assert lat.render_compile(tmp_path) == 0
+    lat.put_section(tmp_path / "latency.md", lat.OPS_SECTION, f"{lat.OPS_SECTION}\n## ops\n")
+    assert lat.render_compile(tmp_path) == 0  # rewritten in place, not appended
+    md = (tmp_path / "latency.md").read_text()
+    assert "| static | 30 | 400 | 100.0 | 120.0 | 90.0 | 0.75x | 1.0e-06 |" in md
+    assert [md.count(m) for m in lat.GENERATED] == [1, 1, 1]
+    assert md.index("## by hand") < md.index(lat.OPS_SECTION) < md.index(lat.COMPILE_SECTION) < md.index(lat.SECTION)
+    assert md.rstrip().endswith("## comparison")
