@@ -380,6 +380,25 @@ def test_offroad_loss_pulls_modes_back_and_wires_into_the_loss():
     loc2 = loc.detach().clone().requires_grad_(True)
     offroad_loss(dataclasses.replace(out, loc=loc2, prob=prob), batch, modes="probability").backward()
     assert prob.grad is None and loc2.grad.abs().max() > 0
+    # "ranking": the same value with the probabilities attached; with only mode 1 off the lane, the
+    # gradient moves probability from mode 1 to the others
+    on_lane = batch.agent_to_scene(out.loc).clone()
+    on_lane[..., 1, :, :] += torch.tensor([0.0, 6.0], dtype=torch.float64)  # only mode 1 leaves the lane
+    logits = torch.zeros(b, n, 3, requires_grad=True)
+    ranked = dataclasses.replace(out, loc=_scene_to_agent(batch, on_lane), prob=torch.softmax(logits, -1))
+    detached_value = offroad_loss(ranked, batch, modes="probability")
+    value = offroad_loss(ranked, batch, modes="ranking")
+    assert float(value) == pytest.approx(float(detached_value), rel=1e-6) and float(value) > 0
+    value.backward()
+    pm = batch.predict_mask & batch.agent_mask & batch.fut_mask[:, :, -1]
+    carried = pm.clone()
+    carried[0, 2] = False  # exempt: its ground truth is off the lane itself
+    g = logits.grad[carried]
+    assert bool((g[:, 1] > 0).all()) and bool((g[:, 1] > g[:, [0, 2]].max(-1).values + 0.01).all())  # descent moves mass off mode 1
+    assert float(logits.grad[~carried].abs().max()) == 0.0
+    cfg_rank = FIMPConfig(num_history=batch.num_history, num_future=t, num_modes=3, num_zones=1,
+                          offroad_weight=1.0, offroad_modes="ranking")
+    assert float(model_loss(ranked, batch, cfg_rank)["off"]) == pytest.approx(float(value), rel=1e-6)
 
 
 def test_offroad_loss_without_lanes_is_zero_and_attached():

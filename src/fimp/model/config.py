@@ -15,12 +15,14 @@ import dataclasses
 from dataclasses import dataclass, fields
 from typing import Any
 
-__all__ = ["FIMPConfig", "LANE_FEATURES", "MATCHING_STRATEGIES", "PRESETS", "zone_end_steps"]
+__all__ = ["FIMPConfig", "LANE_FEATURES", "MATCHING_STRATEGIES", "OFFROAD_MODES", "PRESETS", "zone_end_steps"]
 
 #: future agent-agent matching strategies (paper Table II)
 MATCHING_STRATEGIES = ("affinity", "nearest", "radius", "none")
 #: lane embedding inputs (``FIMPConfig.lane_features``): Eq. 7 on raw metres, or distance-scaled
 LANE_FEATURES = ("raw", "scaled")
+#: which modes carry the optional off-road penalty (``offroad_modes``; fimp.train.loss.offroad_loss)
+OFFROAD_MODES = ("all", "probability", "ranking")
 
 
 def _divisors(n: int) -> list[int]:
@@ -135,7 +137,8 @@ class FIMPConfig:
     offroad_margin: float = 1.5
     #: which modes carry it: "all" (each mode alike) or "probability" (each mode's penalty weighted
     #: by its detached probability: the expected excess under the predicted mode distribution, so
-    #: the modes the model ranks low stay free to cover other futures)
+    #: the modes the model ranks low stay free to cover other futures) or "ranking" (the same with the
+    #: probabilities attached: the term also moves probability onto the modes that stay on the lanes)
     offroad_modes: str = "all"
 
     def __post_init__(self) -> None:
@@ -154,8 +157,9 @@ class FIMPConfig:
         if self.offroad_weight < 0 or self.offroad_margin < 0:
             raise ValueError(f"need offroad_weight >= 0 and offroad_margin >= 0 (metres), got "
                              f"{self.offroad_weight}, {self.offroad_margin}")
-        if self.offroad_modes not in ("all", "probability"):
-            raise ValueError(f"offroad_modes must be 'all' or 'probability', got {self.offroad_modes!r}")
+        if self.offroad_modes not in OFFROAD_MODES:
+            raise ValueError(f"offroad_modes must be one of {', '.join(map(repr, OFFROAD_MODES))}, "
+                             f"got {self.offroad_modes!r}")
         if self.hidden % self.heads != 0:
             raise ValueError(f"hidden={self.hidden} must be divisible by heads={self.heads}")
         if self.matching not in MATCHING_STRATEGIES:

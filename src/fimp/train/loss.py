@@ -37,7 +37,7 @@ import torch
 import torch.nn.functional as F
 
 from fimp.data.features import Batch
-from fimp.model.config import FIMPConfig, zone_end_steps
+from fimp.model.config import OFFROAD_MODES, FIMPConfig, zone_end_steps
 from fimp.model.fimp import FIMPOutput
 from fimp.model.matching import candidate_mask
 
@@ -242,10 +242,12 @@ def offroad_loss(out: FIMPOutput, batch: Batch, margin: float = 1.5, steps: list
     attached to ``out.loc``, when none does). ``modes="probability"`` weights mode m's penalty by
     its probability ``out.prob`` (detached: the term moves trajectories, not the ranking) and
     averages the weighted sum over the (agent, step) rows, i.e. the expected excess under the
-    predicted mode distribution.
+    predicted mode distribution. ``modes="ranking"`` is the same expected excess with the probabilities
+    attached, so its gradient also moves probability from the modes that leave the lanes to those that
+    stay on them: the network learns the ranking that the inference-time map prior imposes by rule.
     """
-    if modes not in ("all", "probability"):
-        raise ValueError(f"offroad modes must be 'all' or 'probability', got {modes!r}")
+    if modes not in OFFROAD_MODES:
+        raise ValueError(f"offroad modes must be one of {', '.join(map(repr, OFFROAD_MODES))}, got {modes!r}")
     b, n, m, t, _ = out.loc.shape
     sel = torch.tensor([t - 1] if steps is None else list(steps), dtype=torch.long, device=out.loc.device)
     if sel.numel() == 0 or int(sel.min()) < 0 or int(sel.max()) >= t:
@@ -267,7 +269,8 @@ def offroad_loss(out: FIMPOutput, batch: Batch, margin: float = 1.5, steps: list
     excess = torch.relu(lane_distance(pts.reshape(-1, 2), where[:, 0].repeat_interleave(m), *lanes) - margin)
     if modes == "all":
         return zero + excess.mean()
-    w = out.prob.detach()[where[:, 0], where[:, 1]].to(excess.dtype)  # [R', M]
+    prob = out.prob if modes == "ranking" else out.prob.detach()
+    w = prob[where[:, 0], where[:, 1]].to(excess.dtype)  # [R', M]
     return zero + (w * excess.reshape(-1, m)).sum(-1).mean()
 
 
