@@ -399,6 +399,14 @@ def test_offroad_loss_pulls_modes_back_and_wires_into_the_loss():
     cfg_rank = FIMPConfig(num_history=batch.num_history, num_future=t, num_modes=3, num_zones=1,
                           offroad_weight=1.0, offroad_modes="ranking")
     assert float(model_loss(ranked, batch, cfg_rank)["off"]) == pytest.approx(float(value), rel=1e-6)
+    # "ranking_only": the same value and the same probability gradient, none on the locations
+    loc3 = _scene_to_agent(batch, on_lane).requires_grad_(True)
+    logits3 = torch.zeros(b, n, 3, requires_grad=True)
+    only = offroad_loss(dataclasses.replace(out, loc=loc3, prob=torch.softmax(logits3, -1)), batch, modes="ranking_only")
+    assert float(only) == pytest.approx(float(value), rel=1e-6)
+    only.backward()
+    assert loc3.grad is None or float(loc3.grad.abs().max()) == 0.0
+    assert torch.allclose(logits3.grad, logits.grad, rtol=1e-5, atol=1e-7)
 
 
 def test_offroad_loss_without_lanes_is_zero_and_attached():

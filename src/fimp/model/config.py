@@ -22,7 +22,7 @@ MATCHING_STRATEGIES = ("affinity", "nearest", "radius", "none")
 #: lane embedding inputs (``FIMPConfig.lane_features``): Eq. 7 on raw metres, or distance-scaled
 LANE_FEATURES = ("raw", "scaled")
 #: which modes carry the optional off-road penalty (``offroad_modes``; fimp.train.loss.offroad_loss)
-OFFROAD_MODES = ("all", "probability", "ranking")
+OFFROAD_MODES = ("all", "probability", "ranking", "ranking_only")
 
 
 def _divisors(n: int) -> list[int]:
@@ -139,6 +139,8 @@ class FIMPConfig:
     #: by its detached probability: the expected excess under the predicted mode distribution, so
     #: the modes the model ranks low stay free to cover other futures) or "ranking" (the same with the
     #: probabilities attached: the term also moves probability onto the modes that stay on the lanes)
+    #: or "ranking_only" (the same value with the locations detached: it moves only probability and
+    #: leaves the trajectories to the paper's regression, a learned form of the inference map prior)
     offroad_modes: str = "all"
 
     def __post_init__(self) -> None:

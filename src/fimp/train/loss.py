@@ -245,6 +245,9 @@ def offroad_loss(out: FIMPOutput, batch: Batch, margin: float = 1.5, steps: list
     predicted mode distribution. ``modes="ranking"`` is the same expected excess with the probabilities
     attached, so its gradient also moves probability from the modes that leave the lanes to those that
     stay on them: the network learns the ranking that the inference-time map prior imposes by rule.
+    ``modes="ranking_only"`` is that value with the locations detached: its gradient reaches only the
+    probabilities (and through them the confidence head and the trunk), never the trajectories, so
+    the modes keep covering what the regression makes them cover while the ranking learns the map.
     """
     if modes not in OFFROAD_MODES:
         raise ValueError(f"offroad modes must be one of {', '.join(map(repr, OFFROAD_MODES))}, got {modes!r}")
@@ -267,9 +270,11 @@ def offroad_loss(out: FIMPOutput, batch: Batch, margin: float = 1.5, steps: list
     pred = batch.agent_to_scene(out.loc[:, :, :, sel]).to(out.loc.dtype)  # [B, N, M, S, 2], differentiable
     pts = pred[where[:, 0], where[:, 1], :, where[:, 2]]  # [R', M, 2]
     excess = torch.relu(lane_distance(pts.reshape(-1, 2), where[:, 0].repeat_interleave(m), *lanes) - margin)
+    if modes == "ranking_only":
+        excess = excess.detach()
     if modes == "all":
         return zero + excess.mean()
-    prob = out.prob if modes == "ranking" else out.prob.detach()
+    prob = out.prob.detach() if modes == "probability" else out.prob
     w = prob[where[:, 0], where[:, 1]].to(excess.dtype)  # [R', M]
     return zero + (w * excess.reshape(-1, m)).sum(-1).mean()
 
