@@ -14,8 +14,9 @@
 # end of a session and resumed with --resume): 2 400 steps, 1.79 CPU-hours. Stage 6, from stage 5's raw weights
 # on the same wide scenes from generator version 4 (the lanes within every agent's reach; seed 5): 2 000 steps,
 # 1.41 CPU-hours. Stage 8 (stage 7 was tried and not shipped), from stage 6's raw weights with the
-# probability-weighted off-road loss (seed 7): 2 000 steps, 1.32 CPU-hours; 10.57 in all; the raw weights of its
-# last step are shipped:
+# probability-weighted off-road loss (seed 7): 2 000 steps, 1.32 CPU-hours. Stage 10 (stage 9 was tried and not
+# shipped), a fine-tune from stage 8's raw weights whose off-road term moves only the mode probabilities (seed 11):
+# 800 steps, 0.50 CPU-hours; 11.07 in all; the EMA weights of its last step are shipped:
 #
 #   fimp data sim --out data/sim-wide-av2 --preset bench-wide --horizon av2 --scenes 12000 --seed 11
 #   fimp train --config configs/fimp-sim-av2.yaml --init <stage 1 weights> --seed 1 out=outputs/sim-av2-s2 \
@@ -43,6 +44,11 @@
 #       data.train=data/sim-wide-av2-v4/train data.val=data/sim-wide-av2-v4/val \
 #       optim.lr=6.0e-4 optim.warmup_steps=100 trainer.max_steps=2000 trainer.max_time=110.0 \
 #       model.offroad_weight=0.5 model.offroad_margin=1.5 model.offroad_modes=probability
+#   fimp pretrained export --ckpt outputs/sim-av2-s8/checkpoints/last.ckpt --weights raw --out s8-raw.pt
+#   fimp train --config configs/fimp-sim-av2.yaml --init s8-raw.pt --seed 11 out=outputs/sim-av2-s10 \
+#       data.train=data/sim-wide-av2-v4/train data.val=data/sim-wide-av2-v4/val \
+#       optim.lr=2.0e-4 optim.warmup_steps=50 trainer.max_steps=800 \
+#       model.offroad_weight=5.0 model.offroad_margin=1.5 model.offroad_modes=ranking_only
 seed: 0
 out: outputs/sim-av2
 model:
