@@ -15,7 +15,7 @@ import dataclasses
 from dataclasses import dataclass, fields
 from typing import Any
 
-__all__ = ["FIMPConfig", "LANE_FEATURES", "MATCHING_STRATEGIES", "OFFROAD_MODES", "PRESETS", "zone_end_steps"]
+__all__ = ["FIMPConfig", "LANE_FEATURES", "MATCHING_STRATEGIES", "OFFROAD_MODES", "PRESETS", "check_offroad_modes", "zone_end_steps"]
 
 #: future agent-agent matching strategies (paper Table II)
 MATCHING_STRATEGIES = ("affinity", "nearest", "radius", "none")
@@ -23,6 +23,12 @@ MATCHING_STRATEGIES = ("affinity", "nearest", "radius", "none")
 LANE_FEATURES = ("raw", "scaled")
 #: which modes carry the optional off-road penalty (``offroad_modes``; fimp.train.loss.offroad_loss)
 OFFROAD_MODES = ("all", "probability", "ranking", "ranking_only")
+
+
+def check_offroad_modes(modes: str, what: str = "offroad_modes") -> None:
+    """Raise ValueError unless ``modes`` is one of :data:`OFFROAD_MODES` (``what`` names it in the message)."""
+    if modes not in OFFROAD_MODES:
+        raise ValueError(f"{what} must be one of {', '.join(map(repr, OFFROAD_MODES))}, got {modes!r}")
 
 
 def _divisors(n: int) -> list[int]:
@@ -159,9 +165,7 @@ class FIMPConfig:
         if self.offroad_weight < 0 or self.offroad_margin < 0:
             raise ValueError(f"need offroad_weight >= 0 and offroad_margin >= 0 (metres), got "
                              f"{self.offroad_weight}, {self.offroad_margin}")
-        if self.offroad_modes not in OFFROAD_MODES:
-            raise ValueError(f"offroad_modes must be one of {', '.join(map(repr, OFFROAD_MODES))}, "
-                             f"got {self.offroad_modes!r}")
+        check_offroad_modes(self.offroad_modes)
         if self.hidden % self.heads != 0:
             raise ValueError(f"hidden={self.hidden} must be divisible by heads={self.heads}")
         if self.matching not in MATCHING_STRATEGIES:

@@ -37,7 +37,7 @@ import torch
 import torch.nn.functional as F
 
 from fimp.data.features import Batch
-from fimp.model.config import OFFROAD_MODES, FIMPConfig, zone_end_steps
+from fimp.model.config import FIMPConfig, check_offroad_modes, zone_end_steps
 from fimp.model.fimp import FIMPOutput
 from fimp.model.matching import candidate_mask
 
@@ -249,8 +249,7 @@ def offroad_loss(out: FIMPOutput, batch: Batch, margin: float = 1.5, steps: list
     probabilities (and through them the confidence head and the trunk), never the trajectories, so
     the modes keep covering what the regression makes them cover while the ranking learns the map.
     """
-    if modes not in OFFROAD_MODES:
-        raise ValueError(f"offroad modes must be one of {', '.join(map(repr, OFFROAD_MODES))}, got {modes!r}")
+    check_offroad_modes(modes, "offroad modes")
     b, n, m, t, _ = out.loc.shape
     sel = torch.tensor([t - 1] if steps is None else list(steps), dtype=torch.long, device=out.loc.device)
     if sel.numel() == 0 or int(sel.min()) < 0 or int(sel.max()) >= t:
