@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 from pathlib import Path
 
@@ -97,6 +99,28 @@ def test_onnx_dynamic_batch_of_scenes_of_different_sizes(over, tmp_path):
     am = batch.agent_mask
     assert got.loc.shape == ref.loc.shape
     np.testing.assert_allclose(got.loc[am].numpy(), ref.loc[am].numpy(), atol=1e-4)
+    np.testing.assert_allclose(got.prob[am].numpy(), ref.prob[am].numpy(), atol=1e-5)
+
+
+@pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
+def test_confidence_lane_distance_exports(fmt, tmp_path):
+    """The confidence's lane-distance term traces over every segment at once (no data-dependent loop)
+    and gives the eager candidate search's probabilities, scenes with and without lanes in one batch."""
+    model = tiny_model(seed=1, confidence_lane_distance=True)
+    with torch.no_grad():
+        model.head.lane_weight.copy_(torch.tensor([0.2, 0.1, 0.0, 0.3, 0.1]))
+    export_model(model, fmt, tmp_path / f"m.{fmt}")
+    exported = load_exported(tmp_path / f"m.{fmt}", model.cfg, threads=1)
+    batch = collate([scene_to_features(make_synthetic_scene(na, nl, seed=k)) for k, (na, nl) in enumerate([(3, 0), (9, 80), (5, 40)])])
+    with torch.no_grad():
+        ref = model(batch)
+        plain = dataclasses.replace(model.cfg, confidence_lane_distance=False)
+        without = FIMP(plain, fast_path=True).eval()
+        without.load_state_dict(model.state_dict(), strict=False)
+        base = without(batch)
+    got = exported(batch)
+    am = batch.agent_mask
+    assert float((ref.prob[am] - base.prob[am]).abs().max()) > 1e-3  # the term is active here
     np.testing.assert_allclose(got.prob[am].numpy(), ref.prob[am].numpy(), atol=1e-5)
 
 

@@ -10,6 +10,7 @@ import torch
 import torch.nn.functional as F
 
 from fimp.data.features import collate, scene_to_features
+from fimp.data.geometry import centerline_distance
 from fimp.data.synthetic import make_synthetic_scene
 from fimp.metrics import distance_to_segments
 from fimp.model import FIMPConfig, FIMPOutput
@@ -17,7 +18,6 @@ from fimp.train.loss import (
     collision_loss,
     endpoint_error,
     fimp_loss,
-    lane_distance,
     laplace_nll,
     model_loss,
     offroad_loss,
@@ -265,12 +265,12 @@ def test_lane_distance_is_exact(candidates):
     mask = torch.rand(b, lanes, generator=g) < 0.7
     mask[2] = False
     pts = torch.rand(b, 400, 2, generator=g, dtype=torch.float64) * 260 - 130
-    d = lane_distance(pts.reshape(-1, 2), torch.arange(b).repeat_interleave(400), start, end, mask,
+    d = centerline_distance(pts.reshape(-1, 2), torch.arange(b).repeat_interleave(400), start, end, mask,
                       candidates=candidates).reshape(b, 400)
     want = distance_to_segments(pts.numpy(), start.numpy(), end.numpy(), mask.numpy())
     assert torch.isinf(d[2]).all() and np.isinf(want[2]).all()
     empty = torch.zeros(b, 0, 2, dtype=torch.float64)
-    none = lane_distance(pts[0], torch.zeros(400, dtype=torch.long), empty, empty, torch.zeros(b, 0, dtype=torch.bool))
+    none = centerline_distance(pts[0], torch.zeros(400, dtype=torch.long), empty, empty, torch.zeros(b, 0, dtype=torch.bool))
     assert none.shape == (400,) and torch.isinf(none).all()
     assert np.allclose(d[:2].numpy(), want[:2], atol=1e-6)
 
@@ -278,7 +278,7 @@ def test_lane_distance_is_exact(candidates):
 def test_lane_distance_gradient_points_away_from_the_lane():
     start, end = torch.tensor([[[0.0, 0.0]]]), torch.tensor([[[10.0, 0.0]]])
     pts = torch.tensor([[4.0, 3.0], [13.0, 4.0]], requires_grad=True)  # above the middle, past the end
-    d = lane_distance(pts, torch.zeros(2, dtype=torch.long), start, end, torch.ones(1, 1, dtype=torch.bool))
+    d = centerline_distance(pts, torch.zeros(2, dtype=torch.long), start, end, torch.ones(1, 1, dtype=torch.bool))
     assert torch.allclose(d, torch.tensor([3.0, 5.0]))
     d.sum().backward()
     assert torch.allclose(pts.grad, torch.tensor([[0.0, 1.0], [0.6, 0.8]]), atol=1e-6)

@@ -444,6 +444,16 @@ def test_init_weights_starts_from_a_checkpoint_with_a_fresh_schedule(tmp_path, c
     with pytest.raises(TrainError, match="lane_context: False there, True here"):
         fit(tiny_config(caches[0], None, tmp_path / "q", f"trainer.init_weights={tmp_path / 'old.ckpt'}",
                         "model.lane_context=true"))
+    # a switch that only adds parameters (starting where the network is unchanged) may be turned on
+    # over a checkpoint without it; turned off over one with it, it is a structural difference
+    fit(tiny_config(caches[0], None, tmp_path / "g", f"trainer.init_weights={first}", "trainer.max_steps=1",
+                    "trainer.max_epochs=-1", "optim.lr=0.0", "optim.weight_decay=0.0",
+                    "model.confidence_lane_distance=true"))
+    grown = load_checkpoint(tmp_path / "g" / "checkpoints" / "last.ckpt")["state_dict"]
+    assert all(torch.equal(w0[k], grown[k]) for k in w0)
+    assert torch.equal(grown["model.head.lane_weight"], torch.zeros(5))
+    with pytest.raises(TrainError, match="confidence_lane_distance: True there, False here"):
+        fit(tiny_config(caches[0], None, tmp_path / "h", f"trainer.init_weights={tmp_path / 'g' / 'checkpoints' / 'last.ckpt'}"))
     with pytest.raises(TrainError, match="init_weights.*does not exist"):
         fit(tiny_config(caches[0], None, tmp_path / "e", f"trainer.init_weights={tmp_path / 'none.ckpt'}"))
 

@@ -120,7 +120,7 @@ def apply_map_prior(batch: Batch, out: Any, weight: float = 0.0, radius: float =
     Returns:
         a copy of ``out`` with the new ``prob`` (same dtype and device).
     """
-    from fimp.train.loss import lane_distance
+    from fimp.data.geometry import centerline_distance
 
     _check_map_prior(weight, radius)
     if weight == 1.0:
@@ -128,7 +128,7 @@ def apply_map_prior(batch: Batch, out: Any, weight: float = 0.0, radius: float =
     b, n, m, t, _ = out.loc.shape
     end = batch.agent_to_scene(out.loc[:, :, :, t - 1:t]).float()[:, :, :, 0]  # [B, N, M, 2] scene frame
     scene = torch.arange(b, device=end.device)[:, None, None].expand(b, n, m).reshape(-1)
-    dist = lane_distance(end.reshape(-1, 2), scene, batch.lane_start.float(), batch.lane_end.float(),
+    dist = centerline_distance(end.reshape(-1, 2), scene, batch.lane_start.float(), batch.lane_end.float(),
                          batch.lane_mask)  # inf in scenes without lanes
     off = (dist > radius).reshape(b, n, m) & torch.isfinite(dist).reshape(b, n, m)
     prob = out.prob.float() * torch.where(off, weight, 1.0)

@@ -10,7 +10,7 @@ import math
 
 import torch
 
-__all__ = ["relative_poses", "wrap_angle", "agent_pairs", "agent_neighbours", "lanes_in_agent_frames", "lane_distance",
+__all__ = ["relative_poses", "wrap_angle", "agent_pairs", "agent_neighbours", "lanes_in_agent_frames", "lane_distance", "centerline_distance",
            "lane_neighbours", "lanes_within"]
 
 
@@ -120,3 +120,84 @@ def lanes_within(points: torch.Tensor, lane_start: torch.Tensor, lane_end: torch
     dx = rx.sub_(u * vx)  # point - nearest point of the segment (in place: rx, ry are not needed after)
     dy = ry.sub_(u * vy)
     return dx.mul_(dx).add_(dy.mul_(dy)) <= radius * radius
+
+
+def centerline_distance(points: torch.Tensor, scene: torch.Tensor, start: torch.Tensor, end: torch.Tensor,
+                  mask: torch.Tensor, candidates: int = 8) -> torch.Tensor:
+    """Distance of every point to the nearest real lane segment of its scene, differentiable in ``points``.
+
+    The nearest segment is searched without autograd and exactly: per scene, the ``candidates``
+    segments with the nearest midpoints, then (only for the points where that could have missed
+    one, i.e. where the last candidate's midpoint is closer than the best candidate's distance
+    plus half the scene's longest segment) every segment. The returned distance to the segment
+    found is exact and carries the gradient (the unit vector from the segment's closest point).
+
+    Args:
+        points: [P, 2]; scene: long [P] scene of every point; start / end: [B, L, 2] segment end
+            points and mask: bool [B, L] real segments (one common frame per scene).
+    Returns:
+        [P]; ``inf`` for points of scenes without any real segment.
+    """
+    p = points.shape[0]
+    if start.shape[1] == 0:  # no lane slot at all (collate pads to one, a hand-made batch may not)
+        return points.new_full((p,), math.inf) + points.sum() * 0.0
+    seg_all = end - start  # [B, L, 2]
+    len2_all = (seg_all * seg_all).sum(-1).clamp_min(1e-12)  # a zero-length segment is its start point
+    idx = torch.zeros(p, dtype=torch.long, device=points.device)  # flat index b * L + l of the nearest
+    has = torch.zeros(p, dtype=torch.bool, device=points.device)
+    n_lanes = start.shape[1]
+
+    def seg_dist2(q: torch.Tensor, s0: torch.Tensor, sv: torch.Tensor, l2: torch.Tensor) -> torch.Tensor:
+        u = (((q - s0) * sv).sum(-1) / l2).clamp(0.0, 1.0)
+        return (q - s0 - u[..., None] * sv).square().sum(-1)
+
+    with torch.no_grad():
+        pts = points.detach()
+        for b in torch.unique(scene).tolist():
+            real = mask[b].nonzero()[:, 0]
+            if real.numel() == 0:
+                continue
+            rows = (scene == b).nonzero()[:, 0]
+            q = pts[rows]  # [r, 2]
+            s0, sv, l2 = start[b, real], seg_all[b, real], len2_all[b, real]
+            k = min(candidates, real.numel())
+            mid_d, cand = torch.cdist(q, s0 + 0.5 * sv).topk(k, dim=-1, largest=False)  # [r, k]
+            d2 = seg_dist2(q[:, None], s0[cand], sv[cand], l2[cand])  # [r, k]
+            best_d2, j = d2.min(-1)
+            near = cand.gather(1, j[:, None])[:, 0]
+            if k < real.numel():  # a segment beyond the candidates is nearer only if its midpoint is within d + len / 2
+                unsure = mid_d[:, -1] <= best_d2.sqrt() + 0.5 * l2.sqrt().max()
+                for part in unsure.nonzero()[:, 0].split(256):
+                    full = seg_dist2(q[part, None], s0[None], sv[None], l2[None])  # [r', L_b]
+                    near[part] = full.argmin(-1)
+            idx[rows] = b * n_lanes + real[near]
+            has[rows] = True
+    s0 = start.reshape(-1, 2)[idx]
+    sv = seg_all.reshape(-1, 2)[idx]
+    u = (((points - s0) * sv).sum(-1) / len2_all.reshape(-1)[idx]).clamp(0.0, 1.0)
+    d = torch.sqrt((points - s0 - u[..., None] * sv).square().sum(-1) + 1e-12)  # never sqrt(0)
+    return d.masked_fill(~has, math.inf)
+
+
+def dense_centerline_distance(points: torch.Tensor, start: torch.Tensor, end: torch.Tensor,
+                              mask: torch.Tensor) -> torch.Tensor:
+    """:func:`centerline_distance` for points laid out per scene, against every segment at once.
+
+    Tensor ops only (no data-dependent loop), so it traces for export; it touches [B, P, L] pairs,
+    which :func:`centerline_distance`'s candidate search avoids everywhere else.
+
+    Args:
+        points: [B, P, 2]; start / end: [B, L, 2] segment end points and mask: bool [B, L] real
+            segments (one common frame per scene).
+    Returns:
+        [B, P]; ``inf`` in scenes without any real segment.
+    """
+    seg = (end - start)[:, None]  # [B, 1, L, 2]
+    rel = points[:, :, None] - start[:, None]  # [B, P, L, 2]
+    len2 = (seg * seg).sum(-1).clamp_min(1e-12)
+    u = ((rel * seg).sum(-1) / len2).clamp(0.0, 1.0)
+    d2 = (rel - u[..., None] * seg).square().sum(-1)  # [B, P, L]
+    d2 = d2.masked_fill(~mask[:, None], math.inf)
+    if d2.shape[-1] == 0:
+        return d2.new_full(d2.shape[:2], math.inf)
+    return torch.sqrt(d2.min(-1).values + 1e-12)

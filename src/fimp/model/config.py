@@ -119,6 +119,11 @@ class FIMPConfig:
     num_agent_types: int = 7
     # head
     min_scale: float = 1e-3
+    #: the confidence d^m also sees how far mode m's endpoint lies from the nearest lane centerline of
+    #: the scene (not in the paper): d^m = softplus(MLP(F~^{m,T}) + g sum_r w_r relu(dist - r)) over the
+    #: knots r of fimp.model.head.LANE_DISTANCE_KNOTS, the weights w zero at the start (the paper's
+    #: head exactly) and the distance detached (it ranks the modes, it does not move them)
+    confidence_lane_distance: bool = False
     #: "position": the head outputs each step's location (paper); "delta": it outputs per-step
     #: displacements that are summed over the horizon, which learns far faster on short budgets
     loc_parametrization: str = "position"
@@ -187,7 +192,7 @@ class FIMPConfig:
             )
         if self.lane_features not in LANE_FEATURES:
             raise ValueError(f"lane_features={self.lane_features!r} is not one of {LANE_FEATURES}")
-        for name in ("lane_distance_bias", "lane_context"):
+        for name in ("lane_distance_bias", "lane_context", "confidence_lane_distance"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
         scale = self.lane_distance_scale

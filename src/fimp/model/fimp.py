@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from fimp.data.features import Batch
-from fimp.data.geometry import relative_poses
+from fimp.data.geometry import centerline_distance, dense_centerline_distance, relative_poses
 from fimp.model.config import FIMPConfig
 from fimp.model.future import FutureDecoder
 from fimp.model.head import PredictionHead
@@ -127,8 +127,26 @@ class FIMP(nn.Module):
         h, h_tilde = self.history(batch, lanes, poses)
         ft, matches = self.future(h, h_tilde, batch, lanes, poses)  # [A, M, T, C]
         a, m, t, c = ft.shape
-        loc, scale, d = self.head(ft.reshape(a * m, t, c))
+        dist = self._endpoint_distance(batch, m) if self.cfg.confidence_lane_distance else None
+        loc, scale, d = self.head(ft.reshape(a * m, t, c), dist)
         return self._output(batch, loc.reshape(a, m, t, 2), scale.reshape(a, m, t, 2), d.reshape(a, m), matches)
+
+    @staticmethod
+    def _endpoint_distance(batch: Batch, m: int):
+        """The head's ``endpoint_distance``: agent-frame endpoints [A * M, 2] of the real agents ->
+        metres to the nearest lane centerline segment of their scene [A * M] (``inf`` without lanes)."""
+        am = batch.agent_mask
+
+        def dist(end: torch.Tensor) -> torch.Tensor:
+            lanes = (batch.lane_start.to(end.dtype), batch.lane_end.to(end.dtype), batch.lane_mask)
+            scene_end = batch.agent_to_scene(to_dense(end.reshape(-1, m, 2), am)).to(end.dtype)  # [B, N, M, 2]
+            if torch.jit.is_tracing():  # tensor ops only, every segment at once
+                b, n = am.shape
+                return dense_centerline_distance(scene_end.reshape(b, n * m, 2), *lanes).reshape(b, n, m)[am].reshape(-1)
+            scene = am.nonzero()[:, 0].repeat_interleave(m)
+            return centerline_distance(scene_end[am].reshape(-1, 2), scene, *lanes)
+
+        return dist
 
     def _output(
         self, batch: Batch, loc: torch.Tensor, scale: torch.Tensor, d: torch.Tensor, matches: Matches | None

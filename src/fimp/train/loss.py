@@ -37,11 +37,12 @@ import torch
 import torch.nn.functional as F
 
 from fimp.data.features import Batch
+from fimp.data.geometry import centerline_distance
 from fimp.model.config import FIMPConfig, check_offroad_modes, zone_end_steps
 from fimp.model.fimp import FIMPOutput
 from fimp.model.matching import candidate_mask
 
-__all__ = ["laplace_nll", "mode_ade", "wta_best_mode", "scene_best_mode", "endpoint_error", "affinity_aux_loss", "lane_distance", "offroad_loss", "fimp_loss", "model_loss"]
+__all__ = ["laplace_nll", "mode_ade", "wta_best_mode", "scene_best_mode", "endpoint_error", "affinity_aux_loss", "offroad_loss", "fimp_loss", "model_loss"]
 
 
 def laplace_nll(loc: torch.Tensor, scale: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -171,70 +172,13 @@ def collision_loss(out: FIMPOutput, batch: Batch, radius: float) -> torch.Tensor
 
 
 
-def lane_distance(points: torch.Tensor, scene: torch.Tensor, start: torch.Tensor, end: torch.Tensor,
-                  mask: torch.Tensor, candidates: int = 8) -> torch.Tensor:
-    """Distance of every point to the nearest real lane segment of its scene, differentiable in ``points``.
-
-    The nearest segment is searched without autograd and exactly: per scene, the ``candidates``
-    segments with the nearest midpoints, then (only for the points where that could have missed
-    one, i.e. where the last candidate's midpoint is closer than the best candidate's distance
-    plus half the scene's longest segment) every segment. The returned distance to the segment
-    found is exact and carries the gradient (the unit vector from the segment's closest point).
-
-    Args:
-        points: [P, 2]; scene: long [P] scene of every point; start / end: [B, L, 2] segment end
-            points and mask: bool [B, L] real segments (one common frame per scene).
-    Returns:
-        [P]; ``inf`` for points of scenes without any real segment.
-    """
-    p = points.shape[0]
-    if start.shape[1] == 0:  # no lane slot at all (collate pads to one, a hand-made batch may not)
-        return points.new_full((p,), math.inf) + points.sum() * 0.0
-    seg_all = end - start  # [B, L, 2]
-    len2_all = (seg_all * seg_all).sum(-1).clamp_min(1e-12)  # a zero-length segment is its start point
-    idx = torch.zeros(p, dtype=torch.long, device=points.device)  # flat index b * L + l of the nearest
-    has = torch.zeros(p, dtype=torch.bool, device=points.device)
-    n_lanes = start.shape[1]
-
-    def seg_dist2(q: torch.Tensor, s0: torch.Tensor, sv: torch.Tensor, l2: torch.Tensor) -> torch.Tensor:
-        u = (((q - s0) * sv).sum(-1) / l2).clamp(0.0, 1.0)
-        return (q - s0 - u[..., None] * sv).square().sum(-1)
-
-    with torch.no_grad():
-        pts = points.detach()
-        for b in torch.unique(scene).tolist():
-            real = mask[b].nonzero()[:, 0]
-            if real.numel() == 0:
-                continue
-            rows = (scene == b).nonzero()[:, 0]
-            q = pts[rows]  # [r, 2]
-            s0, sv, l2 = start[b, real], seg_all[b, real], len2_all[b, real]
-            k = min(candidates, real.numel())
-            mid_d, cand = torch.cdist(q, s0 + 0.5 * sv).topk(k, dim=-1, largest=False)  # [r, k]
-            d2 = seg_dist2(q[:, None], s0[cand], sv[cand], l2[cand])  # [r, k]
-            best_d2, j = d2.min(-1)
-            near = cand.gather(1, j[:, None])[:, 0]
-            if k < real.numel():  # a segment beyond the candidates is nearer only if its midpoint is within d + len / 2
-                unsure = mid_d[:, -1] <= best_d2.sqrt() + 0.5 * l2.sqrt().max()
-                for part in unsure.nonzero()[:, 0].split(256):
-                    full = seg_dist2(q[part, None], s0[None], sv[None], l2[None])  # [r', L_b]
-                    near[part] = full.argmin(-1)
-            idx[rows] = b * n_lanes + real[near]
-            has[rows] = True
-    s0 = start.reshape(-1, 2)[idx]
-    sv = seg_all.reshape(-1, 2)[idx]
-    u = (((points - s0) * sv).sum(-1) / len2_all.reshape(-1)[idx]).clamp(0.0, 1.0)
-    d = torch.sqrt((points - s0 - u[..., None] * sv).square().sum(-1) + 1e-12)  # never sqrt(0)
-    return d.masked_fill(~has, math.inf)
-
-
 def offroad_loss(out: FIMPOutput, batch: Batch, margin: float = 1.5, steps: list[int] | None = None,
                  modes: str = "all") -> torch.Tensor:
     """Penalty on predicted locations that leave the lanes (not in the paper).
 
     For every predicted agent (``predict_mask``), every mode m and every step t of ``steps`` (default:
     the last step), with d the scene-frame distance of mode m's location at t to the nearest lane
-    centerline segment of the scene (:func:`lane_distance`), the penalty is ``max(0, d - margin)``
+    centerline segment of the scene (:func:`fimp.data.geometry.centerline_distance`), the penalty is ``max(0, d - margin)``
     metres. Rows are exempt where the ground truth at t is missing or is itself farther than
     ``margin`` from every segment (an agent off the mapped lanes: a pedestrian beside the road, a car
     leaving a parking lot), so the term never argues against the data; scenes without lanes carry
@@ -262,13 +206,13 @@ def offroad_loss(out: FIMPOutput, batch: Batch, margin: float = 1.5, steps: list
     lanes = (batch.lane_start.to(out.loc.dtype), batch.lane_end.to(out.loc.dtype), batch.lane_mask)
     where = rows.nonzero()  # [R, 3]: scene, agent, step index
     gt = batch.agent_to_scene(batch.fut[:, :, sel]).to(out.loc.dtype)[rows]  # [R, 2]
-    ok = lane_distance(gt, where[:, 0], *lanes) <= margin
+    ok = centerline_distance(gt, where[:, 0], *lanes) <= margin
     if not bool(ok.any()):
         return zero
     where = where[ok]
     pred = batch.agent_to_scene(out.loc[:, :, :, sel]).to(out.loc.dtype)  # [B, N, M, S, 2], differentiable
     pts = pred[where[:, 0], where[:, 1], :, where[:, 2]]  # [R', M, 2]
-    excess = torch.relu(lane_distance(pts.reshape(-1, 2), where[:, 0].repeat_interleave(m), *lanes) - margin)
+    excess = torch.relu(centerline_distance(pts.reshape(-1, 2), where[:, 0].repeat_interleave(m), *lanes) - margin)
     if modes == "ranking_only":
         excess = excess.detach()
     if modes == "all":

@@ -84,6 +84,11 @@ RETUNABLE = frozenset({
 })
 
 
+#: switches a run may turn on over a checkpoint that had them off: the parameters they add start at
+#: values where the network computes what it computed without them (they are the only keys missing)
+GROWABLE = {"confidence_lane_distance": ("head.lane_weight",)}
+
+
 def init_weights(module, ckpt: str) -> None:
     """Load the network weights of ``ckpt`` (a file or a shipped name) into ``module``.
 
@@ -91,7 +96,8 @@ def init_weights(module, ckpt: str) -> None:
     fine-tune a shipped model or restart a finished cosine (a warm restart). The weights are the
     checkpoint's ``state_dict``, i.e. the exponential moving average where the run kept one
     (what evaluation of that checkpoint uses). The run's model config may differ from the
-    checkpoint's only in the fields of :data:`RETUNABLE` (regions, top-k, dropout, loss weights).
+    checkpoint's only in the fields of :data:`RETUNABLE` (regions, top-k, dropout, loss weights), and
+    may turn on a switch of :data:`GROWABLE` (its new parameters keep their initial values).
 
     Raises:
         TrainError: the checkpoint cannot be read or its model config differs from the run's in a
@@ -109,13 +115,18 @@ def init_weights(module, ckpt: str) -> None:
     defaults = FIMPConfig().to_dict()
     theirs = {**defaults, **(loaded["fimp"].get("model_config") or {})}
     ours = {**defaults, **module.model_config}
-    diff = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k) and k not in RETUNABLE)
+    grown = [k for k in GROWABLE if ours.get(k) and not theirs.get(k)]
+    diff = sorted(k for k in set(theirs) | set(ours)
+                  if theirs.get(k) != ours.get(k) and k not in RETUNABLE and k not in grown)
     if diff:
         shown = ", ".join(f"{k}: {theirs.get(k)!r} there, {ours.get(k)!r} here" for k in diff[:6])
         raise TrainError(f"trainer.init_weights: {ckpt} has another model config ({shown})")
     weights = {k[len("model."):]: v for k, v in loaded["state_dict"].items() if k.startswith("model.")}
+    new = {key for k in grown for key in GROWABLE[k]}
     try:
-        module.model.load_state_dict(weights, strict=True)
+        missing, unexpected = module.model.load_state_dict(weights, strict=not new)
+        if set(missing) != new or unexpected:  # only the grown parameters may be absent
+            raise RuntimeError(f"missing keys {sorted(set(missing) - new)}, unexpected keys {sorted(unexpected)}")
     except RuntimeError as e:
         first = str(e).strip().splitlines()[0]
         raise TrainError(f"trainer.init_weights: {ckpt} does not fit this network ({first})") from None
