@@ -16,7 +16,9 @@
 # 1.41 CPU-hours. Stage 8 (stage 7 was tried and not shipped), from stage 6's raw weights with the
 # probability-weighted off-road loss (seed 7): 2 000 steps, 1.32 CPU-hours. Stage 10 (stage 9 was tried and not
 # shipped), a fine-tune from stage 8's raw weights whose off-road term moves only the mode probabilities (seed 11):
-# 800 steps, 0.50 CPU-hours; 11.07 in all; the EMA weights of its last step are shipped:
+# 800 steps, 0.50 CPU-hours. Stages 11 to 13, three such fine-tunes (weights 20, 60, 60; seeds 13, 17, 19; 0.56 + 0.55
+# + 0.54 CPU-hours) with model.confidence_lane_distance=true; 12.72 in all; the raw weights of stage 13's last step are
+# shipped:
 #
 #   fimp data sim --out data/sim-wide-av2 --preset bench-wide --horizon av2 --scenes 12000 --seed 11
 #   fimp train --config configs/fimp-sim-av2.yaml --init <stage 1 weights> --seed 1 out=outputs/sim-av2-s2 \
@@ -49,6 +51,12 @@
 #       data.train=data/sim-wide-av2-v4/train data.val=data/sim-wide-av2-v4/val \
 #       optim.lr=2.0e-4 optim.warmup_steps=50 trainer.max_steps=800 \
 #       model.offroad_weight=5.0 model.offroad_margin=1.5 model.offroad_modes=ranking_only
+#   fimp train --config configs/fimp-sim-av2.yaml --init sim-av2 --seed 13 out=outputs/sim-av2-s11 \
+#       data.train=data/sim-wide-av2-v4/train data.val=data/sim-wide-av2-v4/val \
+#       optim.lr=2.0e-4 optim.warmup_steps=50 trainer.max_steps=800 model.confidence_lane_distance=true \
+#       model.offroad_weight=20.0 model.offroad_margin=1.5 model.offroad_modes=ranking_only
+#   (the shipped stage 10 is the EMA of the run above; stages 12 and 13 start from the previous stage's raw weights,
+#   `fimp pretrained export --weights raw`, with --seed 17 / 19 and model.offroad_weight=60.0)
 seed: 0
 out: outputs/sim-av2
 model:
