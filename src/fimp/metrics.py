@@ -616,16 +616,15 @@ def agent_collisions(xy: ArrayLike, step_mask: ArrayLike, subject_mask: ArrayLik
 
 
 def distance_to_segments(points: ArrayLike, start: ArrayLike, end: ArrayLike, segment_mask: ArrayLike) -> np.ndarray:
-    """[B, P]: distance of each point [B, P, 2] to the nearest masked segment (inf without segments)."""
-    p = to_numpy(points, np.float64)
-    a = to_numpy(start, np.float64)[:, None]  # [B, 1, L, 2]
-    d = to_numpy(end, np.float64)[:, None] - a
-    m = to_numpy(segment_mask, bool)[:, None]
-    q = p[:, :, None] - a  # [B, P, L, 2]
-    ll = (d**2).sum(-1)
-    t = np.clip(np.where(ll > 0, (q * d).sum(-1) / np.where(ll > 0, ll, 1.0), 0.0), 0.0, 1.0)
-    dist = np.linalg.norm(q - t[..., None] * d, axis=-1)
-    return np.where(m, dist, np.inf).min(-1, initial=np.inf)
+    """[B, P]: distance of each point [B, P, 2] to the nearest masked segment (inf without segments);
+    float64, :func:`fimp.data.geometry.dense_centerline_distance` on NumPy input."""
+    import torch
+
+    from fimp.data.geometry import dense_centerline_distance
+
+    t = lambda x: torch.as_tensor(to_numpy(x, np.float64))  # noqa: E731
+    mask = torch.as_tensor(to_numpy(segment_mask, bool))
+    return dense_centerline_distance(t(points), t(start), t(end), mask).numpy()
 
 
 def heading_change(fut_local: ArrayLike, fut_mask: ArrayLike, min_chord: float = 0.5) -> np.ndarray:

@@ -122,8 +122,14 @@ def lanes_within(points: torch.Tensor, lane_start: torch.Tensor, lane_end: torch
     return dx.mul_(dx).add_(dy.mul_(dy)) <= radius * radius
 
 
+def _segment_dist2(q: torch.Tensor, s0: torch.Tensor, sv: torch.Tensor, l2: torch.Tensor) -> torch.Tensor:
+    """Squared distance of points ``q`` to segments from ``s0`` along ``sv`` (squared length ``l2`` > 0), broadcast."""
+    u = (((q - s0) * sv).sum(-1) / l2).clamp(0.0, 1.0)
+    return (q - s0 - u[..., None] * sv).square().sum(-1)
+
+
 def centerline_distance(points: torch.Tensor, scene: torch.Tensor, start: torch.Tensor, end: torch.Tensor,
-                  mask: torch.Tensor, candidates: int = 8) -> torch.Tensor:
+                        mask: torch.Tensor, candidates: int = 8) -> torch.Tensor:
     """Distance of every point to the nearest real lane segment of its scene, differentiable in ``points``.
 
     The nearest segment is searched without autograd and exactly: per scene, the ``candidates``
@@ -147,10 +153,6 @@ def centerline_distance(points: torch.Tensor, scene: torch.Tensor, start: torch.
     has = torch.zeros(p, dtype=torch.bool, device=points.device)
     n_lanes = start.shape[1]
 
-    def seg_dist2(q: torch.Tensor, s0: torch.Tensor, sv: torch.Tensor, l2: torch.Tensor) -> torch.Tensor:
-        u = (((q - s0) * sv).sum(-1) / l2).clamp(0.0, 1.0)
-        return (q - s0 - u[..., None] * sv).square().sum(-1)
-
     with torch.no_grad():
         pts = points.detach()
         for b in torch.unique(scene).tolist():
@@ -162,13 +164,13 @@ def centerline_distance(points: torch.Tensor, scene: torch.Tensor, start: torch.
             s0, sv, l2 = start[b, real], seg_all[b, real], len2_all[b, real]
             k = min(candidates, real.numel())
             mid_d, cand = torch.cdist(q, s0 + 0.5 * sv).topk(k, dim=-1, largest=False)  # [r, k]
-            d2 = seg_dist2(q[:, None], s0[cand], sv[cand], l2[cand])  # [r, k]
+            d2 = _segment_dist2(q[:, None], s0[cand], sv[cand], l2[cand])  # [r, k]
             best_d2, j = d2.min(-1)
             near = cand.gather(1, j[:, None])[:, 0]
             if k < real.numel():  # a segment beyond the candidates is nearer only if its midpoint is within d + len / 2
                 unsure = mid_d[:, -1] <= best_d2.sqrt() + 0.5 * l2.sqrt().max()
                 for part in unsure.nonzero()[:, 0].split(256):
-                    full = seg_dist2(q[part, None], s0[None], sv[None], l2[None])  # [r', L_b]
+                    full = _segment_dist2(q[part, None], s0[None], sv[None], l2[None])  # [r', L_b]
                     near[part] = full.argmin(-1)
             idx[rows] = b * n_lanes + real[near]
             has[rows] = True
@@ -184,7 +186,9 @@ def dense_centerline_distance(points: torch.Tensor, start: torch.Tensor, end: to
     """:func:`centerline_distance` for points laid out per scene, against every segment at once.
 
     Tensor ops only (no data-dependent loop), so it traces for export; it touches [B, P, L] pairs,
-    which :func:`centerline_distance`'s candidate search avoids everywhere else.
+    which :func:`centerline_distance`'s candidate search avoids everywhere else. Not differentiable
+    at distance 0 (no ``sqrt`` guard: its callers need values, not gradients); also the computation
+    behind the ``offroad_rate`` metric (:func:`fimp.metrics.distance_to_segments`).
 
     Args:
         points: [B, P, 2]; start / end: [B, L, 2] segment end points and mask: bool [B, L] real
@@ -193,11 +197,9 @@ def dense_centerline_distance(points: torch.Tensor, start: torch.Tensor, end: to
         [B, P]; ``inf`` in scenes without any real segment.
     """
     seg = (end - start)[:, None]  # [B, 1, L, 2]
-    rel = points[:, :, None] - start[:, None]  # [B, P, L, 2]
-    len2 = (seg * seg).sum(-1).clamp_min(1e-12)
-    u = ((rel * seg).sum(-1) / len2).clamp(0.0, 1.0)
-    d2 = (rel - u[..., None] * seg).square().sum(-1)  # [B, P, L]
+    len2 = (seg * seg).sum(-1).clamp_min(1e-12)  # a zero-length segment is its start point
+    d2 = _segment_dist2(points[:, :, None], start[:, None], seg, len2)  # [B, P, L]
     d2 = d2.masked_fill(~mask[:, None], math.inf)
     if d2.shape[-1] == 0:
         return d2.new_full(d2.shape[:2], math.inf)
-    return torch.sqrt(d2.min(-1).values + 1e-12)
+    return torch.sqrt(d2.min(-1).values)
