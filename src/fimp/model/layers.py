@@ -59,6 +59,19 @@ class Dropout(nn.Module):
         return f"p={self.p}"
 
 
+def _on_rows(fn, x: torch.Tensor) -> torch.Tensor:
+    """``fn`` (per-row layers) on ``x`` [..., C] viewed as 2-D rows [N, C], reshaped back.
+
+    The same values; on CPU the backward of a Linear on a 3-D input copies its gradients and
+    inputs into new tensors of the 3-D shape (three copies of an FFN's hidden layer), on rows it
+    does not (FFN forward + backward at C = 64 on 5 970 rows, median of 30: ~32 -> ~28 ms).
+    """
+    if x.dim() == 2:
+        return fn(x)
+    y = fn(x.reshape(-1, x.shape[-1]))
+    return y.view(*x.shape[:-1], y.shape[-1])
+
+
 class MLP(nn.Module):
     """Linear -> LayerNorm -> ReLU -> Linear (the embedding MLP used everywhere).
 
@@ -74,7 +87,7 @@ class MLP(nn.Module):
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x)
+        return _on_rows(self.net, x)
 
 
 class MultiMLP(nn.Module):
@@ -114,7 +127,7 @@ class FeedForward(nn.Module):
         self.net = nn.Sequential(nn.Linear(dim, dim * ratio), nn.ReLU(inplace=True), nn.Linear(dim * ratio, dim))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x)
+        return _on_rows(self.net, x)
 
 
 def _head_indicator(dim: int, heads: int, like: torch.Tensor) -> torch.Tensor:
@@ -249,9 +262,9 @@ class SelfAttentionBlock(nn.Module):
             x = x + pos
         r, n, c = x.shape
         h = self.heads
-        if self.fast and key_mask is None and torch.is_grad_enabled():
-            o = _short_attention(self.qkv(self.norm1(x)), h)
-        elif self.fast and key_mask is None and n <= SHORT_ATTENTION_MAX and not torch.jit.is_tracing():
+        if self.fast and torch.is_grad_enabled() and not torch.jit.is_tracing():
+            return self._forward_rows(x, key_mask)
+        if self.fast and key_mask is None and n <= SHORT_ATTENTION_MAX and not torch.jit.is_tracing():
             o = _short_attention_nograd(self.qkv(self.norm1(x)), h)
         else:
             qkv = self.qkv(self.norm1(x)).reshape(r, n, 3, h, c // h).permute(2, 0, 3, 1, 4)
@@ -264,6 +277,22 @@ class SelfAttentionBlock(nn.Module):
                 o = _merge_heads(_attend(qkv[0], qkv[1], qkv[2], mask))
         x = x + self.drop(self.out(o))
         return x + self.drop(self.ffn(self.norm2(x)))
+
+    def _forward_rows(self, x: torch.Tensor, key_mask: torch.Tensor | None) -> torch.Tensor:
+        """:meth:`forward`'s fast path under autograd: the per-position layers on [R * S, C] rows
+        (2-D inputs, see :func:`_on_rows`), only the attention on [R, S, .] sequences."""
+        r, n, c = x.shape
+        h = self.heads
+        rows = x.reshape(r * n, c)
+        qkv = self.qkv(self.norm1(rows)).view(r, n, 3 * c)
+        if key_mask is None:
+            o = _short_attention(qkv, h)
+        else:
+            qkv = qkv.view(r, n, 3, h, c // h).permute(2, 0, 3, 1, 4).contiguous()
+            o = _merge_heads(_bmm_attention(*qkv.unbind(0), key_mask))
+        rows = rows + self.drop(self.out(o.reshape(r * n, c)))
+        rows = rows + self.drop(self.ffn(self.norm2(rows)))
+        return rows.view(r, n, c)
 
     def forward_last(self, x: torch.Tensor, key_mask: torch.Tensor | None = None, pos: torch.Tensor | None = None) -> torch.Tensor:
         """``forward(x, key_mask, pos)[:, -1:]`` ([R, 1, C]) without computing the other positions.
@@ -373,7 +402,7 @@ class CrossAttentionBlock(nn.Module):
         attention of :meth:`_absorbed` over its own padded width, the outputs put back in row order."""
         if not chunks.parts:
             return x  # no query has a key
-        q = self.q(self.norm_q(x))
+        q = _on_rows(lambda t: self.q(self.norm_q(t)), x)
         outs = []
         for part in chunks.parts:
             mask = part.mask[:, None, None, :]
@@ -382,7 +411,7 @@ class CrossAttentionBlock(nn.Module):
                 mask = bias[:, :, None, :].masked_fill(~mask, float("-inf"))
             outs.append(self._absorbed(q.index_select(0, part.rows), part.keys, mask, key_proj))
         o = (outs[0] if len(outs) == 1 else torch.cat(outs)).index_select(0, chunks.inv)
-        y = x + self.drop(self.out(o))
+        y = x + self.drop(_on_rows(self.out, o))
         y = y + self.drop(self.ffn(self.norm2(y)))
         return torch.where(chunks.has[:, None, None], y, x)
 
