@@ -856,6 +856,94 @@ def test_embedding_bag_listed_future_interaction_equals_per_pair_keys(agents, mo
     _close(blocked, bags, atol=1e-6)
 
 
+def _listed_tables(rows: int, k: int, c: int, shared: bool, bias: bool, seed: int = 0):
+    """Random float64 inputs of fimp.model.layers.listed_attention: q, per-row and per-pair K/V
+    tables, the logit bias, and partner lists (some slots empty, every row keeps slot 0)."""
+    from fimp.model.layers import PartnerList
+
+    g = torch.Generator().manual_seed(seed)
+    q, kv_src = (torch.randn(rows, n, generator=g, dtype=torch.float64, requires_grad=True) for n in (c, 2 * c))
+    src_rows = torch.randint(0, rows, (rows * k,), generator=g)
+    keep = torch.rand(rows, k, generator=g) > 0.3
+    keep[:, 0] = True
+    pairs = max(rows * k // 4, 1) if shared else rows * k
+    pair_of = torch.randint(0, pairs, (rows * k,), generator=g) if shared else None
+    kv_rel = torch.randn(pairs, 2 * c, generator=g, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(rows, k, generator=g, dtype=torch.float64, requires_grad=True) if bias else None
+    lists = PartnerList(src_rows=src_rows, rel_rows=src_rows, pairs=torch.arange(pairs), pair_of=pair_of,
+                        valid=keep, keep=keep, has=keep.any(1), bias=b)
+    return q, kv_src, kv_rel, b, lists
+
+
+def _gathered_attention(q, kv_src, kv_rel, lists, heads):
+    """The listed attention written out with the [R, k, C] gathered keys and values."""
+    r, c = q.shape
+    k, h = lists.keep.shape[1], heads.shape[1]
+    keys, vals = (
+        (s.index_select(0, lists.src_rows) + (t if lists.pair_of is None else t.index_select(0, lists.pair_of))).view(r, k, c)
+        for s, t in zip(kv_src.split(c, -1), kv_rel.split(c, -1), strict=True)
+    )
+    logits = torch.einsum("rkhd,rhd->rkh", keys.view(r, k, h, -1), q.view(r, h, -1)) / math.sqrt(c // h)
+    if lists.bias is not None:
+        logits = logits + lists.bias[..., None]
+    att = torch.softmax(logits.masked_fill(~lists.keep[..., None], float("-inf")), dim=1)
+    return torch.einsum("rkh,rkhd->rhd", att, vals.view(r, k, h, -1)).reshape(r, c)
+
+
+@pytest.mark.parametrize("shared", [False, True])
+@pytest.mark.parametrize("bias", [False, True])
+def test_blocked_listed_attention_equals_gathered_and_passes_gradcheck(shared, bias):
+    """The blocked listed attention (hand-written backward, keys and values rebuilt per block)
+    equals the gathered-tensor maths and its gradients pass a float64 gradcheck, with per-pair
+    terms listed once or shared by several rows, with and without the logit bias, over blocks of
+    7 rows and a remainder."""
+    from fimp.model.layers import _head_indicator, listed_attention
+
+    q, kv_src, kv_rel, b, lists = _listed_tables(37, 4, 16, shared, bias)
+    heads = _head_indicator(16, 4, q)
+    out = listed_attention(q, kv_src, kv_rel, lists, heads, 7)
+    ref = _gathered_attention(q, kv_src, kv_rel, lists, heads)
+    assert float((out - ref).detach().abs().max()) < 1e-12
+    weight = torch.randn_like(out)
+    inputs = (q, kv_src, kv_rel) + ((b,) if bias else ())
+    grads = torch.autograd.grad((out * weight).sum(), inputs)
+    grads_ref = torch.autograd.grad((ref * weight).sum(), inputs)
+    for ga, gb in zip(grads, grads_ref, strict=True):
+        assert float((ga - gb).abs().max()) < 1e-10
+    assert float(grads[0].abs().max()) > 0 and float(grads[2].abs().max()) > 0
+
+    def fn(*xs):
+        lst = dataclasses.replace(lists, bias=xs[3] if bias else None)
+        return listed_attention(xs[0], xs[1], xs[2], lst, heads, 7)
+
+    assert torch.autograd.gradcheck(fn, inputs)
+
+
+@pytest.mark.parametrize("history", [False, True])
+def test_blocked_listed_attention_in_the_model_equals_gathered_tensors(history, monkeypatch):
+    """Training over partner lists with the blocked attention (the default) gives the outputs and
+    every parameter gradient of the gathered-tensor branch, in future interaction (pairs shared
+    by the M * Z groups, affinity logit bias) and history interaction (pairs listed once)."""
+    from fimp.model.future import FutureDecoder
+    from fimp.model.history import HistoryEncoder
+
+    batch = _pad(_batch(*(_scene(s, agents=n) for s, n in enumerate((9, 5)))))
+    cfg = dataclasses.replace(NEAR, affinity_bias=True)
+    target = HistoryEncoder if history else FutureDecoder
+    monkeypatch.setattr(target, "_listed", lambda self, *a: True)
+    results = []
+    for blocked in (True, False):
+        model = _model(cfg).set_fast_path(True)
+        blocks = [m for m in model.modules() if isinstance(m, PairAttentionBlock)]
+        for m in blocks:
+            m.blocked = blocked
+            m.bag_rows = 16  # several blocks
+        results.append(_grad_run(model, batch, True))
+    (blk, g_blk), (plain, g_plain) = results
+    _assert_same_outputs_and_grads(batch, blk, g_blk, plain, g_plain)
+    assert any(n.startswith("future.matching") for n in g_blk)
+
+
 def test_absorbed_lists_only_without_autograd_and_where_pairs_are_shared_by_few_rows():
     block = PairAttentionBlock(32, 4, 2, 0.0)
     with torch.no_grad():

@@ -463,6 +463,7 @@ class PairAttentionBlock(nn.Module):
         self.heads = heads
         self.fast = False
         self.bag_rows = 1024  # rows per block of _listed_bags (temporaries ~5 MB at C = 128, k = 10)
+        self.blocked = True  # under autograd: listed_attention (False: the plain gathered tensors)
         self.norm_q = nn.LayerNorm(dim)
         self.q = nn.Linear(dim, dim)
         self.src = MLP(dim, dim)
@@ -597,6 +598,8 @@ class PairAttentionBlock(nn.Module):
             msg = self._listed_absorbed(q, kv_src, rel_h, partners, heads)
         elif not torch.is_grad_enabled() and not torch.jit.is_tracing():
             msg = self._listed_bags(q, kv_src, F.linear(rel_h, *self._rel_kv()), partners)
+        elif self.blocked and not torch.jit.is_tracing():
+            msg = listed_attention(q, kv_src, F.linear(rel_h, *self._rel_kv()), partners, heads, self.bag_rows)
         else:
             kv_rel = F.linear(rel_h, *self._rel_kv())  # [P, 2C]
             # keys and values gathered separately from the small [R, C] / [P, C] tables: no
@@ -755,3 +758,104 @@ class PartnerList:
             vb = (kb.view(r, 1, 2 * k) * heads + hs[None, :, None]).view(r * heads, 2 * k)
             self._bags[key] = (kb, vb)
         return self._bags[key]
+
+
+def listed_attention(
+    q: torch.Tensor, kv_src: torch.Tensor, kv_rel: torch.Tensor, partners: PartnerList, heads: torch.Tensor,
+    block_rows: int = 1024,
+) -> torch.Tensor:
+    """Attention message [R, C] of every row over its k listed partners, in blocks of rows.
+
+    ``kv_src`` [R, 2C] holds the per-row keys and values, ``kv_rel`` [P, 2C] the per-pair ones.
+    Key of slot (r, s) = ``ks[src_rows] + kr[pair]``, value ``vs[src_rows] + vr[pair]`` (per-row
+    term of partner j plus per-pair term of (i, j); ``ks, vs = kv_src.split(C)``); logits per head ``q_h . k_h / sqrt(d)``
+    (+ ``partners.bias``), softmax over the ``keep`` slots, message ``sum_s a_s v_s``. The same
+    function as the gathered-tensor branch of :meth:`PairAttentionBlock.forward_listed`, with a
+    hand-written backward: forward and backward run over blocks of ``block_rows`` rows whose
+    gathered keys and values (a few MB) stay in cache and are rebuilt in the backward instead of
+    being stored, so no [R * k, C] tensor of keys, values, products or their gradients ever
+    exists (on a 1-thread CPU those memory-bound passes were most of the training step's future
+    agent-agent interaction). Only the attention weights [R, k, heads] are kept for the backward.
+    Not twice differentiable. ``heads`` is the [C, heads] 0/1 channel-to-head matrix.
+    """
+    return _ListedAttention.apply(
+        q, kv_src, kv_rel, partners.bias, partners.src_rows, partners.pair_of, partners.keep, heads, int(block_rows)
+    )
+
+
+def _gather_pair_rows(src: torch.Tensor, src_rows: torch.Tensor, rel: torch.Tensor, pair: torch.Tensor | None,
+                      s0: int, s1: int) -> torch.Tensor:
+    """``src[src_rows[s0:s1]] + rel[pair[s0:s1]]`` ([s1 - s0, 2C]; ``pair`` None: rel's rows in slot order)."""
+    out = src.index_select(0, src_rows[s0:s1])
+    return out.add_(rel[s0:s1] if pair is None else rel.index_select(0, pair[s0:s1]))
+
+
+def _scatter_pair_rows(grad: torch.Tensor, d_src: torch.Tensor, src_rows: torch.Tensor, d_rel: torch.Tensor,
+                       pair: torch.Tensor | None, s0: int, s1: int) -> None:
+    """Adjoint of :func:`_gather_pair_rows`: ``grad`` [s1 - s0, 2C] added into both tables' rows."""
+    d_src.index_add_(0, src_rows[s0:s1], grad)
+    if pair is None:
+        d_rel[s0:s1].add_(grad)
+    else:
+        d_rel.index_add_(0, pair[s0:s1], grad)
+
+
+class _ListedAttention(torch.autograd.Function):
+    """Blocked listed attention with a recomputing backward (:func:`listed_attention`)."""
+
+    @staticmethod
+    def forward(ctx, q, kv_src, kv_rel, bias, src_rows, pair, keep, heads, block_rows):  # type: ignore[override]
+        r, c = q.shape
+        k = keep.shape[1]
+        h = heads.shape[1]
+        scale = 1.0 / math.sqrt(c // h)
+        hs = heads.t()
+        kv_src, kv_rel = kv_src.contiguous(), kv_rel.contiguous()
+        att = q.new_empty(r, k, h)
+        msg = q.new_empty(r, c)
+        for r0 in range(0, r, block_rows):
+            r1 = min(r0 + block_rows, r)
+            n, s0, s1 = r1 - r0, r0 * k, r1 * k
+            # keys and values of the block's slots in one gather per table: [n * k, 2C]
+            kv = _gather_pair_rows(kv_src, src_rows, kv_rel, pair, s0, s1)
+            keys, vals = kv[:, :c].view(n, k, c), kv[:, c:].view(n, k, c)
+            logits = (keys * q[r0:r1, None, :]).view(n, k, h, c // h).sum(-1).mul_(scale)
+            if bias is not None:
+                logits.add_(bias[r0:r1, :, None])
+            a = torch.softmax(logits.masked_fill_(~keep[r0:r1, :, None], float("-inf")), dim=1)
+            att[r0:r1] = a
+            msg[r0:r1] = ((a.view(n * k, h) @ hs).view(n, k, c).mul_(vals)).sum(1)
+        ctx.save_for_backward(q, kv_src, kv_rel, src_rows, pair, heads, att)
+        ctx.has_bias, ctx.block_rows, ctx.scale = bias is not None, block_rows, scale
+        return msg
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):  # type: ignore[override]
+        q, kv_src, kv_rel, src_rows, pair, heads, att = ctx.saved_tensors
+        r, c = q.shape
+        _, k, h = att.shape
+        hs = heads.t()
+        d_q = torch.empty_like(q)
+        d_src, d_rel = torch.zeros_like(kv_src), torch.zeros_like(kv_rel)
+        d_bias = q.new_empty(r, k) if ctx.has_bias and ctx.needs_input_grad[3] else None
+        g = g.contiguous()
+        for r0 in range(0, r, ctx.block_rows):
+            r1 = min(r0 + ctx.block_rows, r)
+            n, s0, s1 = r1 - r0, r0 * k, r1 * k
+            gb, qb, a = g[r0:r1, None, :], q[r0:r1, None, :], att[r0:r1]  # [n, 1, C], [n, 1, C], [n, k, h]
+            kv = _gather_pair_rows(kv_src, src_rows, kv_rel, pair, s0, s1)
+            keys, vals = kv[:, :c].view(n, k, c), kv[:, c:].view(n, k, c)
+            d_kv = torch.empty_like(kv)  # gradients of the slots' keys | values, scattered at once
+            d_keys, d_vals = d_kv[:, :c].view(n, k, c), d_kv[:, c:].view(n, k, c)
+            d_att = (vals * gb).view(n, k, h, c // h).sum(-1)
+            torch.mul((a.reshape(n * k, h) @ hs).view(n, k, c), gb, out=d_vals)
+            # softmax backward; masked slots have weight 0, so their logit gradient is 0
+            d_logits = d_att.sub_((a * d_att).sum(1, keepdim=True)).mul_(a)  # [n, k, h]
+            if d_bias is not None:
+                d_bias[r0:r1] = d_logits.sum(-1)
+            dc = (d_logits.view(n * k, h) @ hs).view(n, k, c).mul_(ctx.scale)
+            d_q[r0:r1] = (keys * dc).sum(1)
+            torch.mul(dc, qb, out=d_keys)
+            _scatter_pair_rows(d_kv, d_src, src_rows, d_rel, pair, s0, s1)
+        return d_q, d_src, d_rel, d_bias, None, None, None, None, None
