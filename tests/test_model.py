@@ -937,7 +937,7 @@ def test_blocked_listed_attention_in_the_model_equals_gathered_tensors(history, 
         blocks = [m for m in model.modules() if isinstance(m, PairAttentionBlock)]
         for m in blocks:
             m.blocked = blocked
-            m.bag_rows = 16  # several blocks
+            m.listed_rows = 16  # several blocks
         results.append(_grad_run(model, batch, True))
     (blk, g_blk), (plain, g_plain) = results
     _assert_same_outputs_and_grads(batch, blk, g_blk, plain, g_plain)

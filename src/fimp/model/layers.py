@@ -441,6 +441,14 @@ class CrossAttentionBlock(nn.Module):
         return torch.einsum("rhqk,hdk->rqhd", ctx.reshape(r, h, nq, ck), wv).reshape(r, nq, c) + bias[c:]
 
 
+#: floats of one block's gathered keys and values in :func:`listed_attention` (rows x k x 2C): about
+#: the 1 MB L2 cache of the dev CPU. Measured on its 1-thread AMD EPYC (forward + backward of the
+#: future interaction's attention on SUMO demo batches, 6 000 rows, k = 10, median of 15 paired
+#: runs against the gathered tensors): at C = 64 blocks of 128 / 256 / 512 / 1 024 / 2 048 rows
+#: gave 1.31x / 1.56x / 1.43x / 1.19x / 1.02x, at C = 32 0.87x / 1.07x / 1.10x / 1.00x / 0.93x
+LISTED_BLOCK_FLOATS = 5 << 16
+
+
 class PairAttentionBlock(nn.Module):
     """Agent-agent message passing with pair-dependent keys (Eqs. 9-10 and 13).
 
@@ -464,6 +472,7 @@ class PairAttentionBlock(nn.Module):
         self.fast = False
         self.bag_rows = 1024  # rows per block of _listed_bags (temporaries ~5 MB at C = 128, k = 10)
         self.blocked = True  # under autograd: listed_attention (False: the plain gathered tensors)
+        self.listed_rows: int | None = None  # rows per block of listed_attention (None: LISTED_BLOCK_FLOATS)
         self.norm_q = nn.LayerNorm(dim)
         self.q = nn.Linear(dim, dim)
         self.src = MLP(dim, dim)
@@ -599,7 +608,8 @@ class PairAttentionBlock(nn.Module):
         elif not torch.is_grad_enabled() and not torch.jit.is_tracing():
             msg = self._listed_bags(q, kv_src, F.linear(rel_h, *self._rel_kv()), partners)
         elif self.blocked and not torch.jit.is_tracing():
-            msg = listed_attention(q, kv_src, F.linear(rel_h, *self._rel_kv()), partners, heads, self.bag_rows)
+            rows = self.listed_rows or max(1, LISTED_BLOCK_FLOATS // (k * 2 * c))
+            msg = listed_attention(q, kv_src, F.linear(rel_h, *self._rel_kv()), partners, heads, rows)
         else:
             kv_rel = F.linear(rel_h, *self._rel_kv())  # [P, 2C]
             # keys and values gathered separately from the small [R, C] / [P, C] tables: no
