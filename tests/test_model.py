@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from fimp.data.features import Batch, collate, scene_to_features
 from fimp.data.synthetic import make_synthetic_scene
@@ -917,6 +918,34 @@ def test_blocked_listed_attention_equals_gathered_and_passes_gradcheck(shared, b
         return listed_attention(xs[0], xs[1], xs[2], lst, heads, 7)
 
     assert torch.autograd.gradcheck(fn, inputs)
+
+
+@pytest.mark.parametrize("steps", [1, 5])
+def test_blocked_short_attention_equals_sdpa_and_passes_gradcheck(steps, monkeypatch):
+    """The blocked zone attention (hand-written backward, products rebuilt per block) equals
+    PyTorch's scaled dot-product attention over the split heads, outputs and gradients, over
+    blocks of 3 rows and a remainder, and passes a float64 gradcheck."""
+    from fimp.model import layers
+
+    rows, c, heads = 11, 16, 4
+    monkeypatch.setattr(layers, "SHORT_BLOCK_FLOATS", 3 * steps * steps * c)  # blocks of 3 rows
+    g = torch.Generator().manual_seed(3)
+    qkv = torch.randn(rows, steps, 3 * c, generator=g, dtype=torch.float64, requires_grad=True)
+
+    def reference(x):
+        q, k, v = (t.reshape(rows, steps, heads, -1).transpose(1, 2) for t in x.split(c, -1))
+        return F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(rows, steps, c)
+
+    out, ref = layers.short_attention(qkv, heads), reference(qkv)
+    assert out.shape == (rows, steps, c)
+    assert float((out - ref).detach().abs().max()) < 1e-12
+    weight = torch.randn(out.shape, generator=g, dtype=torch.float64)
+    (grad,) = torch.autograd.grad((out * weight).sum(), qkv)
+    (grad_ref,) = torch.autograd.grad((ref * weight).sum(), qkv)
+    assert float((grad - grad_ref).abs().max()) < 1e-10
+    assert float(grad[..., :c].abs().max()) > 0 or steps == 1  # one step: the query gets no gradient
+    assert float(grad[..., 2 * c:].abs().max()) > 0
+    assert torch.autograd.gradcheck(lambda x: layers.short_attention(x, heads), (qkv,))
 
 
 @pytest.mark.parametrize("history", [False, True])

@@ -136,6 +136,14 @@ def _head_indicator(dim: int, heads: int, like: torch.Tensor) -> torch.Tensor:
     return torch.eye(heads, dtype=like.dtype, device=like.device).repeat_interleave(d, dim=0)
 
 
+def _head_sums(prod: torch.Tensor, ones: torch.Tensor) -> torch.Tensor:
+    """Per-head sums of channel products ``prod`` [..., C] (heads of d = C / heads consecutive
+    channels) as one matrix-vector product with ``ones`` [d, 1]: [numel / d, 1]. The same sums
+    as ``prod.view(..., heads, d).sum(-1)``, about twice as fast on CPU for d = 8 (a reduction
+    over a contiguous inner dimension of 8 is slow; measured 117 -> 58 us on [256, 10, 64])."""
+    return prod.reshape(-1, ones.shape[0]) @ ones
+
+
 def _split_heads(x: torch.Tensor, heads: int) -> torch.Tensor:
     """[..., S, C] -> [..., heads, S, C / heads]."""
     *lead, s, c = x.shape
@@ -170,20 +178,78 @@ def _bmm_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_mask: 
     return torch.bmm(torch.softmax(logits, dim=-1), v.reshape(r * h, sk, d)).view(r, h, sq, d)
 
 
-def _short_attention(qkv: torch.Tensor, heads: int) -> torch.Tensor:
-    """Unmasked multi-head attention over short sequences from a fused projection [R, S, 3C].
+#: floats of one block's [rows, S, S, C] products in :func:`short_attention` (about the 1 MB L2 cache
+#: of the dev CPU, as :data:`LISTED_BLOCK_FLOATS`)
+SHORT_BLOCK_FLOATS = 1 << 18
 
-    Fast path under autograd (the Z zones): all (i, j) channel products in one [R, S, S, C]
-    tensor, summed per head with a 0/1 [C, heads] matrix, so no head split / merge copies and no
-    tiny batched matmuls (both slow on CPU for S = 5). Returns [R, S, C], heads merged.
+
+def short_attention(qkv: torch.Tensor, heads: int) -> torch.Tensor:
+    """Unmasked multi-head attention over short sequences (the Z zones) from a fused projection.
+
+    qkv [R, S, 3C]; returns [R, S, C], heads merged. Fast path under autograd: all (i, j)
+    channel products of a block of rows in one [rows, S, S, C] tensor, summed per head
+    (:func:`_head_sums`), so no head split / merge copies and no tiny batched matmuls (both
+    slow on CPU for S = 5); and one function with a hand-written backward: forward and
+    backward run over blocks of rows whose [rows, S, S, C] channel products (about :data:`SHORT_BLOCK_FLOATS` floats) stay in
+    cache; only the attention weights [R, S, S, heads] are kept for the backward, which rebuilds
+    the products per block. Outside the blocks nothing of size [R, S, S, C] exists (on a
+    1-thread CPU those memory-bound passes were about a third of a temporal-attention layer).
+    Not twice differentiable.
     """
-    r, s, c3 = qkv.shape
-    c = c3 // 3
-    q, k, v = qkv.split(c, dim=-1)
-    ind = _head_indicator(c, heads, qkv)
-    logits = ((q[:, :, None, :] * k[:, None, :, :]).reshape(-1, c) @ ind).view(r, s, s, heads)
-    att = torch.softmax(logits * (1.0 / math.sqrt(c // heads)), dim=2)  # over the keys j
-    return ((att.reshape(-1, heads) @ ind.t()).view(r, s, s, c) * v[:, None, :, :]).sum(2)
+    return _ShortAttention.apply(qkv, heads)
+
+
+class _ShortAttention(torch.autograd.Function):
+    """Blocked short attention with a recomputing backward (:func:`short_attention`)."""
+
+    @staticmethod
+    def forward(ctx, qkv, heads):  # type: ignore[override]
+        r, s, c3 = qkv.shape
+        c = c3 // 3
+        d = c // heads
+        scale = 1.0 / math.sqrt(d)
+        hs, ones = _head_indicator(c, heads, qkv).t(), qkv.new_ones(d, 1)
+        qkv = qkv.contiguous()
+        att = qkv.new_empty(r, s, s, heads)
+        out = qkv.new_empty(r, s, c)
+        block = max(1, SHORT_BLOCK_FLOATS // (s * s * c))
+        for r0 in range(0, r, block):
+            r1 = min(r0 + block, r)
+            n = r1 - r0
+            q, k, v = qkv[r0:r1].split(c, dim=-1)  # [n, S, C] each
+            logits = _head_sums(q[:, :, None, :] * k[:, None, :, :], ones).view(n, s, s, heads).mul_(scale)
+            a = torch.softmax(logits, dim=2)  # [n, S_q, S_k, heads], over the keys
+            att[r0:r1] = a
+            out[r0:r1] = (a.view(-1, heads) @ hs).view(n, s, s, c).mul_(v[:, None, :, :]).sum(2)
+        ctx.save_for_backward(qkv, att)
+        ctx.scale = scale
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):  # type: ignore[override]
+        qkv, att = ctx.saved_tensors
+        r, s, c3 = qkv.shape
+        c = c3 // 3
+        heads = att.shape[-1]
+        hs, ones = _head_indicator(c, heads, qkv).t(), qkv.new_ones(c // heads, 1)
+        g = g.contiguous()
+        d_qkv = torch.empty_like(qkv)
+        block = max(1, SHORT_BLOCK_FLOATS // (s * s * c))
+        for r0 in range(0, r, block):
+            r1 = min(r0 + block, r)
+            n = r1 - r0
+            q, k, v = qkv[r0:r1].split(c, dim=-1)
+            d_q, d_k, d_v = d_qkv[r0:r1].split(c, dim=-1)
+            gb, a = g[r0:r1], att[r0:r1]
+            d_att = _head_sums(gb[:, :, None, :] * v[:, None, :, :], ones).view(n, s, s, heads)  # [n, i, j, h]
+            d_v.copy_((a.view(-1, heads) @ hs).view(n, s, s, c).mul_(gb[:, :, None, :]).sum(1))
+            # softmax backward over the keys j, then the logits' scale
+            d_dot = d_att.sub_((a * d_att).sum(2, keepdim=True)).mul_(a).mul_(ctx.scale)
+            d_dot = (d_dot.view(-1, heads) @ hs).view(n, s, s, c)
+            d_q.copy_((d_dot * k[:, None, :, :]).sum(2))
+            d_k.copy_(d_dot.mul_(q[:, :, None, :]).sum(1))
+        return d_qkv, None
 
 
 #: longest unmasked sequence for :func:`_short_attention_nograd` (measured on the 1-thread dev CPU
@@ -192,7 +258,7 @@ SHORT_ATTENTION_MAX = 6
 
 
 def _short_attention_nograd(qkv: torch.Tensor, heads: int) -> torch.Tensor:
-    """:func:`_short_attention` without autograd: the per-head sums as a sum over a [.., heads, d] view.
+    """:func:`short_attention` without autograd: the per-head sums as a sum over a [.., heads, d] view.
 
     Unmasked multi-head attention over short sequences from a fused projection [R, S, 3C], no
     head split / merge copy; the [R, S, S, C] products are built for blocks of rows that keep
@@ -239,7 +305,7 @@ class SelfAttentionBlock(nn.Module):
     (broadcastable to [R, S, C]) is added to the layer input, in every layer. Every sequence
     must keep at least one attendable key (the motion encoder's token always is).
 
-    Fast path (``fast``): unmasked attention under autograd uses :func:`_short_attention` (its
+    Fast path (``fast``): unmasked attention under autograd uses :func:`short_attention` (its
     backward is faster on CPU than the fused kernel's for the Z zones), without autograd over at
     most :data:`SHORT_ATTENTION_MAX` steps :func:`_short_attention_nograd`, masked attention under
     autograd :func:`_bmm_attention`, else one contiguous q/k/v copy for the fused kernel; same
@@ -286,7 +352,7 @@ class SelfAttentionBlock(nn.Module):
         rows = x.reshape(r * n, c)
         qkv = self.qkv(self.norm1(rows)).view(r, n, 3 * c)
         if key_mask is None:
-            o = _short_attention(qkv, h)
+            o = short_attention(qkv, h)
         else:
             qkv = qkv.view(r, n, 3, h, c // h).permute(2, 0, 3, 1, 4).contiguous()
             o = _merge_heads(_bmm_attention(*qkv.unbind(0), key_mask))
@@ -820,6 +886,7 @@ class _ListedAttention(torch.autograd.Function):
         h = heads.shape[1]
         scale = 1.0 / math.sqrt(c // h)
         hs = heads.t()
+        ones = q.new_ones(c // h, 1)
         kv_src, kv_rel = kv_src.contiguous(), kv_rel.contiguous()
         att = q.new_empty(r, k, h)
         msg = q.new_empty(r, c)
@@ -829,7 +896,7 @@ class _ListedAttention(torch.autograd.Function):
             # keys and values of the block's slots in one gather per table: [n * k, 2C]
             kv = _gather_pair_rows(kv_src, src_rows, kv_rel, pair, s0, s1)
             keys, vals = kv[:, :c].view(n, k, c), kv[:, c:].view(n, k, c)
-            logits = (keys * q[r0:r1, None, :]).view(n, k, h, c // h).sum(-1).mul_(scale)
+            logits = _head_sums(keys * q[r0:r1, None, :], ones).view(n, k, h).mul_(scale)
             if bias is not None:
                 logits.add_(bias[r0:r1, :, None])
             a = torch.softmax(logits.masked_fill_(~keep[r0:r1, :, None], float("-inf")), dim=1)
@@ -846,6 +913,7 @@ class _ListedAttention(torch.autograd.Function):
         r, c = q.shape
         _, k, h = att.shape
         hs = heads.t()
+        ones = q.new_ones(c // h, 1)
         d_q = torch.empty_like(q)
         d_src, d_rel = torch.zeros_like(kv_src), torch.zeros_like(kv_rel)
         d_bias = q.new_empty(r, k) if ctx.has_bias and ctx.needs_input_grad[3] else None
@@ -858,7 +926,7 @@ class _ListedAttention(torch.autograd.Function):
             keys, vals = kv[:, :c].view(n, k, c), kv[:, c:].view(n, k, c)
             d_kv = torch.empty_like(kv)  # gradients of the slots' keys | values, scattered at once
             d_keys, d_vals = d_kv[:, :c].view(n, k, c), d_kv[:, c:].view(n, k, c)
-            d_att = (vals * gb).view(n, k, h, c // h).sum(-1)
+            d_att = _head_sums(vals * gb, ones).view(n, k, h)
             torch.mul((a.reshape(n * k, h) @ hs).view(n, k, c), gb, out=d_vals)
             # softmax backward; masked slots have weight 0, so their logit gradient is 0
             d_logits = d_att.sub_((a * d_att).sum(1, keepdim=True)).mul_(a)  # [n, k, h]
