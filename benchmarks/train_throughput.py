@@ -1,5 +1,8 @@
 """CPU training throughput of FIMP: forward + backward + AdamW step, this code vs a baseline.
 
+The optimizer is the one each code's ``fimp train`` builds (AdamW over its parameter groups, lr
+5e-4, weight decay 1e-4; this code's is the fused AdamW, ``fimp.train.module.make_optimizer``).
+
 Measures ms per step, scenes/s and agents/s at C = 32 and C = 64 on two kinds of batches:
 
 * ``sim``: random batches of 16 scenes of a SUMO cache (``fimp data sim --preset demo``;
@@ -119,7 +122,14 @@ class _Trainer:
             from torch.nn.parallel import DistributedDataParallel
 
             self.net = DistributedDataParallel(model)  # Lightning's "ddp" defaults (every parameter gets a gradient)
-        self.opt = torch.optim.AdamW(model.parameters(), lr=5e-4, weight_decay=1e-4)
+        try:  # the optimizer `fimp train` builds (this code: fused AdamW over the parameter groups)
+            from fimp.train.module import make_optimizer
+
+            self.opt = make_optimizer(model, 5e-4, 1e-4)
+        except ImportError:  # the baseline's code: its `fimp train` ran AdamW over the same groups, per tensor
+            from fimp.train.module import param_groups
+
+            self.opt = torch.optim.AdamW(param_groups(model, 1e-4), lr=5e-4)
 
     def step(self, step: int) -> tuple[float, float]:
         """One training step on batch ``step`` (mod the batches): wall ms (of the group) and CPU ms

@@ -232,6 +232,33 @@ def test_param_groups_decay_and_no_decay():
                 assert id(p) not in no_decay_ids
 
 
+
+def test_make_optimizer_is_fused_adamw_over_the_groups_with_the_plain_update():
+    """`fimp train`'s optimizer: AdamW over param_groups, fused on CPU, and three steps of it move
+    every parameter as the per-tensor AdamW does (same lr, betas, decay groups)."""
+    from fimp.model import FIMP, FIMPConfig
+    from fimp.train.module import make_optimizer, param_groups
+
+    torch.manual_seed(0)
+    models = [FIMP(FIMPConfig.preset("small", hidden=16, heads=2)) for _ in range(2)]
+    models[1].load_state_dict(models[0].state_dict())
+    fused = make_optimizer(models[0], 1e-2, 0.1, (0.8, 0.99))
+    plain = torch.optim.AdamW(param_groups(models[1], 0.1), lr=1e-2, betas=(0.8, 0.99))
+    assert all(g["fused"] for g in fused.param_groups)
+    assert [g["weight_decay"] for g in fused.param_groups] == [0.1, 0.0]
+    start = [p.detach().clone() for p in models[0].parameters()]
+    for step in range(3):
+        torch.manual_seed(step)
+        grads = [torch.randn_like(p) for p in models[0].parameters()]
+        for model, opt in zip(models, (fused, plain), strict=True):
+            for p, g in zip(model.parameters(), grads, strict=True):
+                p.grad = g.clone()
+            opt.step()
+    for a, b, a0 in zip(models[0].parameters(), models[1].parameters(), start, strict=True):
+        assert torch.allclose(a, b, atol=1e-6, rtol=1e-5)
+        assert float((a - a0).abs().max()) > 1e-2  # three steps of lr 1e-2 moved every tensor
+
+
 # ---------------------------------------------------------------- training runs
 def test_train_writes_checkpoints_and_logs(tmp_path, caches):
     from fimp.predict import load_checkpoint

@@ -37,6 +37,7 @@ __all__ = [
     "NonFiniteLossError",
     "FimpLightningModule",
     "build_model",
+    "make_optimizer",
     "param_groups",
     "predictions_world",
 ]
@@ -96,6 +97,21 @@ def param_groups(model: nn.Module, weight_decay: float) -> list[dict]:
                 no_decay.append(p)
     groups = [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
     return [g for g in groups if g["params"]]
+
+
+def make_optimizer(
+    model: nn.Module, lr: float, weight_decay: float, betas: tuple[float, float] = (0.9, 0.999)
+) -> torch.optim.AdamW:
+    """AdamW over :func:`param_groups` as ``fimp train`` runs it.
+
+    The fused implementation (one kernel over all tensors, the same update) wherever every
+    parameter lives on the CPU or a CUDA device: on a 1-thread CPU the per-tensor loop over the
+    338 parameters of the C = 64 model took ~18 ms per step, the fused step ~3.5 ms.
+    """
+    groups = param_groups(model, weight_decay)
+    params = [p for g in groups for p in g["params"]]
+    fused = bool(params) and all(p.device.type in ("cpu", "cuda") and p.is_floating_point() for p in params)
+    return torch.optim.AdamW(groups, lr=lr, betas=betas, fused=fused or None)
 
 
 def agent_to_world_points(batch: Batch, local: torch.Tensor) -> torch.Tensor:
@@ -278,9 +294,7 @@ class FimpLightningModule(L.LightningModule):
     # ---- optimisation --------------------------------------------------------------------
     def configure_optimizers(self) -> dict:
         o = self.optim_cfg
-        opt = torch.optim.AdamW(
-            param_groups(self.model, float(o["weight_decay"])), lr=float(o["lr"]), betas=tuple(float(b) for b in o["betas"])
-        )
+        opt = make_optimizer(self.model, float(o["lr"]), float(o["weight_decay"]), tuple(float(b) for b in o["betas"]))
         total = max(1, int(self.trainer.estimated_stepping_batches))
         warm = int(o.get("warmup_steps") or 0)
         floor = float(o["eta_min"]) / float(o["lr"]) if float(o["lr"]) > 0 else 0.0
