@@ -172,9 +172,7 @@ class FutureDecoder(nn.Module):
         fz = zone_gru(self.gru1, fm_rows[:, None], h0, z, self.fast)  # F^{m,z} [A*M, Z, C]
         matches = None
         if hasattr(self, "agent"):
-            # every (m, z) group interacts separately: dense scenes [B, M*Z, N, C]
-            fd = to_dense(fz.reshape(a, m * z, c), am).transpose(1, 2).contiguous()
-            matches = self.matching(fd, batch)
+            matches = self.matching(fz.reshape(a, m * z, c), batch)
             if self.fast and matches.index is not None and self._listed(a, matches.index.shape[-1], am.shape):
                 # the same interaction over the k listed partners of every (agent, group) row: no
                 # padded slot and no [N, N] logits (whose backward copies dominate a CPU training step)
@@ -184,6 +182,8 @@ class FutureDecoder(nn.Module):
                     rows = layer(rows, pair_pose, partners=partners)
                 fz = rows.reshape(a * m, z, c)
             else:
+                # every (m, z) group interacts separately: dense scenes [B, M*Z, N, C]
+                fd = to_dense(fz.reshape(a, m * z, c), am).transpose(1, 2).contiguous()
                 for layer in self.agent:
                     fd = layer(fd, pair_pose, matches.mask, matches.bias)
                 fz = fd.transpose(1, 2)[am].reshape(a * m, z, c)

@@ -22,6 +22,7 @@ from torch import nn
 from fimp.data.features import Batch
 from fimp.data.geometry import agent_neighbours, agent_pairs, relative_poses
 from fimp.model.config import FIMPConfig
+from fimp.model.history import to_dense
 from fimp.model.layers import MLP, PartnerList
 
 __all__ = ["Matches", "FutureMatching", "candidate_mask", "pairwise_affinity", "select_topk", "partner_list"]
@@ -106,7 +107,8 @@ class FutureMatching(nn.Module):
                 self.log_scale = nn.Parameter(torch.tensor(-0.5 * math.log(c)))
 
     def forward(self, fz: torch.Tensor, batch: Batch) -> Matches:
-        """Args: fz dense zone features [B, G, N, C]. Returns the :class:`Matches`."""
+        """Args: fz zone features of the real agents [A, G, C] (``agent_mask`` order). Returns the
+        :class:`Matches` of the dense [B, N] scenes."""
         am = batch.agent_mask
         if self.strategy == "radius":
             return Matches(agent_neighbours(batch.pos, am, self.radius)[:, None])
@@ -126,7 +128,9 @@ class FutureMatching(nn.Module):
         rows = torch.arange(am.shape[0], device=am.device)
         p_a, th_a = p[rows, ref], th[rows, ref]  # [B, N, 2], [B, N]
         pose = torch.cat([p_a, torch.cos(th_a)[..., None], torch.sin(th_a)[..., None]], -1)
-        fa = self.feat(fz) + self.pose(pose)[:, None]  # [B, G, N, C] (padded rows are never candidates)
+        # MLP(F_i) on the real agents' rows only; padded slots (never candidates, and never
+        # choosing any) hold just the pose term
+        fa = to_dense(self.feat(fz), am).transpose(1, 2) + self.pose(pose)[:, None]  # [B, G, N, C]
         aff = pairwise_affinity(fa)
         mask, idx = select_topk(aff, allowed, k)
         scale = self.log_scale.exp() if hasattr(self, "log_scale") else None
