@@ -281,6 +281,15 @@ def _short_attention_nograd(qkv: torch.Tensor, heads: int) -> torch.Tensor:
     return out[0] if len(out) == 1 else torch.cat(out)
 
 
+def _keep_rows(has: torch.Tensor, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``torch.where(has, y, x)``: rows without keys keep their input. On CPU, where every row has
+    keys, ``y`` itself (no pass over the rows, and no two masked gradients in the backward); the
+    check would cost a device sync elsewhere, and a trace keeps the ``where``."""
+    if has.device.type == "cpu" and not torch.jit.is_tracing() and bool(has.all()):
+        return y
+    return torch.where(has, y, x)
+
+
 def _folded(owner: nn.Module, name: str, params: tuple[torch.Tensor, ...], make):
     """``make()``, the weights folded from ``params``, cached on ``owner`` while no gradient is
     recorded (inference calls fold the same weights every time). The cache is keyed by each
@@ -479,7 +488,7 @@ class CrossAttentionBlock(nn.Module):
         o = (outs[0] if len(outs) == 1 else torch.cat(outs)).index_select(0, chunks.inv)
         y = x + self.drop(_on_rows(self.out, o))
         y = y + self.drop(self.ffn(self.norm2(y)))
-        return torch.where(chunks.has[:, None, None], y, x)
+        return _keep_rows(chunks.has[:, None, None], y, x)
 
     def _absorbed(self, q: torch.Tensor, keys: torch.Tensor, mask: torch.Tensor, key_proj: nn.Linear | None) -> torch.Tensor:
         """Fast path: the same attention with the K/V projections absorbed into the queries.
@@ -693,7 +702,7 @@ class PairAttentionBlock(nn.Module):
             msg = ((att.view(r * k, h) @ heads.t()).view(r, k, c) * vals).sum(1)  # each channel weighted by its head
         y = x + self.drop(self.out(msg))
         y = y + self.drop(self.ffn(self.norm2(y)))
-        return torch.where(partners.has[:, None], y, x)
+        return _keep_rows(partners.has[:, None], y, x)
 
     def _listed_bags(
         self, q: torch.Tensor, kv_src: torch.Tensor, kv_rel: torch.Tensor, partners: PartnerList
