@@ -295,6 +295,22 @@ def test_step_budget_ends_training_and_the_schedule(tmp_path, caches):
     assert ckpt["optimizer_states"][0]["param_groups"][0]["lr"] == pytest.approx(1e-5, rel=1e-3)
 
 
+@pytest.mark.parametrize("precision", ["32", "bf16-mixed"])
+def test_fused_adamw_in_full_precision_and_clipping_under_mixed_precision(tmp_path, caches, precision):
+    """fimp train steps the fused AdamW in full precision on CPU; under mixed precision with gradient
+    clipping (which Lightning refuses for an optimizer that unscales itself) the unfused one. bf16
+    autocast trains and validates (the GRU loops keep one dtype for the state and the projections)."""
+    from fimp.predict import load_checkpoint
+    from fimp.train.runner import fit
+
+    cfg = tiny_config(*caches, tmp_path / "run", "trainer.max_epochs=1", f"trainer.precision={precision}",
+                      "optim.grad_clip=1.0")
+    summary = fit(cfg)
+    assert summary["global_step"] == 3 and math.isfinite(summary["best_val_minFDE_6"])
+    groups = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.ckpt")["optimizer_states"][0]["param_groups"]
+    assert all(bool(g["fused"]) == (precision == "32") for g in groups)
+
+
 def test_same_seed_same_metrics(tmp_path, caches):
     from fimp.train.runner import fit
 

@@ -46,7 +46,7 @@ def _zone_gru_loop(gru: nn.GRU, inputs: torch.Tensor, h0: torch.Tensor, repeat: 
         return _zone_gru_loop_nograd(gru, inputs, h0, repeat)
     gi = F.linear(inputs, gru.weight_ih_l0, gru.bias_ih_l0)  # [R, S, 3C]
     w_hh, b_hh = gru.weight_hh_l0, gru.bias_hh_l0
-    h = h0
+    h = h0.to(gi.dtype)  # under autocast the projections are bf16 / fp16: one dtype for the state
     out = []
     c = h0.shape[-1]
     for s in range(inputs.shape[1]):
@@ -83,7 +83,7 @@ def _zone_gru_loop_nograd(gru: nn.GRU, inputs: torch.Tensor, h0: torch.Tensor, r
     gi = F.linear(inputs, w_ih, b_ih)  # [R, S, 3C], n part doubled
     base = torch.cat([gi[..., :2 * c] + b_hh[:2 * c], b_hh[2 * c:].expand(*gi.shape[:-1], c)], -1)
     minus_one, two = inputs.new_full((), -1.0), inputs.new_full((), 2.0)
-    h = h0
+    h = h0.to(gi.dtype)  # under autocast (mixed-precision validation) the projections are bf16 / fp16
     out = []
     for s in range(inputs.shape[1]):
         const, i_n = base[:, s], gi[:, s, 2 * c:]

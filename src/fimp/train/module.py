@@ -100,17 +100,22 @@ def param_groups(model: nn.Module, weight_decay: float) -> list[dict]:
 
 
 def make_optimizer(
-    model: nn.Module, lr: float, weight_decay: float, betas: tuple[float, float] = (0.9, 0.999)
+    model: nn.Module, lr: float, weight_decay: float, betas: tuple[float, float] = (0.9, 0.999),
+    fused: bool | None = None,
 ) -> torch.optim.AdamW:
     """AdamW over :func:`param_groups` as ``fimp train`` runs it.
 
-    The fused implementation (one kernel over all tensors, the same update) wherever every
-    parameter lives on the CPU or a CUDA device: on a 1-thread CPU the per-tensor loop over the
-    338 parameters of the C = 64 model took ~18 ms per step, the fused step ~3.5 ms.
+    ``fused`` None: the fused implementation (one kernel over all tensors, the same update)
+    where every parameter lives on the CPU (on a 1-thread CPU the per-tensor loop over the 338
+    parameters of the C = 64 model took ~18 ms per step, the fused step ~3.5 ms); elsewhere
+    PyTorch's default (on CUDA the multi-tensor one). ``fused=False`` forces the unfused one:
+    Lightning refuses to clip gradients under mixed precision for an optimizer that unscales
+    gradients itself, as the fused one does.
     """
     groups = param_groups(model, weight_decay)
-    params = [p for g in groups for p in g["params"]]
-    fused = bool(params) and all(p.device.type in ("cpu", "cuda") and p.is_floating_point() for p in params)
+    if fused is None:
+        params = [p for g in groups for p in g["params"]]
+        fused = bool(params) and all(p.device.type == "cpu" and p.is_floating_point() for p in params)
     return torch.optim.AdamW(groups, lr=lr, betas=betas, fused=fused or None)
 
 
@@ -294,7 +299,11 @@ class FimpLightningModule(L.LightningModule):
     # ---- optimisation --------------------------------------------------------------------
     def configure_optimizers(self) -> dict:
         o = self.optim_cfg
-        opt = make_optimizer(self.model, float(o["lr"]), float(o["weight_decay"]), tuple(float(b) for b in o["betas"]))
+        # mixed precision: the unfused AdamW (Lightning clips gradients only for optimizers that
+        # leave unscaling to its plugin)
+        mixed = "mixed" in str(getattr(self.trainer, "precision", ""))
+        opt = make_optimizer(self.model, float(o["lr"]), float(o["weight_decay"]), tuple(float(b) for b in o["betas"]),
+                             fused=False if mixed else None)
         total = max(1, int(self.trainer.estimated_stepping_batches))
         warm = int(o.get("warmup_steps") or 0)
         floor = float(o["eta_min"]) / float(o["lr"]) if float(o["lr"]) > 0 else 0.0
