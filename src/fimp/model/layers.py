@@ -190,8 +190,8 @@ def short_attention(qkv: torch.Tensor, heads: int) -> torch.Tensor:
     channel products of a block of rows in one [rows, S, S, C] tensor, summed per head
     (:func:`_head_sums`), so no head split / merge copies and no tiny batched matmuls (both
     slow on CPU for S = 5); and one function with a hand-written backward: forward and
-    backward run over blocks of rows whose [rows, S, S, C] channel products (about :data:`SHORT_BLOCK_FLOATS` floats) stay in
-    cache; only the attention weights [R, S, S, heads] are kept for the backward, which rebuilds
+    backward run over blocks of rows whose [rows, S, S, C] channel products (about
+    :data:`SHORT_BLOCK_FLOATS` floats) stay in cache; only the attention weights [R, S, S, heads] are kept for the backward, which rebuilds
     the products per block. Outside the blocks nothing of size [R, S, S, C] exists (on a
     1-thread CPU those memory-bound passes were about a third of a temporal-attention layer).
     Not twice differentiable.
@@ -547,7 +547,7 @@ class PairAttentionBlock(nn.Module):
         self.fast = False
         self.bag_rows = 1024  # rows per block of _listed_bags (temporaries ~5 MB at C = 128, k = 10)
         self.blocked = True  # under autograd: listed_attention (False: the plain gathered tensors)
-        self.listed_rows: int | None = None  # rows per block of listed_attention (None: LISTED_BLOCK_FLOATS)
+        self.listed_rows: int | None = None  # rows per block of listed_attention (None: its default)
         self.norm_q = nn.LayerNorm(dim)
         self.q = nn.Linear(dim, dim)
         self.src = MLP(dim, dim)
@@ -683,8 +683,7 @@ class PairAttentionBlock(nn.Module):
         elif not torch.is_grad_enabled() and not torch.jit.is_tracing():
             msg = self._listed_bags(q, kv_src, F.linear(rel_h, *self._rel_kv()), partners)
         elif self.blocked and not torch.jit.is_tracing():
-            rows = self.listed_rows or max(1, LISTED_BLOCK_FLOATS // (k * 2 * c))
-            msg = listed_attention(q, kv_src, F.linear(rel_h, *self._rel_kv()), partners, heads, rows)
+            msg = listed_attention(q, kv_src, F.linear(rel_h, *self._rel_kv()), partners, heads, self.listed_rows)
         else:
             kv_rel = F.linear(rel_h, *self._rel_kv())  # [P, 2C]
             # keys and values gathered separately from the small [R, C] / [P, C] tables: no
@@ -847,7 +846,7 @@ class PartnerList:
 
 def listed_attention(
     q: torch.Tensor, kv_src: torch.Tensor, kv_rel: torch.Tensor, partners: PartnerList, heads: torch.Tensor,
-    block_rows: int = 1024,
+    block_rows: int | None = None,
 ) -> torch.Tensor:
     """Attention message [R, C] of every row over its k listed partners, in blocks of rows.
 
@@ -856,13 +855,16 @@ def listed_attention(
     term of partner j plus per-pair term of (i, j); ``ks, vs = kv_src.split(C)``); logits per head ``q_h . k_h / sqrt(d)``
     (+ ``partners.bias``), softmax over the ``keep`` slots, message ``sum_s a_s v_s``. The same
     function as the gathered-tensor branch of :meth:`PairAttentionBlock.forward_listed`, with a
-    hand-written backward: forward and backward run over blocks of ``block_rows`` rows whose
-    gathered keys and values (a few MB) stay in cache and are rebuilt in the backward instead of
+    hand-written backward: forward and backward run over blocks of ``block_rows`` rows (None:
+    :data:`LISTED_BLOCK_FLOATS` floats of keys and values, about 1 MB) whose gathered keys and
+    values stay in cache and are rebuilt in the backward instead of
     being stored, so no [R * k, C] tensor of keys, values, products or their gradients ever
     exists (on a 1-thread CPU those memory-bound passes were most of the training step's future
     agent-agent interaction). Only the attention weights [R, k, heads] are kept for the backward.
     Not twice differentiable. ``heads`` is the [C, heads] 0/1 channel-to-head matrix.
     """
+    if block_rows is None:
+        block_rows = max(1, LISTED_BLOCK_FLOATS // (partners.keep.shape[1] * kv_src.shape[1]))
     return _ListedAttention.apply(
         q, kv_src, kv_rel, partners.bias, partners.src_rows, partners.pair_of, partners.keep, heads, int(block_rows)
     )
