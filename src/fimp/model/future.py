@@ -49,8 +49,9 @@ def _zone_gru_loop(gru: nn.GRU, inputs: torch.Tensor, h0: torch.Tensor, repeat: 
     h = h0.to(gi.dtype)  # under autocast the projections are bf16 / fp16: one dtype for the state
     out = []
     c = h0.shape[-1]
-    for s in range(inputs.shape[1]):
-        i_rz, i_n = gi[:, s].split([2 * c, c], -1)
+    # one unbind, not a select per zone: each select's backward zero-fills a whole [R, S, 3C] gradient
+    for zone in gi.unbind(1):
+        i_rz, i_n = zone.split([2 * c, c], -1)
         for _ in range(repeat):
             h_rz, h_n = F.linear(h, w_hh, b_hh).split([2 * c, c], -1)
             r, z = torch.sigmoid(i_rz + h_rz).chunk(2, -1)  # r and z gates in one op each
