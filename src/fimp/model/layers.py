@@ -222,7 +222,7 @@ class _ShortAttention(torch.autograd.Function):
             att[r0:r1] = a
             out[r0:r1] = (a.view(-1, heads) @ hs).view(n, s, s, c).mul_(v[:, None, :, :]).sum(2)
         ctx.save_for_backward(qkv, att)
-        ctx.scale = scale
+        ctx.scale, ctx.block = scale, block
         return out
 
     @staticmethod
@@ -235,7 +235,7 @@ class _ShortAttention(torch.autograd.Function):
         hs, ones = _head_indicator(c, heads, qkv).t(), qkv.new_ones(c // heads, 1)
         g = g.contiguous()
         d_qkv = torch.empty_like(qkv)
-        block = max(1, SHORT_BLOCK_FLOATS // (s * s * c))
+        block = ctx.block
         for r0 in range(0, r, block):
             r1 = min(r0 + block, r)
             n = r1 - r0
@@ -345,11 +345,8 @@ class SelfAttentionBlock(nn.Module):
             qkv = self.qkv(self.norm1(x)).reshape(r, n, 3, h, c // h).permute(2, 0, 3, 1, 4)
             if self.fast:
                 qkv = qkv.contiguous()  # the fused kernel is much slower on strided views
-            if self.fast and key_mask is not None and torch.is_grad_enabled():
-                o = _merge_heads(_bmm_attention(*qkv.unbind(0), key_mask))
-            else:
-                mask = None if key_mask is None else key_mask[:, None, None, :]
-                o = _merge_heads(_attend(qkv[0], qkv[1], qkv[2], mask))
+            mask = None if key_mask is None else key_mask[:, None, None, :]
+            o = _merge_heads(_attend(qkv[0], qkv[1], qkv[2], mask))
         x = x + self.drop(self.out(o))
         return x + self.drop(self.ffn(self.norm2(x)))
 
