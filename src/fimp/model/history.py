@@ -76,9 +76,10 @@ class MotionEncoder(nn.Module):
         """Args: disp [A, T_h, 2] motion vectors, mask [A, T_h], agent_type [A]. Returns H [A, C]."""
         a = disp.shape[0]
         pos = self.pos
-        if a and self.layers and self.layers[0].fast and not torch.is_grad_enabled() and not torch.jit.is_tracing():
+        if a and self.layers and self.layers[0].fast and not torch.jit.is_tracing():
             # a step masked for every agent is never a key, so nothing it computes reaches the
-            # token: drop it (step 0, which has no displacement, always is)
+            # token (nor, under autograd, any gradient): drop it (step 0, which has no
+            # displacement, always is)
             steps = mask.any(0)
             if not bool(steps.all()):
                 keep = steps.nonzero().flatten()
