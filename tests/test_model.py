@@ -565,10 +565,17 @@ def test_masked_self_attention_matmul_path_equals_fused_kernel():
             _close(b, a, atol=1e-5)
 
 
-def test_fast_dropout_uses_exact_probability():
-    """The fast CPU dropout drops with probability p itself (it used p rounded to 1/256: 0.1016)."""
+@pytest.mark.parametrize("kernel", [False, True])
+def test_fast_dropout_uses_exact_probability(kernel, monkeypatch):
+    """The fast CPU dropout drops with probability p itself (it used p rounded to 1/256: 0.1016),
+    by its PyTorch version and by the C kernel ``dropout.c`` (checked to be the path that ran)."""
+    from fimp.model import kernels, layers
     from fimp.model.layers import Dropout
 
+    if kernel and kernels.kernel("dropout") is None:
+        pytest.skip("no C compiler here: dropout runs its PyTorch version")
+    if not kernel:
+        monkeypatch.setattr(layers, "_use_kernel", lambda *args: False)
     torch.manual_seed(5)
     d = Dropout(0.1)
     d.fast = True
@@ -586,6 +593,37 @@ def test_fast_dropout_uses_exact_probability():
     z = Dropout(0.0).train()
     z.fast = True
     assert torch.equal(z(x), x)
+
+
+def test_dropout_kernel_masks_are_seeded_independent_and_differentiated():
+    """The C dropout kernel: torch.manual_seed reproduces its masks, successive calls differ, the
+    two elements drawn from one random word are independent, NaN stays NaN (x * mask, as
+    F.dropout), an odd length is covered, float64 works, and the backward is the same mask."""
+    from fimp.model import kernels
+    from fimp.model.layers import Dropout
+
+    if kernels.kernel("dropout") is None:
+        pytest.skip("no C compiler here: dropout runs its PyTorch version")
+    d = Dropout(0.2).train()
+    d.fast = True
+    x = torch.randn(1_000_001, requires_grad=True)  # odd: the last element has half a word
+    torch.manual_seed(1)
+    y = d(x)
+    assert type(y.grad_fn).__name__ == "_DropoutKernelBackward"
+    torch.manual_seed(1)
+    assert torch.equal(d(x), y)
+    assert not torch.equal(d(x), y)
+    dropped = (y == 0).float()
+    assert abs(float(dropped.mean()) - 0.2) < 2e-3
+    both = float((dropped[0:-1:2] * dropped[1::2]).mean())  # one word's two halves
+    assert abs(both - 0.04) < 1.5e-3  # independent: 0.2 * 0.2 (5 sigma)
+    g = torch.randn_like(y)
+    (gx,) = torch.autograd.grad(y, x, g)
+    assert torch.equal(gx, g * (y != 0) * (2.0**32 / (2**32 - round(0.2 * 2**32))))
+    nan = torch.full((9,), float("nan"))
+    assert bool(torch.isnan(d(nan)).all())
+    y64 = d(torch.ones(1001, dtype=torch.float64))
+    assert y64.dtype == torch.float64 and 0 < int((y64 == 0).sum()) < 1001
 
 
 def _all_grads(model: torch.nn.Module) -> dict[str, torch.Tensor]:
@@ -920,13 +958,143 @@ def test_blocked_listed_attention_equals_gathered_and_passes_gradcheck(shared, b
     assert torch.autograd.gradcheck(fn, inputs)
 
 
-@pytest.mark.parametrize("steps", [1, 5])
-def test_blocked_short_attention_equals_sdpa_and_passes_gradcheck(steps, monkeypatch):
-    """The blocked zone attention (hand-written backward, products rebuilt per block) equals
-    PyTorch's scaled dot-product attention over the split heads, outputs and gradients, over
-    blocks of 3 rows and a remainder, and passes a float64 gradcheck."""
-    from fimp.model import layers
+@pytest.mark.parametrize("shared", [False, True])
+@pytest.mark.parametrize("bias", [False, True])
+def test_listed_attention_kernel_equals_gathered_and_passes_gradcheck(shared, bias):
+    """The compiled C kernel of the listed attention (the default where it builds) equals the
+    gathered-tensor maths in float64 and float32, its gradients pass a float64 gradcheck, and
+    it is the path that ran (a kernel that silently fell back would not be tested here)."""
+    from fimp.model import kernels
+    from fimp.model.layers import _head_indicator, _ListedKernel, listed_attention
 
+    if kernels.listed_kernel() is None:
+        pytest.skip("no C compiler here: the listed attention runs its PyTorch version")
+    q, kv_src, kv_rel, b, lists = _listed_tables(37, 4, 16, shared, bias)
+    heads = _head_indicator(16, 4, q)
+    out = listed_attention(q, kv_src, kv_rel, lists, heads)
+    assert out.grad_fn is not None and type(out.grad_fn).__name__ == _ListedKernel.__name__ + "Backward"
+    ref = _gathered_attention(q, kv_src, kv_rel, lists, heads)
+    assert float((out - ref).detach().abs().max()) < 1e-12
+    weight = torch.randn_like(out)
+    inputs = (q, kv_src, kv_rel) + ((b,) if bias else ())
+    grads = torch.autograd.grad((out * weight).sum(), inputs)
+    grads_ref = torch.autograd.grad((ref * weight).sum(), inputs)
+    for ga, gb in zip(grads, grads_ref, strict=True):
+        assert float((ga - gb).abs().max()) < 1e-10
+    assert float(grads[1].abs().max()) > 0 and float(grads[2].abs().max()) > 0
+
+    def fn(*xs):
+        lst = dataclasses.replace(lists, bias=xs[3] if bias else None)
+        return listed_attention(xs[0], xs[1], xs[2], lst, heads)
+
+    assert torch.autograd.gradcheck(fn, inputs)
+    # float32: the kernel's float variant against the same maths
+    f32 = [t.detach().float().requires_grad_() for t in inputs]
+    lst32 = dataclasses.replace(lists, bias=f32[3] if bias else None)
+    out32 = listed_attention(f32[0], f32[1], f32[2], lst32, heads.float())
+    ref32 = _gathered_attention(f32[0], f32[1], f32[2], lst32, heads.float())
+    assert float((out32 - ref32).detach().abs().max()) < 1e-5
+    g32 = torch.autograd.grad((out32 * weight.float()).sum(), f32)
+    r32 = torch.autograd.grad((ref32 * weight.float()).sum(), f32)
+    for ga, gb in zip(g32, r32, strict=True):
+        assert float((ga - gb).abs().max()) < 1e-4
+
+
+def test_kernels_split_rows_between_threads_with_the_same_results(monkeypatch):
+    """With two torch threads the kernels split their rows between two threads (per-thread
+    gradient tables for the listed attention's shared rows): the same values and gradients as one
+    thread, and dropout draws the same mask (a counter-based stream)."""
+    from fimp.model import kernels, layers
+    from fimp.model.layers import Dropout, _head_indicator, listed_attention
+
+    if any(kernels.kernel(n) is None for n in ("listed", "short", "dropout")):
+        pytest.skip("no C compiler here: the PyTorch versions run")
+    monkeypatch.setattr(layers, "KERNEL_MIN_ROWS", 8)  # several chunks even for small tables
+    q, kv_src, kv_rel, b, lists = _listed_tables(37, 4, 16, True, True)
+    heads = _head_indicator(16, 4, q)
+    qkv = torch.randn(29, 5, 48, dtype=torch.float64, requires_grad=True)
+    x = torch.randn(10_001)
+    threads = torch.get_num_threads()
+    runs = []
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            assert len(layers._kernel_chunks(37)) == n
+            out = listed_attention(q, kv_src, kv_rel, lists, heads)
+            grads = torch.autograd.grad(out.sum(), (q, kv_src, kv_rel, b))
+            zone = layers.short_attention(qkv, 4)
+            (d_qkv,) = torch.autograd.grad((zone * zone).sum(), qkv)
+            d = Dropout(0.3).train()
+            d.fast = True
+            torch.manual_seed(7)
+            runs.append((out, grads, zone, d_qkv, d(x)))
+    finally:
+        torch.set_num_threads(threads)
+    (o1, g1, z1, dz1, m1), (o2, g2, z2, dz2, m2) = ([t.detach() if torch.is_tensor(t) else t for t in r] for r in runs)
+    assert float((o1 - o2).abs().max()) < 1e-12 and float((z1 - z2).abs().max()) < 1e-12
+    assert all(float((u - v).abs().max()) < 1e-12 for u, v in zip(g1, g2, strict=True))
+    assert float((dz1 - dz2).abs().max()) < 1e-12
+    assert torch.equal(m1, m2)
+    ref = _gathered_attention(q, kv_src, kv_rel, lists, heads)
+    assert float((o2 - ref).detach().abs().max()) < 1e-12
+
+
+def test_listed_attention_kernel_switch_and_build_failure_fall_back(monkeypatch, tmp_path, caplog):
+    """FIMP_KERNELS=0, or a compiler that fails, leaves the PyTorch version in place (same values),
+    with the reason logged; a build goes to FIMP_KERNEL_CACHE under a name keyed by source,
+    flags, compiler and CPU, and a second build reuses it."""
+    import logging
+
+    from fimp.model import kernels
+    from fimp.model.layers import _head_indicator, _ListedAttention, listed_attention
+
+    q, kv_src, kv_rel, _, lists = _listed_tables(11, 3, 8, True, False)
+    heads = _head_indicator(8, 2, q)
+    ref = _gathered_attention(q, kv_src, kv_rel, lists, heads)
+    try:
+        monkeypatch.setenv("FIMP_KERNELS", "0")
+        kernels.kernel.cache_clear()
+        assert kernels.listed_kernel() is None
+        out = listed_attention(q, kv_src, kv_rel, lists, heads)
+        assert type(out.grad_fn).__name__ == _ListedAttention.__name__ + "Backward"
+        assert float((out - ref).detach().abs().max()) < 1e-12
+
+        monkeypatch.setenv("FIMP_KERNELS", "1")
+        monkeypatch.setenv("FIMP_KERNEL_CACHE", str(tmp_path / "cache"))
+        monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+        kernels.kernel.cache_clear()
+        with caplog.at_level(logging.INFO, logger="fimp.model.kernels"):
+            assert kernels.listed_kernel() is None
+        assert "unavailable" in caplog.text and "listed attention" in caplog.text
+        out = listed_attention(q, kv_src, kv_rel, lists, heads)
+        assert type(out.grad_fn).__name__ == _ListedAttention.__name__ + "Backward"
+
+        monkeypatch.delenv("CC")
+        kernels.kernel.cache_clear()
+        if kernels.listed_kernel() is None:
+            pytest.skip("no C compiler here")
+        built = list((tmp_path / "cache").glob("listed-*.so"))
+        assert len(built) == 1
+        stamp = built[0].stat().st_mtime_ns
+        assert kernels._build("listed") == built[0] and built[0].stat().st_mtime_ns == stamp  # reused
+    finally:
+        monkeypatch.undo()
+        kernels.kernel.cache_clear()
+
+
+@pytest.mark.parametrize("steps", [1, 5])
+@pytest.mark.parametrize("kernel", [False, True])
+def test_blocked_short_attention_equals_sdpa_and_passes_gradcheck(steps, kernel, monkeypatch):
+    """The zone attention equals PyTorch's scaled dot-product attention over the split heads,
+    outputs and gradients, and passes a float64 gradcheck: both its blocked PyTorch version
+    (hand-written backward, products rebuilt per block; blocks of 3 rows and a remainder) and
+    the C kernel ``short.c`` (checked to be the path that ran)."""
+    from fimp.model import kernels, layers
+
+    if kernel and kernels.kernel("short") is None:
+        pytest.skip("no C compiler here: the zone attention runs its PyTorch version")
+    if not kernel:
+        monkeypatch.setattr(layers, "_use_kernel", lambda *args: False)
     rows, c, heads = 11, 16, 4
     monkeypatch.setattr(layers, "SHORT_BLOCK_FLOATS", 3 * steps * steps * c)  # blocks of 3 rows
     g = torch.Generator().manual_seed(3)
@@ -937,6 +1105,7 @@ def test_blocked_short_attention_equals_sdpa_and_passes_gradcheck(steps, monkeyp
         return F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(rows, steps, c)
 
     out, ref = layers.short_attention(qkv, heads), reference(qkv)
+    assert type(out.grad_fn).__name__ == ("_ShortKernel" if kernel else "_ShortAttention") + "Backward"
     assert out.shape == (rows, steps, c)
     assert float((out - ref).detach().abs().max()) < 1e-12
     weight = torch.randn(out.shape, generator=g, dtype=torch.float64)
@@ -946,6 +1115,11 @@ def test_blocked_short_attention_equals_sdpa_and_passes_gradcheck(steps, monkeyp
     assert float(grad[..., :c].abs().max()) > 0 or steps == 1  # one step: the query gets no gradient
     assert float(grad[..., 2 * c:].abs().max()) > 0
     assert torch.autograd.gradcheck(lambda x: layers.short_attention(x, heads), (qkv,))
+    x32 = qkv.detach().float().requires_grad_()  # the float variant (training runs in float32)
+    out32, ref32 = layers.short_attention(x32, heads), reference(x32)
+    assert float((out32 - ref32).detach().abs().max()) < 1e-5
+    (g32,), (r32,) = (torch.autograd.grad((o * weight.float()).sum(), x32) for o in (out32, ref32))
+    assert float((g32 - r32).abs().max()) < 1e-4
 
 
 @pytest.mark.parametrize("history", [False, True])

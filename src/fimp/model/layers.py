@@ -34,7 +34,9 @@ class Dropout(nn.Module):
     times the matmul it follows. With ``fast`` set (see :meth:`fimp.model.FIMP.set_fast_path`)
     the keep-mask on CPU is ``r >= round(p * 2**31)`` over uniform 31-bit integers (two per
     64-bit random number), so the drop probability equals ``p`` to within 2**-32 (float32 cannot
-    tell the difference) and kept values are scaled by 1 / (1 - p). Elsewhere ``F.dropout``.
+    tell the difference) and kept values are scaled by 1 / (1 - p); where the C kernel
+    ``fimp/model/kernels/dropout.c`` builds, it draws the mask and writes the output in one pass
+    (:class:`_DropoutKernel`, ``p`` to within 2**-33). Elsewhere ``F.dropout``.
     """
 
     def __init__(self, p: float) -> None:
@@ -48,6 +50,8 @@ class Dropout(nn.Module):
             return x
         if not self.fast or x.device.type != "cpu":
             return F.dropout(x, self.p, True)
+        if _use_kernel("dropout", x) and not torch.is_autocast_enabled("cpu"):
+            return _DropoutKernel.apply(x, self.p)
         n = x.numel()
         words = torch.empty((n + 1) // 2, dtype=torch.int64).random_()  # 63 random bits each
         # low 32 bits and high 31 bits; clearing bit 31 of both leaves two uniform 31-bit integers
@@ -57,6 +61,38 @@ class Dropout(nn.Module):
 
     def extra_repr(self) -> str:
         return f"p={self.p}"
+
+
+class _DropoutKernel(torch.autograd.Function):
+    """:class:`Dropout` by the C kernel ``fimp/model/kernels/dropout.c``: keep ``u >= round(p * 2**32)``
+    for uniform 32-bit ``u`` from a SplitMix64 stream seeded by one draw of PyTorch's generator
+    (so ``torch.manual_seed`` reproduces the masks); the keep-mask is stored as bytes."""
+
+    @staticmethod
+    def forward(ctx, x, p):  # type: ignore[override]
+        threshold = int(round(p * 2**32))
+        scale = 2.0**32 / (2**32 - threshold)  # 1 / P(keep)
+        seed = int(torch.empty((), dtype=torch.int64).random_())
+        x = x.contiguous()
+        out, keep = torch.empty_like(x), torch.empty(x.shape, dtype=torch.uint8)
+        fn = _kernel_fn("dropout", "fimp_dropout_forward", x.dtype)
+        # chunks of whole random words (even lengths): the mask does not depend on the thread count
+        _run_chunks(lambda a, b: fn(_off(x, a, 1), _off(out, a, 1), _off(keep, a, 1), b - a, threshold, scale, seed, a // 2),
+                    [(a * 64, min(b * 64, x.numel())) for a, b in _kernel_chunks((x.numel() + 63) // 64)])
+        ctx.save_for_backward(keep)
+        ctx.scale = scale
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):  # type: ignore[override]
+        (keep,) = ctx.saved_tensors
+        g = g.contiguous()
+        d_x = torch.empty_like(g)
+        fn = _kernel_fn("dropout", "fimp_dropout_backward", g.dtype)
+        _run_chunks(lambda a, b: fn(_off(g, a, 1), _off(keep, a, 1), b - a, ctx.scale, _off(d_x, a, 1)),
+                    [(a * 64, min(b * 64, g.numel())) for a, b in _kernel_chunks((g.numel() + 63) // 64)])
+        return d_x, None
 
 
 def _on_rows(fn, x: torch.Tensor) -> torch.Tensor:
@@ -194,9 +230,89 @@ def short_attention(qkv: torch.Tensor, heads: int) -> torch.Tensor:
     :data:`SHORT_BLOCK_FLOATS` floats) stay in cache; only the attention weights [R, S, S, heads] are kept for the backward, which rebuilds
     the products per block. Outside the blocks nothing of size [R, S, S, C] exists (on a
     1-thread CPU those memory-bound passes were about a third of a temporal-attention layer).
+    Where the C kernel ``fimp/model/kernels/short.c`` builds (CPU, float32 / float64), it runs
+    instead (:class:`_ShortKernel`): the same function with every product in registers.
     Not twice differentiable.
     """
+    if _use_kernel("short", qkv) and qkv.shape[-1] % (3 * heads) == 0:
+        return _ShortKernel.apply(qkv, heads)
     return _ShortAttention.apply(qkv, heads)
+
+
+def _use_kernel(name: str, x: torch.Tensor) -> bool:
+    """A compiled kernel of :mod:`fimp.model.kernels` for ``x``: CPU, float32 / float64, not traced, built."""
+    if x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64) or torch.jit.is_tracing():
+        return False
+    from fimp.model.kernels import kernel
+
+    return kernel(name) is not None
+
+
+def _kernel_fn(name: str, fn: str, dtype: torch.dtype):
+    from fimp.model.kernels import kernel
+
+    return getattr(kernel(name), f"{fn}_{'f32' if dtype == torch.float32 else 'f64'}")
+
+
+#: fewest rows (or elements / 64 for dropout) per thread of a kernel call: below, one thread
+KERNEL_MIN_ROWS = 256
+_POOL: list = []
+
+
+def _kernel_chunks(rows: int, align: int = 1) -> list[tuple[int, int]]:
+    """Contiguous row ranges [r0, r1), one per torch thread (``torch.get_num_threads()``), each
+    a multiple of ``align`` long except the last; one range where the rows are few."""
+    t = max(1, min(torch.get_num_threads(), rows // KERNEL_MIN_ROWS))
+    cuts = [0] + [rows * i // t // align * align for i in range(1, t)] + [rows]
+    return [(a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=True) if b > a] or [(0, rows)]
+
+
+def _run_chunks(fn, chunks: list[tuple[int, int]]) -> list:
+    """``fn(r0, r1)`` for every chunk, in parallel threads where there are several (a ctypes call
+    releases the GIL, so the kernels' chunks run on as many cores as torch's threads)."""
+    if len(chunks) == 1:
+        return [fn(*chunks[0])]
+    from concurrent.futures import ThreadPoolExecutor
+
+    if not _POOL or _POOL[0]._max_workers < len(chunks):
+        _POOL[:] = [ThreadPoolExecutor(max_workers=len(chunks), thread_name_prefix="fimp-kernel")]
+    return list(_POOL[0].map(lambda ab: fn(*ab), chunks))
+
+
+def _off(t: torch.Tensor | None, rows: int, per_row: int) -> int | None:
+    """Address of row ``rows`` of ``t`` viewed as rows of ``per_row`` elements (None for None)."""
+    return None if t is None else t.data_ptr() + rows * per_row * t.element_size()
+
+
+class _ShortKernel(torch.autograd.Function):
+    """:func:`short_attention` by the C kernel ``fimp/model/kernels/short.c`` (forward and backward)."""
+
+    @staticmethod
+    def forward(ctx, qkv, heads):  # type: ignore[override]
+        r, s, c3 = qkv.shape
+        c = c3 // 3
+        scale = 1.0 / math.sqrt(c // heads)
+        qkv = qkv.contiguous()
+        out, att = qkv.new_empty(r, s, c), qkv.new_empty(r, s, s, heads)
+        fn = _kernel_fn("short", "fimp_short_forward", qkv.dtype)
+        _run_chunks(lambda r0, r1: fn(_off(qkv, r0, s * c3), r1 - r0, s, c, heads, scale, _off(out, r0, s * c),
+                                      _off(att, r0, s * s * heads)), _kernel_chunks(r))
+        ctx.save_for_backward(qkv, att)
+        ctx.scale, ctx.heads = scale, heads
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):  # type: ignore[override]
+        qkv, att = ctx.saved_tensors
+        r, s, c3 = qkv.shape
+        g = g.contiguous()
+        d_qkv = torch.empty_like(qkv)
+        fn, c, h = _kernel_fn("short", "fimp_short_backward", qkv.dtype), c3 // 3, ctx.heads
+        if any(_run_chunks(lambda r0, r1: fn(_off(g, r0, s * c), _off(qkv, r0, s * c3), _off(att, r0, s * s * h), r1 - r0,
+                                             s, c, h, ctx.scale, _off(d_qkv, r0, s * c3)), _kernel_chunks(r))):
+            raise MemoryError("zone attention kernel: out of memory")
+        return d_qkv, None
 
 
 class _ShortAttention(torch.autograd.Function):
@@ -860,11 +976,95 @@ def listed_attention(
     agent-agent interaction). Only the attention weights [R, k, heads] are kept for the backward.
     Not twice differentiable. ``heads`` is the [C, heads] 0/1 channel-to-head matrix.
     """
+    if block_rows is None and _use_listed_kernel(q, kv_src, kv_rel, partners, heads):
+        return _ListedKernel.apply(q, kv_src, kv_rel, partners.bias, partners.src_rows, partners.pair_of,
+                                   partners.keep, heads.shape[1])
     if block_rows is None:
         block_rows = max(1, LISTED_BLOCK_FLOATS // (partners.keep.shape[1] * kv_src.shape[1]))
     return _ListedAttention.apply(
         q, kv_src, kv_rel, partners.bias, partners.src_rows, partners.pair_of, partners.keep, heads, int(block_rows)
     )
+
+
+def _use_listed_kernel(q: torch.Tensor, kv_src: torch.Tensor, kv_rel: torch.Tensor, partners: PartnerList,
+                       heads: torch.Tensor) -> bool:
+    """:func:`listed_attention` through the compiled C kernel (:mod:`fimp.model.kernels`): CPU,
+    one float dtype (float32 or float64) throughout, long indices, heads of consecutive channels
+    (:func:`_head_indicator`), and the kernel built."""
+    if q.device.type != "cpu" or q.dtype not in (torch.float32, torch.float64) or torch.jit.is_tracing():
+        return False
+    floats = (kv_src, kv_rel) + (() if partners.bias is None else (partners.bias,))
+    if any(t.dtype != q.dtype for t in floats) or q.shape[1] % heads.shape[1]:
+        return False
+    if partners.src_rows.dtype != torch.long or (partners.pair_of is not None and partners.pair_of.dtype != torch.long):
+        return False
+    return _use_kernel("listed", q)
+
+
+class _ListedKernel(torch.autograd.Function):
+    """:func:`listed_attention` by the C kernel ``fimp/model/kernels/listed.c`` (forward and backward).
+
+    Keys and values of a slot are read from the two tables inside the loops: nothing of size
+    [R * k, C] is built, not even per block. Only the attention weights [R, k, heads] are kept.
+    """
+
+    @staticmethod
+    def forward(ctx, q, kv_src, kv_rel, bias, src_rows, pair, keep, heads):  # type: ignore[override]
+        r, c = q.shape
+        k = keep.shape[1]
+        scale = 1.0 / math.sqrt(c // heads)
+        q, kv_src, kv_rel = q.contiguous(), kv_src.contiguous(), kv_rel.contiguous()
+        bias = None if bias is None else bias.contiguous()
+        src_rows = src_rows.contiguous()
+        pair = None if pair is None else pair.contiguous()
+        keep_u8 = keep.contiguous().view(torch.uint8)
+        msg, att = q.new_empty(r, c), q.new_empty(r, k, heads)
+        fn = _kernel_fn("listed", "fimp_listed_forward", q.dtype)
+        # without pair indices the per-pair rows are in slot order: a chunk's rows start at its first slot
+        rel = (lambda r0: kv_rel.data_ptr()) if pair is not None else (lambda r0: _off(kv_rel, r0, k * 2 * c))
+        if any(_run_chunks(lambda r0, r1: fn(
+                _off(q, r0, c), kv_src.data_ptr(), rel(r0), _off(bias, r0, k), _off(src_rows, r0, k), _off(pair, r0, k),
+                _off(keep_u8, r0, k), r1 - r0, k, c, heads, scale, _off(msg, r0, c), _off(att, r0, k * heads)),
+                _kernel_chunks(r))):
+            raise MemoryError("listed attention kernel: out of memory")
+        ctx.save_for_backward(q, kv_src, kv_rel, src_rows, pair, keep_u8, att)
+        ctx.has_bias, ctx.scale, ctx.heads = bias is not None, scale, heads
+        return msg
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):  # type: ignore[override]
+        q, kv_src, kv_rel, src_rows, pair, keep_u8, att = ctx.saved_tensors
+        r, c = q.shape
+        k = att.shape[1]
+        g = g.contiguous()
+        d_q = torch.empty_like(q)
+        d_src, d_rel = torch.zeros_like(kv_src), torch.zeros_like(kv_rel)
+        d_bias = q.new_empty(r, k) if ctx.has_bias and ctx.needs_input_grad[3] else None
+        fn, h = _kernel_fn("listed", "fimp_listed_backward", q.dtype), ctx.heads
+        chunks = _kernel_chunks(r)
+        # every chunk adds into rows of kv_src (and of kv_rel when pairs are shared) that other
+        # chunks may touch too: each chunk but the first gets its own zeroed tables, summed after
+        own_src = [d_src] + [torch.zeros_like(kv_src) for _ in chunks[1:]]
+        own_rel = [d_rel] + ([torch.zeros_like(kv_rel) for _ in chunks[1:]] if pair is not None else [d_rel] * (len(chunks) - 1))
+        index = {a: i for i, (a, _) in enumerate(chunks)}
+
+        def run(r0: int, r1: int) -> int:
+            i = index[r0]
+            rel, d_rel_i = ((kv_rel.data_ptr(), own_rel[i].data_ptr()) if pair is not None
+                            else (_off(kv_rel, r0, k * 2 * c), _off(d_rel, r0, k * 2 * c)))
+            return fn(_off(g, r0, c), _off(q, r0, c), kv_src.data_ptr(), rel, _off(src_rows, r0, k), _off(pair, r0, k),
+                      _off(keep_u8, r0, k), _off(att, r0, k * h), r1 - r0, k, c, h, ctx.scale, _off(d_q, r0, c),
+                      own_src[i].data_ptr(), d_rel_i, _off(d_bias, r0, k))
+
+        if any(_run_chunks(run, chunks)):
+            raise MemoryError("listed attention kernel: out of memory")
+        for extra in own_src[1:]:
+            d_src.add_(extra)
+        if pair is not None:
+            for extra in own_rel[1:]:
+                d_rel.add_(extra)
+        return d_q, d_src, d_rel, d_bias, None, None, None, None
 
 
 def _gather_pair_rows(src: torch.Tensor, src_rows: torch.Tensor, rel: torch.Tensor, pair: torch.Tensor | None,
