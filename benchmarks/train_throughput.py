@@ -393,6 +393,16 @@ def _machine(note: str) -> str:
     return f"{os.cpu_count()}-core {cpu_model()}, {platform.system()} ({note})"
 
 
+def _kernels() -> list[str]:
+    """The C kernels (:mod:`fimp.model.kernels`) this code's workers build and use ([] without a
+    compiler, with ``FIMP_KERNELS=0``, or for code of before the kernels)."""
+    probe = ("import json\ntry:\n    from fimp.model.kernels import kernel\nexcept ImportError:\n    print('[]')\n"
+             "else:\n    print(json.dumps([n for n in ('listed', 'short', 'dropout') if kernel(n) is not None]))")
+    env = {**os.environ, "PYTHONPATH": str(HERE_SRC)}
+    res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env, timeout=600)
+    return json.loads(res.stdout.strip().splitlines()[-1]) if res.returncode == 0 and res.stdout.strip() else []
+
+
 def _threads_label(row: dict) -> str:
     """``1`` / ``2`` threads of one process, or ``2 x 1 (DDP)`` for DDP ranks x threads each."""
     procs = int(row.get("processes", 1))
@@ -409,6 +419,10 @@ def _markdown(result: dict) -> str:
         f"{result['warmup']} warm-up steps; ms/step = median over the steps; speed-up = median of the per-step "
         f"ratios baseline / this, with their quartiles). `small` preset at width C (8 heads, k = 10, Z = 5, M = 6).",
         "",
+        *([f"This code ran with its C kernels ({', '.join(result['kernels'])}; `fimp.model.kernels`, built by the "
+           "system C compiler on first use; `FIMP_KERNELS=0` runs the PyTorch versions instead).", ""]
+          if result.get("kernels") else ["This code ran without C kernels (its PyTorch versions).", ""]
+          if "kernels" in result else []),
         "| batches | C | threads | agents / batch (padded slots) | steps | baseline ms/step | this ms/step | speed-up (wall) [quartiles] | baseline CPU ms | this CPU ms | speed-up (CPU) | scenes/s | agents/s |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -530,6 +544,7 @@ def main(argv: list[str] | None = None) -> int:
         "steps": args.steps,
         "warmup": args.warmup,
         "sim": args.sim,
+        "kernels": _kernels(),
         "rows": rows,
         "note": "Wall times on a shared machine vary with the other jobs; the CPU-time columns count only the measuring "
                 f"process and are the fairer comparison. sim = random batches of the SUMO scene cache `{args.sim}`"

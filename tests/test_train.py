@@ -515,6 +515,37 @@ def test_cpu_training_tunes_malloc_unless_switched_off(tmp_path, caches, monkeyp
     assert not runner._on_cpu({"accelerator": "gpu"}) and runner._on_cpu({"accelerator": "cpu"})
 
 
+def test_cpu_training_records_its_c_kernels_and_says_why_one_is_missing(tmp_path, caches, monkeypatch, capsys):
+    """train_summary.json lists the C kernels the CPU run used; where they cannot be built, the
+    run still trains (PyTorch versions) and says once why, and FIMP_KERNELS=0 is silent."""
+    import json
+
+    import fimp.train.runner as runner
+    from fimp.model import kernels
+
+    kernels.kernel.cache_clear()
+    try:
+        summary = runner.fit(tiny_config(caches[0], None, tmp_path / "k", "trainer.max_epochs=1"))
+        built = [n for n in kernels.KERNELS if kernels.kernel(n) is not None]
+        assert summary["cpu_kernels"] == built
+        assert json.loads((tmp_path / "k" / "train_summary.json").read_text())["cpu_kernels"] == built
+        capsys.readouterr()
+        monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+        monkeypatch.setenv("FIMP_KERNEL_CACHE", str(tmp_path / "empty-cache"))
+        kernels.kernel.cache_clear()
+        broken = runner.fit(tiny_config(caches[0], None, tmp_path / "nok", "trainer.max_epochs=1"))
+        assert broken["cpu_kernels"] == [] and broken["global_step"] == summary["global_step"]
+        said = capsys.readouterr().out
+        assert "C kernels listed, short, dropout unavailable" in said and "no-such-cc" in said
+        monkeypatch.setenv("FIMP_KERNELS", "0")
+        kernels.kernel.cache_clear()
+        off = runner.fit(tiny_config(caches[0], None, tmp_path / "off", "trainer.max_epochs=1"))
+        assert off["cpu_kernels"] == [] and "unavailable" not in capsys.readouterr().out
+    finally:
+        monkeypatch.undo()
+        kernels.kernel.cache_clear()
+
+
 def test_tuned_malloc_reuses_large_blocks_instead_of_page_faulting_them_again():
     """The effect itself, in fresh processes (the setting is process-wide): after tuning, a freed
     64 MB block is reused, so writing a new one costs no page faults; with glibc's defaults every

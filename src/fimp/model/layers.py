@@ -256,7 +256,7 @@ def _kernel_fn(name: str, fn: str, dtype: torch.dtype):
 
 #: fewest rows (or elements / 64 for dropout) per thread of a kernel call: below, one thread
 KERNEL_MIN_ROWS = 256
-_POOL: list = []
+_POOL: list = []  # [(workers, ThreadPoolExecutor)] of the kernels' row chunks
 
 
 def _kernel_chunks(rows: int, align: int = 1) -> list[tuple[int, int]]:
@@ -274,9 +274,9 @@ def _run_chunks(fn, chunks: list[tuple[int, int]]) -> list:
         return [fn(*chunks[0])]
     from concurrent.futures import ThreadPoolExecutor
 
-    if not _POOL or _POOL[0]._max_workers < len(chunks):
-        _POOL[:] = [ThreadPoolExecutor(max_workers=len(chunks), thread_name_prefix="fimp-kernel")]
-    return list(_POOL[0].map(lambda ab: fn(*ab), chunks))
+    if not _POOL or _POOL[0][0] < len(chunks):  # (workers, pool), grown when torch gets more threads
+        _POOL[:] = [(len(chunks), ThreadPoolExecutor(max_workers=len(chunks), thread_name_prefix="fimp-kernel"))]
+    return list(_POOL[0][1].map(lambda ab: fn(*ab), chunks))
 
 
 def _off(t: torch.Tensor | None, rows: int, per_row: int) -> int | None:

@@ -176,6 +176,20 @@ def _cpu_clock() -> Any:
     return CpuClock()
 
 
+def _cpu_kernels() -> list[str]:
+    """Build the C kernels of the CPU training step now (not inside the first step) and return the
+    names of those available; say once why the others are not (unless switched off on purpose)."""
+    from fimp.model.kernels import KERNELS, kernel, kernel_failure
+
+    names = [n for n in KERNELS if kernel(n) is not None]
+    missing = {n: kernel_failure(n) for n in KERNELS if n not in names}
+    reasons = {r for r in missing.values() if r and "FIMP_KERNELS" not in r}
+    if reasons:
+        print(f"fimp train: C kernels {', '.join(missing)} unavailable ({'; '.join(sorted(reasons))[:300]}); the "
+              "CPU training step runs their PyTorch versions (same function, slower)", flush=True)
+    return names
+
+
 def _on_cpu(tr: dict) -> bool:
     """The run trains on the CPU (``accelerator: cpu``, or ``auto`` without a CUDA device)."""
     acc = str(tr.get("accelerator", "auto")).lower()
@@ -227,6 +241,7 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
     if tr.get("threads"):
         torch.set_num_threads(int(tr["threads"]))
     malloc_tuned = bool(tr.get("malloc_tune", True)) and _on_cpu(tr) and tune_glibc_malloc()
+    cpu_kernels = _cpu_kernels() if _on_cpu(tr) else []
     L.seed_everything(int(cfg["seed"]), workers=True, verbose=False)
 
     dm = make_datamodule(cfg)
@@ -347,6 +362,7 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
         "cpu_time_s": round(clock.total_s(), 2),
         "num_parameters": int(sum(p.numel() for p in module.model.parameters())),
         "malloc_tuned": malloc_tuned,
+        "cpu_kernels": cpu_kernels,  # the C kernels of fimp.model.kernels this run used
         "is_global_zero": bool(trainer.is_global_zero),
     }
     if trainer.is_global_zero:

@@ -26,7 +26,7 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-__all__ = ["kernel", "listed_kernel", "short_kernel", "kernel_cache_dir", "KernelUnavailable"]
+__all__ = ["KERNELS", "kernel", "kernel_failure", "listed_kernel", "short_kernel", "kernel_cache_dir", "KernelUnavailable"]
 
 log = logging.getLogger(__name__)
 
@@ -111,16 +111,29 @@ def _declare(lib: ctypes.CDLL, name: str) -> ctypes.CDLL:
     return lib
 
 
+#: the kernels, by name
+KERNELS = tuple(_SIGNATURES)
+_FAILURES: dict[str, str] = {}
+
+
+def kernel_failure(name: str) -> str | None:
+    """Why :func:`kernel` returned None for ``name`` (after it was called), or None."""
+    return _FAILURES.get(name)
+
+
 @functools.cache
 def kernel(name: str) -> ctypes.CDLL | None:
     """The compiled kernel ``name`` ("listed", "short" or "dropout"), or None (PyTorch fallback) where it is
     unavailable. Built at most once per process; a failure is logged once at INFO level, with its
     reason."""
+    _FAILURES.pop(name, None)
     if os.environ.get("FIMP_KERNELS", "1").strip().lower() in ("0", "false", "no", "off"):
+        _FAILURES[name] = "switched off by FIMP_KERNELS"
         return None
     try:
         return _declare(ctypes.CDLL(str(_build(name))), name)
     except (KernelUnavailable, OSError, AttributeError) as err:
+        _FAILURES[name] = str(err)
         log.info("fimp: C kernel for %s unavailable (%s); using the PyTorch version", _WHAT[name], err)
         return None
 
