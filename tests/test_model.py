@@ -931,48 +931,24 @@ def _gathered_attention(q, kv_src, kv_rel, lists, heads):
 
 @pytest.mark.parametrize("shared", [False, True])
 @pytest.mark.parametrize("bias", [False, True])
-def test_blocked_listed_attention_equals_gathered_and_passes_gradcheck(shared, bias):
-    """The blocked listed attention (hand-written backward, keys and values rebuilt per block)
-    equals the gathered-tensor maths and its gradients pass a float64 gradcheck, with per-pair
-    terms listed once or shared by several rows, with and without the logit bias, over blocks of
-    7 rows and a remainder."""
+@pytest.mark.parametrize("path", ["blocked", "kernel"])
+def test_listed_attention_equals_gathered_and_passes_gradcheck(shared, bias, path):
+    """Both implementations of the listed attention, the blocked PyTorch function (hand-written
+    backward, keys and values rebuilt per block; blocks of 7 rows and a remainder) and the C
+    kernel ``listed.c`` (the default where it builds), equal the gathered-tensor maths in float64
+    and float32 and pass a float64 gradcheck, with per-pair terms listed once or shared by several
+    rows, with and without the logit bias; each is checked to be the path that ran."""
+    from fimp.model import kernels
     from fimp.model.layers import _head_indicator, listed_attention
 
-    q, kv_src, kv_rel, b, lists = _listed_tables(37, 4, 16, shared, bias)
-    heads = _head_indicator(16, 4, q)
-    out = listed_attention(q, kv_src, kv_rel, lists, heads, 7)
-    ref = _gathered_attention(q, kv_src, kv_rel, lists, heads)
-    assert float((out - ref).detach().abs().max()) < 1e-12
-    weight = torch.randn_like(out)
-    inputs = (q, kv_src, kv_rel) + ((b,) if bias else ())
-    grads = torch.autograd.grad((out * weight).sum(), inputs)
-    grads_ref = torch.autograd.grad((ref * weight).sum(), inputs)
-    for ga, gb in zip(grads, grads_ref, strict=True):
-        assert float((ga - gb).abs().max()) < 1e-10
-    assert float(grads[0].abs().max()) > 0 and float(grads[2].abs().max()) > 0
-
-    def fn(*xs):
-        lst = dataclasses.replace(lists, bias=xs[3] if bias else None)
-        return listed_attention(xs[0], xs[1], xs[2], lst, heads, 7)
-
-    assert torch.autograd.gradcheck(fn, inputs)
-
-
-@pytest.mark.parametrize("shared", [False, True])
-@pytest.mark.parametrize("bias", [False, True])
-def test_listed_attention_kernel_equals_gathered_and_passes_gradcheck(shared, bias):
-    """The compiled C kernel of the listed attention (the default where it builds) equals the
-    gathered-tensor maths in float64 and float32, its gradients pass a float64 gradcheck, and
-    it is the path that ran (a kernel that silently fell back would not be tested here)."""
-    from fimp.model import kernels
-    from fimp.model.layers import _head_indicator, _ListedKernel, listed_attention
-
-    if kernels.listed_kernel() is None:
+    if path == "kernel" and kernels.listed_kernel() is None:
         pytest.skip("no C compiler here: the listed attention runs its PyTorch version")
+    block = 7 if path == "blocked" else None
     q, kv_src, kv_rel, b, lists = _listed_tables(37, 4, 16, shared, bias)
     heads = _head_indicator(16, 4, q)
-    out = listed_attention(q, kv_src, kv_rel, lists, heads)
-    assert out.grad_fn is not None and type(out.grad_fn).__name__ == _ListedKernel.__name__ + "Backward"
+    out = listed_attention(q, kv_src, kv_rel, lists, heads, block)
+    ran = "_ListedAttentionBackward" if path == "blocked" else "_ListedKernelBackward"
+    assert type(out.grad_fn).__name__ == ran
     ref = _gathered_attention(q, kv_src, kv_rel, lists, heads)
     assert float((out - ref).detach().abs().max()) < 1e-12
     weight = torch.randn_like(out)
@@ -981,17 +957,16 @@ def test_listed_attention_kernel_equals_gathered_and_passes_gradcheck(shared, bi
     grads_ref = torch.autograd.grad((ref * weight).sum(), inputs)
     for ga, gb in zip(grads, grads_ref, strict=True):
         assert float((ga - gb).abs().max()) < 1e-10
-    assert float(grads[1].abs().max()) > 0 and float(grads[2].abs().max()) > 0
+    assert float(grads[0].abs().max()) > 0 and float(grads[1].abs().max()) > 0 and float(grads[2].abs().max()) > 0
 
     def fn(*xs):
         lst = dataclasses.replace(lists, bias=xs[3] if bias else None)
-        return listed_attention(xs[0], xs[1], xs[2], lst, heads)
+        return listed_attention(xs[0], xs[1], xs[2], lst, heads, block)
 
     assert torch.autograd.gradcheck(fn, inputs)
-    # float32: the kernel's float variant against the same maths
-    f32 = [t.detach().float().requires_grad_() for t in inputs]
+    f32 = [t.detach().float().requires_grad_() for t in inputs]  # training runs in float32
     lst32 = dataclasses.replace(lists, bias=f32[3] if bias else None)
-    out32 = listed_attention(f32[0], f32[1], f32[2], lst32, heads.float())
+    out32 = listed_attention(f32[0], f32[1], f32[2], lst32, heads.float(), block)
     ref32 = _gathered_attention(f32[0], f32[1], f32[2], lst32, heads.float())
     assert float((out32 - ref32).detach().abs().max()) < 1e-5
     g32 = torch.autograd.grad((out32 * weight.float()).sum(), f32)
