@@ -396,8 +396,8 @@ def _machine(note: str) -> str:
 def _kernels() -> list[str]:
     """The C kernels (:mod:`fimp.model.kernels`) this code's workers build and use ([] without a
     compiler, with ``FIMP_KERNELS=0``, or for code of before the kernels)."""
-    probe = ("import json\ntry:\n    from fimp.model.kernels import kernel\nexcept ImportError:\n    print('[]')\n"
-             "else:\n    print(json.dumps([n for n in ('listed', 'short', 'dropout') if kernel(n) is not None]))")
+    probe = ("import json\ntry:\n    from fimp.model.kernels import KERNELS, kernel\nexcept ImportError:\n    print('[]')\n"
+             "else:\n    print(json.dumps([n for n in KERNELS if kernel(n) is not None]))")
     env = {**os.environ, "PYTHONPATH": str(HERE_SRC)}
     res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env, timeout=600)
     return json.loads(res.stdout.strip().splitlines()[-1]) if res.returncode == 0 and res.stdout.strip() else []

@@ -941,7 +941,7 @@ def test_listed_attention_equals_gathered_and_passes_gradcheck(shared, bias, pat
     from fimp.model import kernels
     from fimp.model.layers import _head_indicator, listed_attention
 
-    if path == "kernel" and kernels.listed_kernel() is None:
+    if path == "kernel" and kernels.kernel("listed") is None:
         pytest.skip("no C compiler here: the listed attention runs its PyTorch version")
     block = 7 if path == "blocked" else None
     q, kv_src, kv_rel, b, lists = _listed_tables(37, 4, 16, shared, bias)
@@ -1029,7 +1029,7 @@ def test_listed_attention_kernel_switch_and_build_failure_fall_back(monkeypatch,
     try:
         monkeypatch.setenv("FIMP_KERNELS", "0")
         kernels.kernel.cache_clear()
-        assert kernels.listed_kernel() is None
+        assert kernels.kernel("listed") is None
         out = listed_attention(q, kv_src, kv_rel, lists, heads)
         assert type(out.grad_fn).__name__ == _ListedAttention.__name__ + "Backward"
         assert float((out - ref).detach().abs().max()) < 1e-12
@@ -1039,14 +1039,14 @@ def test_listed_attention_kernel_switch_and_build_failure_fall_back(monkeypatch,
         monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
         kernels.kernel.cache_clear()
         with caplog.at_level(logging.INFO, logger="fimp.model.kernels"):
-            assert kernels.listed_kernel() is None
+            assert kernels.kernel("listed") is None
         assert "unavailable" in caplog.text and "listed attention" in caplog.text
         out = listed_attention(q, kv_src, kv_rel, lists, heads)
         assert type(out.grad_fn).__name__ == _ListedAttention.__name__ + "Backward"
 
         monkeypatch.delenv("CC")
         kernels.kernel.cache_clear()
-        if kernels.listed_kernel() is None:
+        if kernels.kernel("listed") is None:
             pytest.skip("no C compiler here")
         built = list((tmp_path / "cache").glob("listed-*.so"))
         assert len(built) == 1

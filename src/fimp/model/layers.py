@@ -76,9 +76,8 @@ class _DropoutKernel(torch.autograd.Function):
         x = x.contiguous()
         out, keep = torch.empty_like(x), torch.empty(x.shape, dtype=torch.uint8)
         fn = _kernel_fn("dropout", "fimp_dropout_forward", x.dtype)
-        # chunks of whole random words (even lengths): the mask does not depend on the thread count
         _run_chunks(lambda a, b: fn(_off(x, a, 1), _off(out, a, 1), _off(keep, a, 1), b - a, threshold, scale, seed, a // 2),
-                    [(a * 64, min(b * 64, x.numel())) for a, b in _kernel_chunks((x.numel() + 63) // 64)])
+                    _element_chunks(x.numel()))
         ctx.save_for_backward(keep)
         ctx.scale = scale
         return out
@@ -91,7 +90,7 @@ class _DropoutKernel(torch.autograd.Function):
         d_x = torch.empty_like(g)
         fn = _kernel_fn("dropout", "fimp_dropout_backward", g.dtype)
         _run_chunks(lambda a, b: fn(_off(g, a, 1), _off(keep, a, 1), b - a, ctx.scale, _off(d_x, a, 1)),
-                    [(a * 64, min(b * 64, g.numel())) for a, b in _kernel_chunks((g.numel() + 63) // 64)])
+                    _element_chunks(g.numel()))
         return d_x, None
 
 
@@ -259,12 +258,19 @@ KERNEL_MIN_ROWS = 256
 _POOL: list = []  # [(workers, ThreadPoolExecutor)] of the kernels' row chunks
 
 
-def _kernel_chunks(rows: int, align: int = 1) -> list[tuple[int, int]]:
-    """Contiguous row ranges [r0, r1), one per torch thread (``torch.get_num_threads()``), each
-    a multiple of ``align`` long except the last; one range where the rows are few."""
+def _kernel_chunks(rows: int) -> list[tuple[int, int]]:
+    """Contiguous row ranges [r0, r1), one per torch thread (``torch.get_num_threads()``); one
+    range where the rows are few."""
     t = max(1, min(torch.get_num_threads(), rows // KERNEL_MIN_ROWS))
-    cuts = [0] + [rows * i // t // align * align for i in range(1, t)] + [rows]
+    cuts = [rows * i // t for i in range(t + 1)]
     return [(a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=True) if b > a] or [(0, rows)]
+
+
+def _element_chunks(n: int) -> list[tuple[int, int]]:
+    """:func:`_kernel_chunks` over ``n`` elements in units of 64: every chunk starts at an even
+    element, so the dropout kernel's random words (two elements each) and hence its mask do not
+    depend on the thread count."""
+    return [(a * 64, min(b * 64, n)) for a, b in _kernel_chunks((n + 63) // 64)]
 
 
 def _run_chunks(fn, chunks: list[tuple[int, int]]) -> list:
@@ -990,15 +996,19 @@ def _use_listed_kernel(q: torch.Tensor, kv_src: torch.Tensor, kv_rel: torch.Tens
                        heads: torch.Tensor) -> bool:
     """:func:`listed_attention` through the compiled C kernel (:mod:`fimp.model.kernels`): CPU,
     one float dtype (float32 or float64) throughout, long indices, heads of consecutive channels
-    (:func:`_head_indicator`), and the kernel built."""
-    if q.device.type != "cpu" or q.dtype not in (torch.float32, torch.float64) or torch.jit.is_tracing():
-        return False
+    (:func:`_head_indicator`), and the kernel built (:func:`_use_kernel`: CPU, not traced)."""
     floats = (kv_src, kv_rel) + (() if partners.bias is None else (partners.bias,))
     if any(t.dtype != q.dtype for t in floats) or q.shape[1] % heads.shape[1]:
         return False
     if partners.src_rows.dtype != torch.long or (partners.pair_of is not None and partners.pair_of.dtype != torch.long):
         return False
     return _use_kernel("listed", q)
+
+
+def _pair_table(t: torch.Tensor, pair: torch.Tensor | None, r0: int, k: int) -> int:
+    """Address of the per-pair table ``t`` [P, 2C] as a kernel call over rows from ``r0`` reads it:
+    with pair indices the whole table; without, its rows are in slot order, so from ``r0``'s first slot."""
+    return t.data_ptr() if pair is not None else _off(t, r0, k * t.shape[1])
 
 
 class _ListedKernel(torch.autograd.Function):
@@ -1020,10 +1030,8 @@ class _ListedKernel(torch.autograd.Function):
         keep_u8 = keep.contiguous().view(torch.uint8)
         msg, att = q.new_empty(r, c), q.new_empty(r, k, heads)
         fn = _kernel_fn("listed", "fimp_listed_forward", q.dtype)
-        # without pair indices the per-pair rows are in slot order: a chunk's rows start at its first slot
-        rel = (lambda r0: kv_rel.data_ptr()) if pair is not None else (lambda r0: _off(kv_rel, r0, k * 2 * c))
         if any(_run_chunks(lambda r0, r1: fn(
-                _off(q, r0, c), kv_src.data_ptr(), rel(r0), _off(bias, r0, k), _off(src_rows, r0, k), _off(pair, r0, k),
+                _off(q, r0, c), kv_src.data_ptr(), _pair_table(kv_rel, pair, r0, k), _off(bias, r0, k), _off(src_rows, r0, k), _off(pair, r0, k),
                 _off(keep_u8, r0, k), r1 - r0, k, c, heads, scale, _off(msg, r0, c), _off(att, r0, k * heads)),
                 _kernel_chunks(r))):
             raise MemoryError("listed attention kernel: out of memory")
@@ -1051,11 +1059,10 @@ class _ListedKernel(torch.autograd.Function):
 
         def run(r0: int, r1: int) -> int:
             i = index[r0]
-            rel, d_rel_i = ((kv_rel.data_ptr(), own_rel[i].data_ptr()) if pair is not None
-                            else (_off(kv_rel, r0, k * 2 * c), _off(d_rel, r0, k * 2 * c)))
-            return fn(_off(g, r0, c), _off(q, r0, c), kv_src.data_ptr(), rel, _off(src_rows, r0, k), _off(pair, r0, k),
-                      _off(keep_u8, r0, k), _off(att, r0, k * h), r1 - r0, k, c, h, ctx.scale, _off(d_q, r0, c),
-                      own_src[i].data_ptr(), d_rel_i, _off(d_bias, r0, k))
+            return fn(_off(g, r0, c), _off(q, r0, c), kv_src.data_ptr(), _pair_table(kv_rel, pair, r0, k),
+                      _off(src_rows, r0, k), _off(pair, r0, k), _off(keep_u8, r0, k), _off(att, r0, k * h), r1 - r0, k,
+                      c, h, ctx.scale, _off(d_q, r0, c), own_src[i].data_ptr(), _pair_table(own_rel[i], pair, r0, k),
+                      _off(d_bias, r0, k))
 
         if any(_run_chunks(run, chunks)):
             raise MemoryError("listed attention kernel: out of memory")

@@ -179,12 +179,12 @@ def _cpu_clock() -> Any:
 def _cpu_kernels() -> list[str]:
     """Build the C kernels of the CPU training step now (not inside the first step) and return the
     names of those available; say once why the others are not (unless switched off on purpose)."""
-    from fimp.model.kernels import KERNELS, kernel, kernel_failure
+    from fimp.model.kernels import KERNELS, kernel, kernel_failure, kernels_enabled
 
     names = [n for n in KERNELS if kernel(n) is not None]
     missing = {n: kernel_failure(n) for n in KERNELS if n not in names}
-    reasons = {r for r in missing.values() if r and "FIMP_KERNELS" not in r}
-    if reasons:
+    reasons = {r for r in missing.values() if r}
+    if reasons and kernels_enabled():
         print(f"fimp train: C kernels {', '.join(missing)} unavailable ({'; '.join(sorted(reasons))[:300]}); the "
               "CPU training step runs their PyTorch versions (same function, slower)", flush=True)
     return names

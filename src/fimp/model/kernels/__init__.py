@@ -26,7 +26,7 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-__all__ = ["KERNELS", "kernel", "kernel_failure", "listed_kernel", "short_kernel", "kernel_cache_dir", "KernelUnavailable"]
+__all__ = ["KERNELS", "kernel", "kernel_failure", "kernels_enabled", "kernel_cache_dir", "KernelUnavailable"]
 
 log = logging.getLogger(__name__)
 
@@ -116,6 +116,11 @@ KERNELS = tuple(_SIGNATURES)
 _FAILURES: dict[str, str] = {}
 
 
+def kernels_enabled() -> bool:
+    """False where ``FIMP_KERNELS`` switches the kernels off (0 / false / no / off)."""
+    return os.environ.get("FIMP_KERNELS", "1").strip().lower() not in ("0", "false", "no", "off")
+
+
 def kernel_failure(name: str) -> str | None:
     """Why :func:`kernel` returned None for ``name`` (after it was called), or None."""
     return _FAILURES.get(name)
@@ -127,7 +132,7 @@ def kernel(name: str) -> ctypes.CDLL | None:
     unavailable. Built at most once per process; a failure is logged once at INFO level, with its
     reason."""
     _FAILURES.pop(name, None)
-    if os.environ.get("FIMP_KERNELS", "1").strip().lower() in ("0", "false", "no", "off"):
+    if not kernels_enabled():
         _FAILURES[name] = "switched off by FIMP_KERNELS"
         return None
     try:
@@ -137,12 +142,3 @@ def kernel(name: str) -> ctypes.CDLL | None:
         log.info("fimp: C kernel for %s unavailable (%s); using the PyTorch version", _WHAT[name], err)
         return None
 
-
-def listed_kernel() -> ctypes.CDLL | None:
-    """``kernel("listed")``: the listed agent-agent attention."""
-    return kernel("listed")
-
-
-def short_kernel() -> ctypes.CDLL | None:
-    """``kernel("short")``: the attention over the zones."""
-    return kernel("short")
