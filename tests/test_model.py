@@ -524,6 +524,45 @@ def test_zone_gru_equals_nn_gru_on_repeated_inputs():
         _close(a, b, atol=1e-5)
 
 
+@pytest.mark.parametrize("steps,repeat", [(5, 6), (1, 5), (3, 1)])
+def test_zone_gru_kernel_equals_nn_gru_and_passes_gradcheck(steps, repeat):
+    """The C kernel of the GRU gates (the default under autograd where it builds) gives nn.GRU's
+    outputs and gradients on the repeated inputs, in float64 and in float32 (its polynomial exp),
+    also where the gates saturate (pre-activations of +-60), passes a float64 gradcheck, and is
+    the path that ran."""
+    from fimp.model import kernels
+    from fimp.model.future import _GRUKernel, zone_gru
+
+    if kernels.kernel("gru") is None:
+        pytest.skip("no C compiler here: the GRU loop runs its PyTorch version")
+    torch.manual_seed(11)
+    for dtype, atol in ((torch.float64, 1e-12), (torch.float32, 1e-5)):
+        gru = torch.nn.GRU(8, 8, batch_first=True).to(dtype)
+        for gain in (1.0, 20.0):  # 20: gates saturate at both ends (sigmoid -> 0 / 1, tanh -> -1 / 1)
+            x = (torch.randn(37, steps, 8, dtype=dtype) * gain).requires_grad_()
+            h0 = torch.randn(37, 8, dtype=dtype, requires_grad=True)
+            got = zone_gru(gru, x, h0, repeat, fast=True)
+            assert type(got.grad_fn).__name__ == _GRUKernel.__name__ + "Backward"
+            want = gru(x.repeat_interleave(repeat, 1), h0[None])[0]
+            assert torch.isfinite(got).all()
+            _close(got, want, atol=atol)
+            g = torch.randn(want.shape, dtype=dtype)
+            inputs = (x, h0, *gru.parameters())
+            for a, b in zip(torch.autograd.grad((got * g).sum(), inputs), torch.autograd.grad((want * g).sum(), inputs),
+                            strict=True):  # relative to the gradient's size (the weights' sum over 37 rows)
+                assert float((a - b).abs().max()) <= atol * float(b.abs().max())
+    gru = torch.nn.GRU(3, 3, batch_first=True).double()
+    x, h0 = torch.randn(5, steps, 3, dtype=torch.float64), torch.randn(5, 3, dtype=torch.float64)
+    params = tuple(gru.parameters())
+
+    def fn(x, h0, *p):
+        w_ih, w_hh, b_ih, b_hh = p
+        gi = torch.nn.functional.linear(x, w_ih, b_ih)
+        return _GRUKernel.apply(gi, h0, w_hh, b_hh, repeat)
+
+    assert torch.autograd.gradcheck(fn, (x.requires_grad_(), h0.requires_grad_(), *params))
+
+
 def test_self_attention_paths_agree():
     """The training (matmul) and inference (fused) paths of the temporal block are the same function."""
     from fimp.model.layers import SelfAttentionBlock
@@ -978,13 +1017,17 @@ def test_listed_attention_equals_gathered_and_passes_gradcheck(shared, bias, pat
 def test_kernels_split_rows_between_threads_with_the_same_results(monkeypatch):
     """With two torch threads the kernels split their rows between two threads (per-thread
     gradient tables for the listed attention's shared rows): the same values and gradients as one
-    thread, and dropout draws the same mask (a counter-based stream)."""
+    thread (listed and zone attention, GRU gates), and dropout draws the same mask (a
+    counter-based stream)."""
     from fimp.model import kernels, layers
+    from fimp.model.future import zone_gru
     from fimp.model.layers import Dropout, _head_indicator, listed_attention
 
-    if any(kernels.kernel(n) is None for n in ("listed", "short", "dropout")):
+    if any(kernels.kernel(n) is None for n in kernels.KERNELS):
         pytest.skip("no C compiler here: the PyTorch versions run")
     monkeypatch.setattr(layers, "KERNEL_MIN_ROWS", 8)  # several chunks even for small tables
+    gru = torch.nn.GRU(8, 8, batch_first=True).double()
+    xg, hg = torch.randn(29, 3, 8, dtype=torch.float64, requires_grad=True), torch.randn(29, 8, dtype=torch.float64)
     q, kv_src, kv_rel, b, lists = _listed_tables(37, 4, 16, True, True)
     heads = _head_indicator(16, 4, q)
     qkv = torch.randn(29, 5, 48, dtype=torch.float64, requires_grad=True)
@@ -1002,10 +1045,14 @@ def test_kernels_split_rows_between_threads_with_the_same_results(monkeypatch):
             d = Dropout(0.3).train()
             d.fast = True
             torch.manual_seed(7)
-            runs.append((out, grads, zone, d_qkv, d(x)))
+            hs = zone_gru(gru, xg, hg, 2, fast=True)
+            (d_xg,) = torch.autograd.grad((hs * hs).sum(), xg)
+            runs.append((out, grads, zone, d_qkv, d(x), hs, d_xg))
     finally:
         torch.set_num_threads(threads)
-    (o1, g1, z1, dz1, m1), (o2, g2, z2, dz2, m2) = ([t.detach() if torch.is_tensor(t) else t for t in r] for r in runs)
+    (o1, g1, z1, dz1, m1, h1, dh1), (o2, g2, z2, dz2, m2, h2, dh2) = (
+        [t.detach() if torch.is_tensor(t) else t for t in r] for r in runs)
+    assert float((h1 - h2).abs().max()) < 1e-12 and float((dh1 - dh2).abs().max()) < 1e-12
     assert float((o1 - o2).abs().max()) < 1e-12 and float((z1 - z2).abs().max()) < 1e-12
     assert all(float((u - v).abs().max()) < 1e-12 for u, v in zip(g1, g2, strict=True))
     assert float((dz1 - dz2).abs().max()) < 1e-12

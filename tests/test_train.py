@@ -536,7 +536,7 @@ def test_cpu_training_records_its_c_kernels_and_says_why_one_is_missing(tmp_path
         broken = runner.fit(tiny_config(caches[0], None, tmp_path / "nok", "trainer.max_epochs=1"))
         assert broken["cpu_kernels"] == [] and broken["global_step"] == summary["global_step"]
         said = capsys.readouterr().out
-        assert "C kernels listed, short, dropout unavailable" in said and "no-such-cc" in said
+        assert f"C kernels {', '.join(kernels.KERNELS)} unavailable" in said and "no-such-cc" in said
         monkeypatch.setenv("FIMP_KERNELS", "0")
         kernels.kernel.cache_clear()
         off = runner.fit(tiny_config(caches[0], None, tmp_path / "off", "trainer.max_epochs=1"))

@@ -10,6 +10,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -18,7 +20,18 @@ from fimp.data.features import Batch
 from fimp.model.config import FIMPConfig
 from fimp.model.history import to_dense
 from fimp.model.lanes import LaneSet
-from fimp.model.layers import CrossAttentionBlock, MultiMLP, PairAttentionBlock, SelfAttentionBlock, _folded
+from fimp.model.layers import (
+    CrossAttentionBlock,
+    MultiMLP,
+    PairAttentionBlock,
+    SelfAttentionBlock,
+    _folded,
+    _kernel_chunks,
+    _kernel_fn,
+    _off,
+    _run_chunks,
+    _use_kernel,
+)
 from fimp.model.matching import FutureMatching, Matches, partner_list
 
 __all__ = ["FutureDecoder", "TemporalAttention", "zone_gru"]
@@ -46,6 +59,9 @@ def _zone_gru_loop(gru: nn.GRU, inputs: torch.Tensor, h0: torch.Tensor, repeat: 
         return _zone_gru_loop_nograd(gru, inputs, h0, repeat)
     gi = F.linear(inputs, gru.weight_ih_l0, gru.bias_ih_l0)  # [R, S, 3C]
     w_hh, b_hh = gru.weight_hh_l0, gru.bias_hh_l0
+    if (_use_kernel("gru", gi) and not torch.is_autocast_enabled("cpu")
+            and h0.dtype == w_hh.dtype == b_hh.dtype == gi.dtype):
+        return _GRUKernel.apply(gi, h0, w_hh, b_hh, repeat)
     h = h0.to(gi.dtype)  # under autocast the projections are bf16 / fp16: one dtype for the state
     out = []
     c = h0.shape[-1]
@@ -59,6 +75,65 @@ def _zone_gru_loop(gru: nn.GRU, inputs: torch.Tensor, h0: torch.Tensor, repeat: 
             h = torch.lerp(n, h, z)  # n + z * (h - n)
             out.append(h)
     return torch.stack(out, 1)
+
+
+class _GRUKernel(torch.autograd.Function):
+    """:func:`_zone_gru_loop` from the input projections ``gi`` [R, S, 3C] on, with the gate maths
+    of every step in the C kernel ``fimp/model/kernels/gru.c`` (forward and backward) and the
+    hidden-state matmuls in PyTorch: the same function as one autograd node for the sequence
+    instead of about ten per step (whose gradient splits, stack and elementwise passes cost more
+    than the matmuls on CPU). Keeps the gates [R, 4C] of every step for the backward."""
+
+    @staticmethod
+    def forward(ctx, gi, h0, w_hh, b_hh, repeat):  # type: ignore[override]
+        r, s, c3 = gi.shape
+        c, steps = c3 // 3, s * repeat
+        gi, h0 = gi.contiguous(), h0.contiguous()
+        out, gh = gi.new_empty(r, steps, c), gi.new_empty(r, c3)
+        # the gates per step: one [T, R, 4C] block would pass glibc's largest mmap threshold (32 MB)
+        # at a few thousand rows and be mapped and faulted in anew on every call
+        save = [gi.new_empty(r, 4 * c) for _ in range(steps)]
+        fwd, chunks, w_t = _kernel_fn("gru", "fimp_gru_forward", gi.dtype), _kernel_chunks(r), w_hh.t()
+
+        def gates(r0: int, r1: int, zone, hp, hp_stride: int, ht, st) -> int:
+            return fwd(_off(zone, r0, s * c3), s * c3, _off(gh, r0, c3), _off(hp, r0, hp_stride), hp_stride, r1 - r0, c,
+                       _off(ht, r0, steps * c), steps * c, _off(st, r0, 4 * c))
+
+        hp, hp_stride = h0, c  # the previous state: h0, then a strided column of out
+        for t in range(steps):
+            torch.addmm(b_hh, hp, w_t, out=gh)
+            _run_chunks(functools.partial(gates, zone=gi[:, t // repeat], hp=hp, hp_stride=hp_stride, ht=out[:, t],
+                                          st=save[t]), chunks)
+            hp, hp_stride = out[:, t], steps * c
+        ctx.save_for_backward(h0, w_hh, out)
+        ctx.repeat, ctx.gates = repeat, save
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):  # type: ignore[override]
+        (h0, w_hh, out), save = ctx.saved_tensors, ctx.gates
+        r, steps, c = out.shape
+        repeat = ctx.repeat
+        s = steps // repeat
+        g = g.contiguous()
+        d_gi, dgh, carry = g.new_empty(r, s, 3 * c), g.new_empty(r, 3 * c), g.new_zeros(r, c)
+        d_w, d_b = torch.zeros_like(w_hh), g.new_zeros(3 * c)
+        bwd, chunks = _kernel_fn("gru", "fimp_gru_backward", g.dtype), _kernel_chunks(r)
+
+        def gates(r0: int, r1: int, gt, st, hp, hp_stride: int, zone, add: int) -> int:
+            return bwd(_off(gt, r0, steps * c), steps * c, _off(carry, r0, c), _off(st, r0, 4 * c), _off(hp, r0, hp_stride),
+                       hp_stride, r1 - r0, c, _off(dgh, r0, 3 * c), _off(zone, r0, s * 3 * c), s * 3 * c, add)
+
+        for t in reversed(range(steps)):
+            hp, hp_stride = (h0, c) if t == 0 else (out[:, t - 1], steps * c)
+            # a zone's last step comes first: it writes the zone's input gradient, the others add
+            _run_chunks(functools.partial(gates, gt=g[:, t], st=save[t], hp=hp, hp_stride=hp_stride,
+                                          zone=d_gi[:, t // repeat], add=int(t % repeat != repeat - 1)), chunks)
+            d_w.addmm_(dgh.t(), hp)
+            d_b += dgh.sum(0)
+            carry.addmm_(dgh, w_hh)  # the gradient into the previous state
+        return d_gi, carry, d_w, d_b, None
 
 
 def _zone_gru_loop_nograd(gru: nn.GRU, inputs: torch.Tensor, h0: torch.Tensor, repeat: int) -> torch.Tensor:

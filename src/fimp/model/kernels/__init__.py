@@ -2,13 +2,15 @@
 
 ``listed.c``: the listed agent-agent attention (:func:`fimp.model.layers.listed_attention`);
 ``short.c``: the attention over the Z zones (:func:`fimp.model.layers.short_attention`);
-``dropout.c``: dropout's mask, output and backward in one pass each (:class:`fimp.model.layers.Dropout`). Plain C99 (no PyTorch headers, so each compiles in about a second), loaded
+``dropout.c``: dropout's mask, output and backward in one pass each (:class:`fimp.model.layers.Dropout`);
+``gru.c``: the GRU gates of every step of :func:`fimp.model.future.zone_gru` under autograd, forward
+and backward (its float sigmoid / tanh on the vectorizable exp of ``vexp.h``). Plain C99 (no PyTorch headers, so each compiles in about a second), loaded
 with :mod:`ctypes` and called on the tensors' memory. Where no compiler is found, a compile fails,
 or ``FIMP_KERNELS=0`` is set, the model uses its PyTorch implementation of the same function;
 nothing else changes.
 
-The shared library is built with ``-O3 -march=native`` into ``$FIMP_KERNEL_CACHE`` (default
-``~/.cache/fimp/kernels``), under a name that hashes the source, the flags, the compiler's version
+The shared library is built with ``-O3 -march=native -fno-trapping-math`` into ``$FIMP_KERNEL_CACHE`` (default
+``~/.cache/fimp/kernels``), under a name that hashes the source (with the headers), the flags, the compiler's version
 and this CPU's feature flags, so a cache shared between machines never loads a binary built for
 another CPU.
 """
@@ -31,7 +33,9 @@ __all__ = ["KERNELS", "kernel", "kernel_failure", "kernels_enabled", "kernel_cac
 log = logging.getLogger(__name__)
 
 _HERE = Path(__file__).resolve().parent
-_FLAGS = ("-O3", "-march=native", "-std=c99", "-shared", "-fPIC")
+# -fno-trapping-math: the compiler may evaluate both sides of a float select (no FP traps are
+# used), without which the exp of vexp.h does not vectorize
+_FLAGS = ("-O3", "-march=native", "-fno-trapping-math", "-std=c99", "-shared", "-fPIC")
 
 
 class KernelUnavailable(RuntimeError):
@@ -62,7 +66,8 @@ def _build(name: str) -> Path:
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
     if not cc:
         raise KernelUnavailable("no C compiler (cc, gcc or clang) on PATH")
-    source = (_HERE / f"{name}.c").read_bytes()
+    # the headers it may include are part of its source (a changed header builds a new library)
+    source = b"".join(p.read_bytes() for p in [_HERE / f"{name}.c", *sorted(_HERE.glob("*.h"))])
     try:
         version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
     except (OSError, subprocess.SubprocessError) as err:
@@ -97,9 +102,10 @@ _SIGNATURES = {
     "listed": {"fimp_listed_forward": "PPPPPPPIIIIRPP", "fimp_listed_backward": "PPPPPPPPIIIIRPPPP"},
     "short": {"fimp_short_forward": "PIIIIRPP", "fimp_short_backward": "PPPIIIIRP"},
     "dropout": {"fimp_dropout_forward": "PPPIURUU", "fimp_dropout_backward": "PPIRP"},
+    "gru": {"fimp_gru_forward": "PIPPIIIPIP", "fimp_gru_backward": "PIPPPIIIPPII"},
 }
 #: what each kernel computes, for the log line of a fallback
-_WHAT = {"listed": "the listed attention", "short": "the zone attention", "dropout": "dropout"}
+_WHAT = {"listed": "the listed attention", "short": "the zone attention", "dropout": "dropout", "gru": "the GRU gates"}
 
 
 def _declare(lib: ctypes.CDLL, name: str) -> ctypes.CDLL:
@@ -128,7 +134,7 @@ def kernel_failure(name: str) -> str | None:
 
 @functools.cache
 def kernel(name: str) -> ctypes.CDLL | None:
-    """The compiled kernel ``name`` ("listed", "short" or "dropout"), or None (PyTorch fallback) where it is
+    """The compiled kernel ``name`` (one of :data:`KERNELS`), or None (PyTorch fallback) where it is
     unavailable. Built at most once per process; a failure is logged once at INFO level, with its
     reason."""
     _FAILURES.pop(name, None)
