@@ -272,6 +272,9 @@ def _matrix_flops(name: str, shapes: list) -> float:
     if name == "aten::_scaled_dot_product_flash_attention_for_cpu":
         q, k = shapes[0], shapes[1]  # [B, H, L, E] and [B, H, S, E]: QK^T and PV
         return 4.0 * math.prod(q[:-1]) * k[-2] * q[-1]
+    if name == "aten::_scaled_dot_product_flash_attention_for_cpu_backward":
+        q, k = shapes[1], shapes[2]  # after grad_out: it recomputes QK^T, then dV, dP, dQ and dK
+        return 10.0 * math.prod(q[:-1]) * k[-2] * q[-1]
     return 0.0
 
 

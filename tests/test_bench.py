@@ -134,3 +134,44 @@ def test_latency_compile_section_keeps_the_generated_sections_in_order(tmp_path)
     assert [md.count(m) for m in lat.GENERATED] == [1, 1, 1]
     assert md.index("## by hand") < md.index(lat.OPS_SECTION) < md.index(lat.COMPILE_SECTION) < md.index(lat.SECTION)
     assert md.rstrip().endswith("## comparison")
+
+
+def test_step_matmuls_counts_product_flops_and_renders_what_2x_needs(tmp_path):
+    """benchmarks/step_matmuls.py: FLOPs of the dense products from their recorded shapes (the fused
+    attention's backward as five products), other ops ignored; the table and the 2x arithmetic."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+    from types import SimpleNamespace as Ev
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks"
+    sys.path.insert(0, str(bench))
+    try:
+        spec = importlib.util.spec_from_file_location("step_matmuls_bench", bench / "step_matmuls.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+    finally:
+        sys.path.remove(str(bench))
+    sdpa = "aten::_scaled_dot_product_flash_attention_for_cpu"
+    q, k = [7, 1, 48, 64], [7, 1, 300, 64]
+    events = [
+        Ev(key="aten::mm", input_shapes=[[100, 64], [64, 256]], count=3, self_cpu_time_total=2000.0),
+        Ev(key=sdpa, input_shapes=[q, k, k, [], []], count=1, self_cpu_time_total=1000.0),
+        Ev(key=sdpa + "_backward", input_shapes=[q, q, k, k, q, [7, 1, 48]], count=2, self_cpu_time_total=4000.0),
+        Ev(key="aten::add", input_shapes=[[100, 64], [100, 64]], count=5, self_cpu_time_total=9000.0),
+    ]
+    flops, ms, per_op = mod.product_flops(events)
+    one = 7 * 48 * 300 * 64
+    assert per_op["aten::mm"] == [3 * 2 * 100 * 64 * 256, 2.0]
+    assert per_op[sdpa] == [4.0 * one, 1.0] and per_op[sdpa + "_backward"] == [2 * 10.0 * one, 4.0]
+    assert flops == 3 * 2 * 100 * 64 * 256 + 24.0 * one and ms == 7.0 and "aten::add" not in per_op
+
+    row = {"batches": "synthetic", "width": 64,
+           "baseline": {"step_cpu_ms": 5000.0, "products_gflop": 120.0, "products_cpu_ms": 3000.0},
+           "current": {"step_cpu_ms": 3000.0, "products_gflop": 80.0, "products_cpu_ms": 1600.0}}
+    md = mod._markdown({"machine": "m", "batch_size": 16, "steps": 4, "warmup": 2, "peak_note": "p",
+                        "peak_gflops": 80.0, "baseline_label": "commit 75cbeaf", "rows": [row]})
+    assert "| synthetic | 64 | commit 75cbeaf | 5000 | 120.0 | 3000 | 40 (50%) | 2000 |" in md
+    assert "| synthetic | 64 | this code | 3000 | 80.0 | 1600 | 50 (62%) | 1400 |" in md
+    assert ("synthetic, C = 64: target 2500 ms; this code's products take 1600 ms (1000 ms even at the peak), "
+            "leaving 900 ms for the rest, which takes 1400 ms now (now 1.67x)") in md
