@@ -163,13 +163,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     out = Path(args.out)
     if args.render:
-        result = json.loads(out.with_suffix(".json").read_text())
-        if args.summary:
-            result["summary"] = args.summary
-            out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
-        out.with_suffix(".md").write_text(_markdown(result))
-        print(f"wrote {out.with_suffix('.md')}")
-        return 0
+        return tt.render(out, args.summary, _markdown)
     if not args.baseline:
         ap.error("--baseline SRC is required (the src folder of the baseline checkout)")
     peak, note = _peak_gflops()
@@ -187,13 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     result = {"machine": tt._machine(args.machine_note), "baseline_label": args.baseline_label,
               "batch_size": args.batch_size, "steps": args.steps, "warmup": args.warmup, "sim": args.sim,
               "kernels": tt._kernels(), "peak_gflops": peak, "peak_note": note, "rows": rows}
-    if args.summary:
-        result["summary"] = args.summary
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
-    out.with_suffix(".md").write_text(_markdown(result))
-    print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.md')}")
-    return 0
+    return tt.write(out, result, args.summary, _markdown)
 
 
 if __name__ == "__main__":

@@ -467,6 +467,28 @@ def _add_breakdown(result: dict, args: argparse.Namespace) -> None:
               f"this fwd {cur['forward_cpu_ms']:.0f} bwd {cur['backward_cpu_ms']:.0f} ms", flush=True)
 
 
+def write(out: Path, result: dict, summary: str | None, markdown) -> int:
+    """OUT.json and OUT.md (by ``markdown``) of ``result``, with ``summary`` where given."""
+    if summary:
+        result["summary"] = summary
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
+    out.with_suffix(".md").write_text(markdown(result))
+    print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.md')}")
+    return 0
+
+
+def render(out: Path, summary: str | None, markdown) -> int:
+    """``--render``: rewrite OUT.md from OUT.json by ``markdown``, with ``summary`` (kept in OUT.json)."""
+    result = json.loads(out.with_suffix(".json").read_text())
+    if summary:
+        result["summary"] = summary
+        out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
+    out.with_suffix(".md").write_text(markdown(result))
+    print(f"wrote {out.with_suffix('.md')}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
@@ -503,24 +525,13 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     out = Path(args.out)
     if args.render:
-        result = json.loads(out.with_suffix(".json").read_text())
-        if args.summary:
-            result["summary"] = args.summary
-            out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
-        out.with_suffix(".md").write_text(_markdown(result))
-        print(f"wrote {out.with_suffix('.md')}")
-        return 0
+        return render(out, args.summary, _markdown)
     if not args.baseline:
         ap.error("--baseline SRC is required (the src folder of the baseline checkout)")
     if args.breakdown_only:
         result = json.loads(out.with_suffix(".json").read_text())
         _add_breakdown(result, args)
-        if args.summary:
-            result["summary"] = args.summary
-        out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
-        out.with_suffix(".md").write_text(_markdown(result))
-        print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.md')}")
-        return 0
+        return write(out, result, args.summary, _markdown)
     kinds = (["sim"] if args.sim else []) + ["synthetic"]
     rows = []
     widths = [int(w) for w in args.widths.split(",")]
@@ -554,13 +565,7 @@ def main(argv: list[str] | None = None) -> int:
                 "global batch, CPU time of both processes together.",
     }
     _add_breakdown(result, args)
-    if args.summary:
-        result["summary"] = args.summary
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
-    out.with_suffix(".md").write_text(_markdown(result))
-    print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.md')}")
-    return 0
+    return write(out, result, args.summary, _markdown)
 
 
 if __name__ == "__main__":
