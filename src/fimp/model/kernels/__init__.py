@@ -4,7 +4,8 @@
 ``short.c``: the attention over the Z zones (:func:`fimp.model.layers.short_attention`);
 ``dropout.c``: dropout's mask, output and backward in one pass each (:class:`fimp.model.layers.Dropout`);
 ``gru.c``: the GRU gates of every step of :func:`fimp.model.future.zone_gru` under autograd, forward
-and backward (its float sigmoid / tanh on the vectorizable exp of ``vexp.h``). Plain C99 (no PyTorch headers, so each compiles in about a second), loaded
+and backward (its float sigmoid / tanh on the vectorizable exp of ``vexp.h``); ``softmax.h``: the
+softmax backward shared by ``listed.c`` and ``short.c``. Plain C99 (no PyTorch headers, so each compiles in about a second), loaded
 with :mod:`ctypes` and called on the tensors' memory. Where no compiler is found, a compile fails,
 or ``FIMP_KERNELS=0`` is set, the model uses its PyTorch implementation of the same function;
 nothing else changes.

@@ -15,6 +15,8 @@
 #include <stdint.h>
 #include <stdlib.h>
 
+#include "softmax.h"
+
 #define DEFINE_LISTED(T, SUF, EXP)                                                                   \
 static inline __attribute__((always_inline)) int                                                   \
 listed_forward_##SUF(const T *q, const T *kv_src, const T *kv_rel, const T *bias,                    \
@@ -107,11 +109,7 @@ listed_backward_##SUF(const T *g, const T *q, const T *kv_src, const T *kv_rel, 
             }                                                                                        \
         }                                                                                            \
         /* softmax backward per head: dlogit = a * (d_att - sum_s a * d_att) */                      \
-        for (int64_t h = 0; h < H; h++) {                                                            \
-            T dot = 0;                                                                               \
-            for (int64_t s = 0; s < K; s++) dot += ar[s * H + h] * dl[s * H + h];                    \
-            for (int64_t s = 0; s < K; s++) dl[s * H + h] = ar[s * H + h] * (dl[s * H + h] - dot);   \
-        }                                                                                            \
+        fimp_softmax_backward_##SUF(ar, dl, K, H, (T)1);                                             \
         T *dqr = d_q + r * C;                                                                        \
         for (int64_t c = 0; c < C; c++) dqr[c] = 0;                                                  \
         for (int64_t s = 0; s < K; s++) {                                                            \

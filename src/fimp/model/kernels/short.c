@@ -11,6 +11,8 @@
 #include <stdint.h>
 #include <stdlib.h>
 
+#include "softmax.h"
+
 #define DEFINE_SHORT(T, SUF, EXP)                                                                    \
 static inline __attribute__((always_inline)) int                                                   \
 short_forward_##SUF(const T *qkv, int64_t R, int64_t S, int64_t C, int64_t H, T scale, T *out,       \
@@ -73,11 +75,7 @@ short_backward_##SUF(const T *g, const T *qkv, const T *att, int64_t R, int64_t 
                     dl[j * H + h] = acc;                                                             \
                 }                                                                                    \
             }                                                                                        \
-            for (int64_t h = 0; h < H; h++) {                                                        \
-                T dot = 0;                                                                           \
-                for (int64_t j = 0; j < S; j++) dot += ai[j * H + h] * dl[j * H + h];               \
-                for (int64_t j = 0; j < S; j++) dl[j * H + h] = ai[j * H + h] * (dl[j * H + h] - dot) * scale; \
-            }                                                                                        \
+            fimp_softmax_backward_##SUF(ai, dl, S, H, scale); /* then the logits' scale */         \
             T *dqi = dx + i * C3;                                                                    \
             for (int64_t j = 0; j < S; j++) {                                                        \
                 const T *kj = x + j * C3 + C;                                                        \
