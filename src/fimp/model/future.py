@@ -13,7 +13,6 @@ from __future__ import annotations
 import functools
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from fimp.data.features import Batch
@@ -32,6 +31,7 @@ from fimp.model.layers import (
     _run_chunks,
     _use_kernel,
 )
+from fimp.model.linear import BLOCKS, _bucket, _use_onednn, linear
 from fimp.model.matching import FutureMatching, Matches, partner_list
 
 __all__ = ["FutureDecoder", "TemporalAttention", "zone_gru"]
@@ -57,7 +57,7 @@ def _zone_gru_loop(gru: nn.GRU, inputs: torch.Tensor, h0: torch.Tensor, repeat: 
     """:func:`zone_gru` as a plain loop, the input projection once per distinct input."""
     if not torch.is_grad_enabled() and not torch.jit.is_tracing():
         return _zone_gru_loop_nograd(gru, inputs, h0, repeat)
-    gi = F.linear(inputs, gru.weight_ih_l0, gru.bias_ih_l0)  # [R, S, 3C]
+    gi = linear(inputs, gru.weight_ih_l0, gru.bias_ih_l0)  # [R, S, 3C]
     w_hh, b_hh = gru.weight_hh_l0, gru.bias_hh_l0
     if (_use_kernel("gru", gi) and not torch.is_autocast_enabled("cpu")
             and h0.dtype == w_hh.dtype == b_hh.dtype == gi.dtype):
@@ -69,7 +69,7 @@ def _zone_gru_loop(gru: nn.GRU, inputs: torch.Tensor, h0: torch.Tensor, repeat: 
     for zone in gi.unbind(1):
         i_rz, i_n = zone.split([2 * c, c], -1)
         for _ in range(repeat):
-            h_rz, h_n = F.linear(h, w_hh, b_hh).split([2 * c, c], -1)
+            h_rz, h_n = linear(h, w_hh, b_hh).split([2 * c, c], -1)
             r, z = torch.sigmoid(i_rz + h_rz).chunk(2, -1)  # r and z gates in one op each
             n = torch.tanh(torch.addcmul(i_n, r, h_n))
             h = torch.lerp(n, h, z)  # n + z * (h - n)
@@ -94,19 +94,28 @@ class _GRUKernel(torch.autograd.Function):
         # at a few thousand rows and be mapped and faulted in anew on every call
         save = [gi.new_empty(r, 4 * c) for _ in range(steps)]
         fwd, chunks, w_t = _kernel_fn("gru", "fimp_gru_forward", gi.dtype), _kernel_chunks(r), w_hh.t()
+        # the hidden-state product on oneDNN (fimp.model.linear): the state copied into a zero-padded
+        # block of a fixed row count, the gates read from the first r rows of the product
+        dnn = _use_onednn(gi, w_hh, b_hh) and r >= BLOCKS[-1]
+        if dnn:
+            h_pad, w_c = gi.new_zeros(_bucket(r), c), w_hh.contiguous()
 
-        def gates(r0: int, r1: int, zone, hp, hp_stride: int, ht, st) -> int:
+        def gates(r0: int, r1: int, zone, gh, hp, hp_stride: int, ht, st) -> int:
             return fwd(_off(zone, r0, s * c3), s * c3, _off(gh, r0, c3), _off(hp, r0, hp_stride), hp_stride, r1 - r0, c,
                        _off(ht, r0, steps * c), steps * c, _off(st, r0, 4 * c))
 
         hp, hp_stride = h0, c  # the previous state: h0, then a strided column of out
         for t in range(steps):
-            torch.addmm(b_hh, hp, w_t, out=gh)
-            _run_chunks(functools.partial(gates, zone=gi[:, t // repeat], hp=hp, hp_stride=hp_stride, ht=out[:, t],
+            if dnn:
+                h_pad[:r].copy_(h0 if t == 0 else out[:, t - 1])
+                gh = torch.ops.mkldnn._linear_pointwise(h_pad, w_c, b_hh, "none", [], "")
+            else:
+                torch.addmm(b_hh, hp, w_t, out=gh)
+            _run_chunks(functools.partial(gates, zone=gi[:, t // repeat], gh=gh, hp=hp, hp_stride=hp_stride, ht=out[:, t],
                                           st=save[t]), chunks)
             hp, hp_stride = out[:, t], steps * c
         ctx.save_for_backward(h0, w_hh, out)
-        ctx.repeat, ctx.gates = repeat, save
+        ctx.repeat, ctx.gates, ctx.dnn = repeat, save, dnn
         return out
 
     @staticmethod
@@ -117,7 +126,10 @@ class _GRUKernel(torch.autograd.Function):
         repeat = ctx.repeat
         s = steps // repeat
         g = g.contiguous()
-        d_gi, dgh, carry = g.new_empty(r, s, 3 * c), g.new_empty(r, 3 * c), g.new_zeros(r, c)
+        d_gi, carry = g.new_empty(r, s, 3 * c), g.new_zeros(r, c)
+        # with oneDNN the gate gradients live in a zero-padded block (rows past r stay 0)
+        dgh = g.new_zeros(_bucket(r), 3 * c) if ctx.dnn else g.new_empty(r, 3 * c)
+        w_t = w_hh.t().contiguous() if ctx.dnn else None
         d_w, d_b = torch.zeros_like(w_hh), g.new_zeros(3 * c)
         bwd, chunks = _kernel_fn("gru", "fimp_gru_backward", g.dtype), _kernel_chunks(r)
 
@@ -130,9 +142,12 @@ class _GRUKernel(torch.autograd.Function):
             # a zone's last step comes first: it writes the zone's input gradient, the others add
             _run_chunks(functools.partial(gates, gt=g[:, t], st=save[t], hp=hp, hp_stride=hp_stride,
                                           zone=d_gi[:, t // repeat], add=int(t % repeat != repeat - 1)), chunks)
-            d_w.addmm_(dgh.t(), hp)
-            d_b += dgh.sum(0)
-            carry.addmm_(dgh, w_hh)  # the gradient into the previous state
+            d_w.addmm_(dgh[:r].t(), hp)
+            d_b += dgh[:r].sum(0)
+            if ctx.dnn:  # the gradient into the previous state
+                carry.add_(torch.ops.mkldnn._linear_pointwise(dgh, w_t, None, "none", [], "")[:r])
+            else:
+                carry.addmm_(dgh, w_hh)
         return d_gi, carry, d_w, d_b, None
 
 
@@ -156,7 +171,7 @@ def _zone_gru_loop_nograd(gru: nn.GRU, inputs: torch.Tensor, h0: torch.Tensor, r
 
     params = (gru.weight_hh_l0, gru.bias_hh_l0, gru.weight_ih_l0, gru.bias_ih_l0)
     w_t, b_hh, w_ih, b_ih = _folded(gru, "zone_gru_x2", params, scaled)
-    gi = F.linear(inputs, w_ih, b_ih)  # [R, S, 3C], n part doubled
+    gi = linear(inputs, w_ih, b_ih)  # [R, S, 3C], n part doubled
     base = torch.cat([gi[..., :2 * c] + b_hh[:2 * c], b_hh[2 * c:].expand(*gi.shape[:-1], c)], -1)
     minus_one, two = inputs.new_full((), -1.0), inputs.new_full((), 2.0)
     h = h0.to(gi.dtype)  # under autocast (mixed-precision validation) the projections are bf16 / fp16

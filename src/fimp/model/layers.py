@@ -15,6 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from fimp.model.linear import Linear, linear
+
 __all__ = [
     "Dropout",
     "MLP",
@@ -118,7 +120,7 @@ class MLP(nn.Module):
         super().__init__()
         d_hidden = d_hidden or max(d_in, d_out)
         self.net = nn.Sequential(
-            nn.Linear(d_in, d_hidden), nn.LayerNorm(d_hidden), nn.ReLU(inplace=True), nn.Linear(d_hidden, d_out)
+            Linear(d_in, d_hidden), nn.LayerNorm(d_hidden), nn.ReLU(inplace=True), Linear(d_hidden, d_out)
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -159,7 +161,7 @@ class FeedForward(nn.Module):
 
     def __init__(self, dim: int, ratio: int, dropout: float = 0.0) -> None:
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(dim, dim * ratio), nn.ReLU(inplace=True), nn.Linear(dim * ratio, dim))
+        self.net = nn.Sequential(Linear(dim, dim * ratio), nn.ReLU(inplace=True), Linear(dim * ratio, dim))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return _on_rows(self.net, x)
@@ -448,8 +450,8 @@ class SelfAttentionBlock(nn.Module):
         self.heads = heads
         self.fast = False
         self.norm1 = nn.LayerNorm(dim)
-        self.qkv = nn.Linear(dim, 3 * dim)
-        self.out = nn.Linear(dim, dim)
+        self.qkv = Linear(dim, 3 * dim)
+        self.out = Linear(dim, dim)
         self.norm2 = nn.LayerNorm(dim)
         self.ffn = FeedForward(dim, ffn_ratio, dropout)
         self.drop = Dropout(dropout)
@@ -501,8 +503,8 @@ class SelfAttentionBlock(nn.Module):
         h = self.heads
         hx = self.norm1(x)
         w, b = self.qkv.weight, self.qkv.bias
-        q = F.linear(hx[:, -1:], w[:c], b[:c]).reshape(r, 1, h, c // h).transpose(1, 2)  # [R, h, 1, d]
-        kv = F.linear(hx, w[c:], b[c:]).reshape(r, n, 2, h, c // h).permute(2, 0, 3, 1, 4).contiguous()
+        q = linear(hx[:, -1:], w[:c], b[:c]).reshape(r, 1, h, c // h).transpose(1, 2)  # [R, h, 1, d]
+        kv = linear(hx, w[c:], b[c:]).reshape(r, n, 2, h, c // h).permute(2, 0, 3, 1, 4).contiguous()
         if self.fast and key_mask is not None and torch.is_grad_enabled():
             o = _merge_heads(_bmm_attention(q.contiguous(), *kv.unbind(0), key_mask))  # [R, 1, C]
         else:
@@ -532,9 +534,9 @@ class CrossAttentionBlock(nn.Module):
         self.heads = heads
         self.fast = False
         self.norm_q = nn.LayerNorm(dim)
-        self.q = nn.Linear(dim, dim)
-        self.kv = nn.Linear(dim, 2 * dim)
-        self.out = nn.Linear(dim, dim)
+        self.q = Linear(dim, dim)
+        self.kv = Linear(dim, 2 * dim)
+        self.out = Linear(dim, dim)
         self.norm2 = nn.LayerNorm(dim)
         self.ffn = FeedForward(dim, ffn_ratio, dropout)
         self.drop = Dropout(dropout)
@@ -668,11 +670,11 @@ class PairAttentionBlock(nn.Module):
         self.blocked = True  # under autograd: listed_attention (False: the plain gathered tensors)
         self.listed_rows: int | None = None  # rows per block of listed_attention (None: its default)
         self.norm_q = nn.LayerNorm(dim)
-        self.q = nn.Linear(dim, dim)
+        self.q = Linear(dim, dim)
         self.src = MLP(dim, dim)
         self.rel = MLP(4, dim)
-        self.kv = nn.Linear(dim, 2 * dim)
-        self.out = nn.Linear(dim, dim)
+        self.kv = Linear(dim, 2 * dim)
+        self.out = Linear(dim, dim)
         self.norm2 = nn.LayerNorm(dim)
         self.ffn = FeedForward(dim, ffn_ratio, dropout)
         self.drop = Dropout(dropout)
@@ -723,12 +725,12 @@ class PairAttentionBlock(nn.Module):
         b, g, n, c = x.shape
         h, d = self.heads, c // self.heads
         qh = _split_heads(q, h)  # [B, G, h, N, d]
-        kv_src = F.linear(self.src.net[:-1](x), *self._src_kv())
+        kv_src = linear(self.src.net[:-1](x), *self._src_kv())
         ks, vs = (_split_heads(t, h) for t in kv_src.chunk(2, dim=-1))  # [B, G, h, N, d]
         rel_h = self.rel.net[:-1](rel)  # [B, N, N, C_r] hidden layer of the pair MLP
         if g * h <= self.rel.net[-1].in_features:
             return self._absorbed_pairs(qh, ks, vs, rel_h, allowed, bias)
-        kv_rel = F.linear(rel_h, *self._rel_kv())
+        kv_rel = linear(rel_h, *self._rel_kv())
         kr, vr = (t.reshape(b, n, n, h, d) for t in kv_rel.chunk(2, dim=-1))  # [B, N, N, h, d]
         if not torch.is_grad_enabled():
             # in place, the mask as -inf in the (small, per-pair) bias: one pass over the logits
@@ -793,18 +795,18 @@ class PairAttentionBlock(nn.Module):
         h, d = self.heads, c // self.heads
         k = partners.valid.shape[1]
         q = self.q(self.norm_q(x))  # [R, C]
-        kv_src = F.linear(self.src.net[:-1](x), *self._src_kv())  # [R, 2C]
+        kv_src = linear(self.src.net[:-1](x), *self._src_kv())  # [R, 2C]
         # the pair MLP runs only on the distinct listed pairs, not on all B * N * N
         rel_h = self.rel.net[:-1](rel.reshape(-1, rel.shape[-1]).index_select(0, partners.pairs))  # [P, C_r]
         heads = _head_indicator(c, h, x)
         if self._absorb_listed(r, k, rel_h.shape[0]):
             msg = self._listed_absorbed(q, kv_src, rel_h, partners, heads)
         elif not torch.is_grad_enabled() and not torch.jit.is_tracing():
-            msg = self._listed_bags(q, kv_src, F.linear(rel_h, *self._rel_kv()), partners)
+            msg = self._listed_bags(q, kv_src, linear(rel_h, *self._rel_kv()), partners)
         elif self.blocked and not torch.jit.is_tracing():
-            msg = listed_attention(q, kv_src, F.linear(rel_h, *self._rel_kv()), partners, heads, self.listed_rows)
+            msg = listed_attention(q, kv_src, linear(rel_h, *self._rel_kv()), partners, heads, self.listed_rows)
         else:
-            kv_rel = F.linear(rel_h, *self._rel_kv())  # [P, 2C]
+            kv_rel = linear(rel_h, *self._rel_kv())  # [P, 2C]
             # keys and values gathered separately from the small [R, C] / [P, C] tables: no
             # [R * k, 2C] tensor whose split's backward would copy both gradients into one
             keys, vals = (

@@ -1,0 +1,184 @@
+"""Linear layers whose CPU matrix products may run on oneDNN instead of MKL (same function).
+
+PyTorch computes a float32 ``F.linear`` on the CPU with MKL's sgemm. On AMD CPUs with AVX-512
+(Zen 4 / Zen 5) MKL runs a code path that reaches about 60-90 GFLOP/s per core, while oneDNN,
+which PyTorch also ships and which picks its kernels by the CPU's instruction sets, reaches about
+150-190 GFLOP/s on the same products (measured on the 2-core AMD EPYC Zen 5 dev machine, one thread,
+[19 200, 64] x [64, 256] and similar shapes; `benchmarks/results/train_throughput.md`).
+
+:func:`linear` is ``F.linear`` with the forward product and the input gradient on oneDNN
+(``torch.ops.mkldnn._linear_pointwise``) where :func:`onednn_enabled` says so, and the weight
+gradient as a sum of oneDNN products over blocks of rows where that is faster (:func:`_weight_grad`).
+The results equal ``F.linear``'s up to float32 rounding (another summation order).
+
+oneDNN compiles a kernel per problem shape (0.2-3 ms) and caches it, so products whose row count
+changes from batch to batch would compile on every call: the rows are cut into blocks of fixed
+sizes (:data:`BLOCKS`, powers of two) and the remainder, fewer than the smallest block, goes to MKL.
+
+:class:`Linear` is ``nn.Linear`` (same parameters, same state-dict keys) that calls :func:`linear`
+when its ``fast`` flag is set (the model's fast path, :meth:`fimp.model.FIMP.set_fast_path`).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["BLOCKS", "Linear", "linear", "onednn_enabled"]
+
+#: the row counts of oneDNN's products, largest first (a row count outside these is cut into them)
+BLOCKS = tuple(1 << j for j in range(14, 7, -1))  # 16 384 ... 256
+
+
+@functools.cache
+def onednn_enabled() -> bool:
+    """Whether :func:`linear` runs its products on oneDNN.
+
+    ``FIMP_ONEDNN=0`` never, ``FIMP_ONEDNN=1`` wherever this PyTorch build has oneDNN's linear;
+    unset (default): where it has it and the CPU has AVX-512 (where it was measured faster than
+    MKL; on AVX2-only CPUs both run at about the same speed and MKL is kept). Read once per process.
+    """
+    flag = os.environ.get("FIMP_ONEDNN", "").strip()
+    if flag == "0":
+        return False
+    available = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+    if flag == "1" or not available:
+        return available
+    try:
+        return torch.backends.cpu.get_cpu_capability() == "AVX512"
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def _bucket(m: int) -> int:
+    """``m`` rounded up to a multiple of 2**(floor(log2 m) - 4) (at least 256): 16 row counts per
+    octave, at most 1/16 more rows."""
+    q = max(256, 1 << max(0, m.bit_length() - 5))
+    return -(-m // q) * q
+
+
+def _rows_product(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, view_ok: bool = False) -> torch.Tensor:
+    """``x @ w.T + b`` for contiguous ``x`` [m, k], ``w`` [n, k] on oneDNN over a fixed set of row
+    counts, so that its compiled kernels are reused from batch to batch.
+
+    ``m`` on the set (:func:`_bucket`): one call. Else, with ``view_ok`` and k <= n, the rows are
+    copied into :func:`_bucket` rows (the extra ones zero) and the result is a view of the first
+    ``m`` rows; otherwise the rows are cut into blocks of :data:`BLOCKS` whose outputs are copied
+    into place, and the remainder (under 256 rows) goes to MKL.
+    """
+    m, k = x.shape
+    lp = torch.ops.mkldnn._linear_pointwise
+    pad = _bucket(m)
+    if pad == m:
+        return lp(x, w, b, "none", [], "")
+    if view_ok and k <= w.shape[0]:
+        xp = x.new_empty(pad, k)
+        xp[:m].copy_(x)
+        xp[m:].zero_()
+        return lp(xp, w, b, "none", [], "")[:m]
+    out = x.new_empty(m, w.shape[0])
+    i = 0
+    for blk in BLOCKS:
+        while m - i >= blk:
+            out[i:i + blk].copy_(lp(x[i:i + blk], w, b, "none", [], ""))
+            i += blk
+    if i < m:
+        if b is None:
+            torch.mm(x[i:], w.t(), out=out[i:])
+        else:
+            torch.addmm(b, x[i:], w.t(), out=out[i:])
+    return out
+
+
+#: rows per oneDNN product of the weight gradient (its reduction dimension), and the narrowest
+#: and widest side from which oneDNN beats MKL there (measured: [64, 1024] x [1024, 256] blocks ~120
+#: GFLOP/s against ~70 for MKL on the whole rows; at 64 x 64 or 16 x 64 MKL is as fast or faster)
+WGRAD_BLOCK, WGRAD_MIN_SIDE, WGRAD_MIN_WIDE = 1024, 32, 128
+
+
+def _weight_grad(g: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``g.T @ x`` ([n, m] x [m, k]) for contiguous ``g`` [m, n], ``x`` [m, k]: summed over blocks of
+    :data:`WGRAD_BLOCK` rows on oneDNN (each a fixed-shape product), the remaining rows on MKL;
+    one MKL product where oneDNN is no faster."""
+    (m, n), k = g.shape, x.shape[1]
+    blocks = m // WGRAD_BLOCK
+    if min(k, n) < WGRAD_MIN_SIDE or max(k, n) < WGRAD_MIN_WIDE or blocks < 2:
+        return torch.mm(g.t(), x)
+    lp, bs = torch.ops.mkldnn._linear_pointwise, WGRAD_BLOCK
+    # the wider side as oneDNN's weight operand ([out, B] x [B, in] -> out x in): the faster layout
+    a, c = (g, x) if k > n else (x, g)
+    acc = lp(a[:bs].t(), c[:bs].t(), None, "none", [], "")
+    for i in range(1, blocks):
+        acc.add_(lp(a[i * bs:(i + 1) * bs].t(), c[i * bs:(i + 1) * bs].t(), None, "none", [], ""))
+    if blocks * bs < m:
+        acc.addmm_(a[blocks * bs:].t(), c[blocks * bs:])
+    return acc if k > n else acc.t()
+
+
+class _OneDNNLinear(torch.autograd.Function):
+    """:func:`_rows_product` with its gradients: input by oneDNN, weight and bias by MKL / a sum.
+    Its output is never a view (autograd forbids in-place changes of a custom Function's views)."""
+
+    @staticmethod
+    def forward(ctx, x, w, b):  # type: ignore[override]
+        ctx.save_for_backward(x, w)
+        ctx.has_bias = b is not None
+        return _rows_product(x, w, b)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):  # type: ignore[override]
+        x, w = ctx.saved_tensors
+        g = g.contiguous()
+        d_x = _rows_product(g, w.t().contiguous(), None, view_ok=True) if ctx.needs_input_grad[0] else None
+        d_w = _weight_grad(g, x) if ctx.needs_input_grad[1] else None
+        d_b = g.sum(0) if ctx.has_bias and ctx.needs_input_grad[2] else None
+        return d_x, d_w, d_b
+
+
+def _use_onednn(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> bool:
+    if x.device.type != "cpu" or x.dim() < 2 or torch.jit.is_tracing() or torch.is_autocast_enabled("cpu"):
+        return False
+    if x.dtype != torch.float32 or w.dtype != torch.float32 or (b is not None and b.dtype != torch.float32):
+        return False
+    if x.numel() < BLOCKS[-1] * x.shape[-1] or not onednn_enabled():
+        return False
+    return not (hasattr(torch, "onnx") and torch.onnx.is_in_onnx_export())
+
+
+def linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None) -> torch.Tensor:
+    """``F.linear(x, w, b)``; on the CPU in float32 with at least :data:`BLOCKS`\\ [-1] rows its
+    products on oneDNN where :func:`onednn_enabled` (module docstring). Not under autocast, tracing
+    or ONNX export (plain ``F.linear`` there)."""
+    if not _use_onednn(x, w, b):
+        return F.linear(x, w, b)
+    rows = x.reshape(-1, x.shape[-1]).contiguous()
+    w = w.contiguous()
+    m, n = rows.shape[0], w.shape[0]
+    if not (torch.is_grad_enabled() and (x.requires_grad or w.requires_grad or (b is not None and b.requires_grad))):
+        return _rows_product(rows, w, b, view_ok=True).view(*x.shape[:-1], n)
+    pad = _bucket(m)
+    if pad != m and rows.shape[1] <= n:
+        # zero rows up to a row count of the set (copying the narrower side, the input), sliced off
+        # again outside the Function; their gradient rows are zero and drop out of the weight's
+        y = _OneDNNLinear.apply(F.pad(rows, (0, 0, 0, pad - m)), w, b)[:m]
+    else:
+        y = _OneDNNLinear.apply(rows, w, b)
+    return y.view(*x.shape[:-1], n)
+
+
+class Linear(nn.Linear):
+    """``nn.Linear`` (same parameters and state-dict keys) that runs :func:`linear` when ``fast``."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.fast = False
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.fast:
+            return linear(x, self.weight, self.bias)
+        return F.linear(x, self.weight, self.bias)

@@ -1,0 +1,132 @@
+"""fimp.model.linear: F.linear with its CPU products on oneDNN (same function up to float rounding)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from fimp.model import linear as lin
+
+needs_onednn = pytest.mark.skipif(
+    not (torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")),
+    reason="this PyTorch build has no oneDNN linear (torch.ops.mkldnn._linear_pointwise)",
+)
+
+
+@pytest.fixture
+def onednn(monkeypatch):
+    """oneDNN on, whatever the CPU (FIMP_ONEDNN=1), for one test."""
+    monkeypatch.setenv("FIMP_ONEDNN", "1")
+    lin.onednn_enabled.cache_clear()
+    yield
+    lin.onednn_enabled.cache_clear()
+
+
+def test_env_switch_turns_onednn_off(monkeypatch):
+    monkeypatch.setenv("FIMP_ONEDNN", "0")
+    lin.onednn_enabled.cache_clear()
+    try:
+        assert lin.onednn_enabled() is False
+        x, w = torch.randn(3000, 64), torch.randn(32, 64)
+        assert torch.equal(lin.linear(x, w), F.linear(x, w))  # the plain op itself, bitwise
+    finally:
+        lin.onednn_enabled.cache_clear()
+
+
+def test_bucket_bounds_the_row_counts():
+    for m in [1, 100, 255, 256, 257, 3840, 12800, 19200, 19201, 115200, 310174]:
+        p = lin._bucket(m)
+        assert p >= m and p >= 256
+        assert p <= max(m * (1 + 1 / 16), m + 255)  # 1/16 more, or under one block of 256
+    # a batch whose rows drift between 10 000 and 20 000 compiles at most ~2 x 16 kernels per layer
+    assert len({lin._bucket(m) for m in range(10_000, 20_001)}) <= 34
+
+
+@needs_onednn
+@pytest.mark.parametrize("m", [100, 256, 3840, 5000, 19213])
+@pytest.mark.parametrize("k,n", [(16, 64), (64, 256), (256, 64)])
+def test_linear_equals_f_linear_with_gradients(onednn, m, k, n):
+    torch.manual_seed(m + k)
+    x = torch.randn(m, k, dtype=torch.float32, requires_grad=True)
+    w = torch.randn(n, k, requires_grad=True)
+    b = torch.randn(n, requires_grad=True)
+    g = torch.randn(m, n)
+    y = lin.linear(x, w, b)
+    ref = F.linear(x, w, b)
+    assert y.shape == ref.shape and y.is_contiguous()
+    torch.testing.assert_close(y, ref, rtol=1e-5, atol=1e-4)
+    got = torch.autograd.grad(y, (x, w, b), g)
+    want = torch.autograd.grad(ref, (x, w, b), g)
+    for a, e in zip(got, want, strict=True):
+        torch.testing.assert_close(a, e, rtol=1e-5, atol=2e-3)
+
+
+@needs_onednn
+def test_linear_without_bias_3d_input_and_inplace_use(onednn):
+    """A 3-D input, no bias, and an in-place ReLU on the output (as nn.ReLU(inplace=True) does)."""
+    torch.manual_seed(0)
+    x = torch.randn(40, 123, 64, requires_grad=True)
+    w = torch.randn(256, 64, requires_grad=True)
+    y = torch.relu_(lin.linear(x, w))
+    ref = torch.relu(F.linear(x, w))
+    torch.testing.assert_close(y, ref, rtol=1e-5, atol=1e-4)
+    (y.square().sum()).backward()
+    gx, gw = x.grad.clone(), w.grad.clone()
+    x.grad = w.grad = None
+    ref.square().sum().backward()
+    torch.testing.assert_close(gx, x.grad, rtol=1e-4, atol=1e-3)
+    torch.testing.assert_close(gw, w.grad, rtol=1e-4, atol=1e-2)
+    with torch.no_grad():
+        torch.testing.assert_close(lin.linear(x, w), F.linear(x, w), rtol=1e-5, atol=1e-4)
+
+
+@needs_onednn
+def test_linear_keeps_plain_path_where_it_must(onednn):
+    """float64, autocast and few rows stay on F.linear (bitwise the same)."""
+    x64, w64 = torch.randn(3000, 64, dtype=torch.float64), torch.randn(32, 64, dtype=torch.float64)
+    assert torch.equal(lin.linear(x64, w64), F.linear(x64, w64))
+    x, w = torch.randn(10, 64), torch.randn(32, 64)
+    assert torch.equal(lin.linear(x, w), F.linear(x, w))
+    xb = torch.randn(3000, 64)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert lin.linear(xb, w).dtype == torch.bfloat16
+
+
+def test_linear_module_is_nn_linear_with_the_same_keys():
+    torch.manual_seed(0)
+    a, plain = lin.Linear(8, 4), nn.Linear(8, 4)
+    plain.load_state_dict(a.state_dict())
+    assert isinstance(a, nn.Linear) and list(a.state_dict()) == ["weight", "bias"]
+    x = torch.randn(5, 8)
+    assert torch.equal(a(x), plain(x))  # fast off: F.linear itself
+    a.fast = True
+    torch.testing.assert_close(a(x), plain(x))
+
+
+@needs_onednn
+@pytest.mark.parametrize("rows", [256, 300])  # 300: the state padded to 512 rows for oneDNN
+def test_gru_kernel_with_onednn_state_products_equals_nn_gru(onednn, monkeypatch, rows):
+    """The GRU-gate kernel with its hidden-state products on oneDNN (float32) gives nn.GRU's outputs
+    and gradients, and that path ran."""
+    from fimp.model import future, kernels
+
+    if kernels.kernel("gru") is None:
+        pytest.skip("no C compiler here: the GRU loop runs its PyTorch version")
+    used = []
+    real = future._use_onednn
+    monkeypatch.setattr(future, "_use_onednn", lambda *a: used.append(real(*a)) or used[-1])
+    torch.manual_seed(3)
+    gru = torch.nn.GRU(16, 16, batch_first=True)
+    x = torch.randn(rows, 2, 16, requires_grad=True)
+    h0 = torch.randn(rows, 16, requires_grad=True)
+    got = future.zone_gru(gru, x, h0, 3, fast=True)
+    assert used == [True]
+    want = gru(x.repeat_interleave(3, 1), h0[None])[0]
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    g = torch.randn(want.shape)
+    inputs = (x, h0, *gru.parameters())
+    for a, b in zip(torch.autograd.grad((got * g).sum(), inputs), torch.autograd.grad((want * g).sum(), inputs),
+                    strict=True):
+        assert float((a - b).abs().max()) <= 1e-5 * float(b.abs().max())
