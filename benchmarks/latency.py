@@ -53,7 +53,7 @@ COMPILE_SECTION = "<!-- torch.compile (benchmarks/latency.py --compile) -->"
 GENERATED = (OPS_SECTION, COMPILE_SECTION, SECTION)
 #: the ops that are matrix products (their FLOPs are what torch.utils.flop_counter counts)
 MATRIX_OPS = ("aten::addmm", "aten::mm", "aten::bmm", "aten::_scaled_dot_product_flash_attention_for_cpu",
-              "aten::baddbmm")
+              "aten::baddbmm", "mkldnn::_linear_pointwise")
 #: module groups of the breakdown: (label, module names in this layout, names in the flat format-1 layout)
 MODULES = [
     ("lane gathering + Eq. 7 embedding", ["lanes"], ["lane_encoder"]),
@@ -266,6 +266,8 @@ def _matrix_flops(name: str, shapes: list) -> float:
         return 2.0 * shapes[1][0] * shapes[1][1] * shapes[2][1]
     if name == "aten::mm" and len(shapes[0]) == 2 and len(shapes[1]) == 2:
         return 2.0 * shapes[0][0] * shapes[0][1] * shapes[1][1]
+    if name == "mkldnn::_linear_pointwise" and len(shapes[0]) == 2 and len(shapes[1]) == 2:  # fimp.model.linear
+        return 2.0 * shapes[0][0] * shapes[0][1] * shapes[1][0]
     if name in ("aten::bmm", "aten::baddbmm"):
         a, b = (shapes[0], shapes[1]) if name == "aten::bmm" else (shapes[1], shapes[2])
         return 2.0 * a[0] * a[1] * a[2] * b[2]
@@ -294,6 +296,8 @@ def _alone_ms(name: str, shapes: list, reps: int = 30) -> float:
         run = lambda: torch.bmm(ts[0], ts[1])  # noqa: E731
     elif name == "aten::baddbmm":
         run = lambda: torch.baddbmm(ts[0], ts[1], ts[2])  # noqa: E731
+    elif name == "mkldnn::_linear_pointwise":
+        run = lambda: torch.ops.mkldnn._linear_pointwise(ts[0], ts[1], ts[2], "none", [], "")  # noqa: E731
     elif name == "aten::_scaled_dot_product_flash_attention_for_cpu":
         mask = ts[3] > 0 if len(ts) > 3 and ts[3] is not None else None
         run = lambda: F.scaled_dot_product_attention(ts[0], ts[1], ts[2], attn_mask=mask)  # noqa: E731

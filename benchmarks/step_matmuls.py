@@ -35,7 +35,7 @@ import train_throughput as tt  # noqa: E402  (the benchmark's batches, models an
 
 #: the dense products (FLOPs from their recorded shapes by latency.py's ``_matrix_flops``)
 PRODUCTS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::_scaled_dot_product_flash_attention_for_cpu",
-            "aten::_scaled_dot_product_flash_attention_for_cpu_backward")
+            "aten::_scaled_dot_product_flash_attention_for_cpu_backward", "mkldnn::_linear_pointwise")
 
 
 def product_flops(events) -> tuple[float, float, dict[str, list[float]]]:
@@ -78,15 +78,21 @@ def worker(args: argparse.Namespace) -> dict:
 
 
 def _peak_gflops() -> tuple[float, str]:
-    """The core's float32 FMA peak at its current clock (AVX2: 2 FMA units x 8 lanes x 2 FLOPs)."""
-    mhz = 0.0
+    """The core's float32 FMA peak at its reported clock: 2 FMA units x 8 lanes x 2 FLOPs with AVX2,
+    x 16 lanes with AVX-512 (full-width units, as on Zen 5 and Intel server cores; Zen 4 splits a
+    512-bit FMA in two, so its peak is the AVX2 one). A boost clock above the reported one raises it."""
+    mhz, flags = 0.0, set()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("cpu MHz"):
+            if line.startswith("cpu MHz") and not mhz:
                 mhz = float(line.split(":")[1])
-                break
+            elif line.startswith("flags") and not flags:
+                flags = set(line.split(":")[1].split())
     except (OSError, ValueError):
         pass
+    if "avx512f" in flags:
+        return 64.0 * mhz / 1000.0, (f"64 FLOPs per cycle (2 AVX-512 FMA units x 16 floats x 2; on a core that splits "
+                                     f"512-bit FMAs it is half) at the reported {mhz:.0f} MHz")
     return 32.0 * mhz / 1000.0, f"32 FLOPs per cycle (2 AVX2 FMA units x 8 floats x 2) at {mhz:.0f} MHz"
 
 
@@ -107,7 +113,8 @@ def _markdown(result: dict) -> str:
         f"Written by `benchmarks/step_matmuls.py`. Machine: {result['machine']}. One thread; batches of "
         f"{result['batch_size']} scenes as in `train_throughput` (sim = SUMO demo cache, synthetic = 40 agents / 800 "
         f"lanes per scene); {result['steps']} steps per code after {result['warmup']} warm-up steps. Dense products = "
-        "mm / addmm / bmm / baddbmm and the fused attention (forward and backward); FLOPs from their shapes, CPU ms "
+        "mm / addmm / bmm / baddbmm, oneDNN's linear (`fimp.model.linear`) and the fused attention (forward and "
+        "backward); FLOPs from their shapes, CPU ms "
         f"their self time under torch.profiler; the rest = step - products. Peak: {result['peak_note']} = "
         f"{result['peak_gflops']:.0f} GFLOP/s.",
         "",

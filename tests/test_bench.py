@@ -89,6 +89,7 @@ def test_latency_op_profile_counts_matrix_flops_and_keeps_the_other_sections(tmp
     assert lat._matrix_flops("aten::bmm", [[240, 30, 16], [240, 16, 30]]) == 2 * 240 * 30 * 16 * 30
     sdpa = [[30, 1, 48, 128], [30, 1, 400, 128], [30, 1, 400, 128], [], [], [30, 1, 1, 400], []]
     assert lat._matrix_flops("aten::_scaled_dot_product_flash_attention_for_cpu", sdpa) == 4 * 30 * 48 * 400 * 128
+    assert lat._matrix_flops("mkldnn::_linear_pointwise", [[1024, 64], [256, 64], [], [], [], []]) == 2 * 1024 * 64 * 256
     assert lat._matrix_flops("aten::mul", [[3, 3], [3, 3]]) == 0.0
     assert lat._alone_ms("aten::addmm", [[8], [16, 4], [4, 8], [], []], reps=2) > 0.0
     assert lat._alone_ms("aten::baddbmm", [[2, 3, 5], [2, 3, 4], [2, 4, 5], [], []], reps=2) > 0.0
