@@ -46,7 +46,7 @@ def test_bucket_bounds_the_row_counts():
 
 @needs_onednn
 @pytest.mark.parametrize("m", [100, 256, 3840, 5000, 19213])
-@pytest.mark.parametrize("k,n", [(16, 64), (64, 256), (256, 64)])
+@pytest.mark.parametrize("k,n", [(16, 64), (64, 256), (256, 64), (32, 128)])
 def test_linear_equals_f_linear_with_gradients(onednn, m, k, n):
     torch.manual_seed(m + k)
     x = torch.randn(m, k, dtype=torch.float32, requires_grad=True)

@@ -22,6 +22,7 @@ when its ``fast`` flag is set (the model's fast path, :meth:`fimp.model.FIMP.set
 from __future__ import annotations
 
 import functools
+import math
 import os
 
 import torch
@@ -94,21 +95,24 @@ def _rows_product(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, view
     return out
 
 
-#: rows per oneDNN product of the weight gradient (its reduction dimension), and the narrowest
-#: and widest side from which oneDNN beats MKL there (measured: [64, 1024] x [1024, 256] blocks ~120
-#: GFLOP/s against ~70 for MKL on the whole rows; at 64 x 64 or 16 x 64 MKL is as fast or faster)
-WGRAD_BLOCK, WGRAD_MIN_SIDE, WGRAD_MIN_WIDE = 1024, 32, 128
+#: the weight gradient's oneDNN blocks hold about this many multiply-adds (rows x k x n), so that the
+#: per-call overhead stays small next to the product: 1 024 rows at 64 x 256, 4 096 at 32 x 128
+#: (measured: ~120 against ~70 GFLOP/s for MKL on the whole rows at C = 64, ~60 against ~45 at C = 32)
+WGRAD_BLOCK_MACS = 1 << 24
+#: the narrowest and widest side from which oneDNN's blocks beat MKL there (at 32 x 32 or 16 x 64 they do not)
+WGRAD_MIN_SIDE, WGRAD_MIN_WIDE = 32, 96
 
 
 def _weight_grad(g: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """``g.T @ x`` ([n, m] x [m, k]) for contiguous ``g`` [m, n], ``x`` [m, k]: summed over blocks of
-    :data:`WGRAD_BLOCK` rows on oneDNN (each a fixed-shape product), the remaining rows on MKL;
-    one MKL product where oneDNN is no faster."""
+    rows on oneDNN (each a fixed-shape product of about :data:`WGRAD_BLOCK_MACS` multiply-adds, a power
+    of two from 1 024 to 8 192 rows), the remaining rows on MKL; one MKL product where oneDNN is no faster."""
     (m, n), k = g.shape, x.shape[1]
-    blocks = m // WGRAD_BLOCK
+    bs = 1 << min(13, max(10, round(math.log2(WGRAD_BLOCK_MACS / (k * n)))))
+    blocks = m // bs
     if min(k, n) < WGRAD_MIN_SIDE or max(k, n) < WGRAD_MIN_WIDE or blocks < 2:
         return torch.mm(g.t(), x)
-    lp, bs = torch.ops.mkldnn._linear_pointwise, WGRAD_BLOCK
+    lp = torch.ops.mkldnn._linear_pointwise
     # the wider side as oneDNN's weight operand ([out, B] x [B, in] -> out x in): the faster layout
     a, c = (g, x) if k > n else (x, g)
     acc = lp(a[:bs].t(), c[:bs].t(), None, "none", [], "")
