@@ -46,7 +46,7 @@ def test_bucket_bounds_the_row_counts():
 
 @needs_onednn
 @pytest.mark.parametrize("m", [100, 256, 3840, 5000, 19213])
-@pytest.mark.parametrize("k,n", [(16, 64), (64, 256), (256, 64), (32, 128)])
+@pytest.mark.parametrize("k,n", [(16, 64), (64, 256), (256, 64), (128, 64)])
 def test_linear_equals_f_linear_with_gradients(onednn, m, k, n):
     torch.manual_seed(m + k)
     x = torch.randn(m, k, dtype=torch.float32, requires_grad=True)
@@ -68,7 +68,7 @@ def test_linear_without_bias_3d_input_and_inplace_use(onednn):
     """A 3-D input, no bias, and an in-place ReLU on the output (as nn.ReLU(inplace=True) does)."""
     torch.manual_seed(0)
     x = torch.randn(40, 123, 64, requires_grad=True)
-    w = torch.randn(256, 64, requires_grad=True)
+    w = torch.randn(256, 64, requires_grad=True)  # 4 920 rows, padded to 5 120
     y = torch.relu_(lin.linear(x, w))
     ref = torch.relu(F.linear(x, w))
     torch.testing.assert_close(y, ref, rtol=1e-5, atol=1e-4)
@@ -84,11 +84,14 @@ def test_linear_without_bias_3d_input_and_inplace_use(onednn):
 
 @needs_onednn
 def test_linear_keeps_plain_path_where_it_must(onednn):
-    """float64, autocast and few rows stay on F.linear (bitwise the same)."""
-    x64, w64 = torch.randn(3000, 64, dtype=torch.float64), torch.randn(32, 64, dtype=torch.float64)
+    """float64, autocast, few rows and narrow layers stay on F.linear (bitwise the same)."""
+    x64, w64 = torch.randn(3000, 64, dtype=torch.float64), torch.randn(128, 64, dtype=torch.float64)
     assert torch.equal(lin.linear(x64, w64), F.linear(x64, w64))
-    x, w = torch.randn(10, 64), torch.randn(32, 64)
+    x, w = torch.randn(10, 64), torch.randn(128, 64)
     assert torch.equal(lin.linear(x, w), F.linear(x, w))
+    narrow = torch.randn(128, 32)  # 32 x 128 < MIN_MACS_PER_ROW: the C = 32 feed-forward stays on MKL
+    xn = torch.randn(3000, 32)
+    assert 32 * 128 < lin.MIN_MACS_PER_ROW and torch.equal(lin.linear(xn, narrow), F.linear(xn, narrow))
     xb = torch.randn(3000, 64)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         assert lin.linear(xb, w).dtype == torch.bfloat16
@@ -118,9 +121,9 @@ def test_gru_kernel_with_onednn_state_products_equals_nn_gru(onednn, monkeypatch
     real = future._use_onednn
     monkeypatch.setattr(future, "_use_onednn", lambda *a: used.append(real(*a)) or used[-1])
     torch.manual_seed(3)
-    gru = torch.nn.GRU(16, 16, batch_first=True)
-    x = torch.randn(rows, 2, 16, requires_grad=True)
-    h0 = torch.randn(rows, 16, requires_grad=True)
+    gru = torch.nn.GRU(64, 64, batch_first=True)  # [192, 64] state weights: on oneDNN
+    x = torch.randn(rows, 2, 64, requires_grad=True)
+    h0 = torch.randn(rows, 64, requires_grad=True)
     got = future.zone_gru(gru, x, h0, 3, fast=True)
     assert used == [True]
     want = gru(x.repeat_interleave(3, 1), h0[None])[0]

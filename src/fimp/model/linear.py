@@ -29,7 +29,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["BLOCKS", "Linear", "linear", "onednn_enabled"]
+__all__ = ["BLOCKS", "MIN_MACS_PER_ROW", "Linear", "linear", "onednn_enabled"]
+
+#: the fewest multiply-adds per row (in x out features) for oneDNN: narrower layers stay on MKL. On
+#: SUMO batches whose size changes every step (measured after 40 warm-up steps, paired against MKL
+#: throughout) oneDNN made the C = 64 step 1.13x faster but the C = 32 one 0.95x: there the padding
+#: and per-call costs outweigh the faster products (at 32 x 128 and 32 x 96 the products are small)
+MIN_MACS_PER_ROW = 64 * 128
 
 #: the row counts of oneDNN's products, largest first (a row count outside these is cut into them)
 BLOCKS = tuple(1 << j for j in range(14, 7, -1))  # 16 384 ... 256
@@ -149,14 +155,14 @@ def _use_onednn(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> boo
         return False
     if x.dtype != torch.float32 or w.dtype != torch.float32 or (b is not None and b.dtype != torch.float32):
         return False
-    if x.numel() < BLOCKS[-1] * x.shape[-1] or not onednn_enabled():
+    if x.numel() < BLOCKS[-1] * x.shape[-1] or w.shape[0] * w.shape[1] < MIN_MACS_PER_ROW or not onednn_enabled():
         return False
     return not (hasattr(torch, "onnx") and torch.onnx.is_in_onnx_export())
 
 
 def linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None) -> torch.Tensor:
-    """``F.linear(x, w, b)``; on the CPU in float32 with at least :data:`BLOCKS`\\ [-1] rows its
-    products on oneDNN where :func:`onednn_enabled` (module docstring). Not under autocast, tracing
+    """``F.linear(x, w, b)``; on the CPU in float32 with at least :data:`BLOCKS`\\ [-1] rows and
+    :data:`MIN_MACS_PER_ROW` multiply-adds per row its products on oneDNN where :func:`onednn_enabled` (module docstring). Not under autocast, tracing
     or ONNX export (plain ``F.linear`` there)."""
     if not _use_onednn(x, w, b):
         return F.linear(x, w, b)
