@@ -528,6 +528,9 @@ def test_cpu_training_records_its_c_kernels_and_says_why_one_is_missing(tmp_path
         summary = runner.fit(tiny_config(caches[0], None, tmp_path / "k", "trainer.max_epochs=1"))
         built = [n for n in kernels.KERNELS if kernels.kernel(n) is not None]
         assert summary["cpu_kernels"] == built
+        from fimp.model.linear import onednn_enabled
+
+        assert summary["cpu_onednn"] is onednn_enabled()
         assert json.loads((tmp_path / "k" / "train_summary.json").read_text())["cpu_kernels"] == built
         capsys.readouterr()
         monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
@@ -541,8 +544,14 @@ def test_cpu_training_records_its_c_kernels_and_says_why_one_is_missing(tmp_path
         kernels.kernel.cache_clear()
         off = runner.fit(tiny_config(caches[0], None, tmp_path / "off", "trainer.max_epochs=1"))
         assert off["cpu_kernels"] == [] and "unavailable" not in capsys.readouterr().out
+        monkeypatch.setenv("FIMP_ONEDNN", "0")
+        onednn_enabled.cache_clear()
+        assert runner.fit(tiny_config(caches[0], None, tmp_path / "nodnn", "trainer.max_epochs=1"))["cpu_onednn"] is False
     finally:
         monkeypatch.undo()
+        from fimp.model.linear import onednn_enabled
+
+        onednn_enabled.cache_clear()
         kernels.kernel.cache_clear()
 
 

@@ -1,10 +1,10 @@
 """Linear layers whose CPU matrix products may run on oneDNN instead of MKL (same function).
 
-PyTorch computes a float32 ``F.linear`` on the CPU with MKL's sgemm. On AMD CPUs with AVX-512
-(Zen 4 / Zen 5) MKL runs a code path that reaches about 60-90 GFLOP/s per core, while oneDNN,
-which PyTorch also ships and which picks its kernels by the CPU's instruction sets, reaches about
-150-190 GFLOP/s on the same products (measured on the 2-core AMD EPYC Zen 5 dev machine, one thread,
-[19 200, 64] x [64, 256] and similar shapes; `benchmarks/results/train_throughput.md`).
+PyTorch computes a float32 ``F.linear`` on the CPU with MKL's sgemm. On the 2-core AMD EPYC Zen 5
+(AVX-512) dev machine MKL reaches about 60-90 GFLOP/s per core on the training step's products
+([19 200, 64] x [64, 256] and similar shapes, one thread), while oneDNN, which PyTorch also ships and
+which picks its kernels by the CPU's instruction sets, reaches about 150-190 GFLOP/s on the same
+products (`benchmarks/results/train_throughput.md`, docs/model.md: Speed).
 
 :func:`linear` is ``F.linear`` with the forward product and the input gradient on oneDNN
 (``torch.ops.mkldnn._linear_pointwise``) where :func:`onednn_enabled` says so, and the weight
@@ -12,8 +12,10 @@ gradient as a sum of oneDNN products over blocks of rows where that is faster (:
 The results equal ``F.linear``'s up to float32 rounding (another summation order).
 
 oneDNN compiles a kernel per problem shape (0.2-3 ms) and caches it, so products whose row count
-changes from batch to batch would compile on every call: the rows are cut into blocks of fixed
-sizes (:data:`BLOCKS`, powers of two) and the remainder, fewer than the smallest block, goes to MKL.
+changes from batch to batch would compile on every call: the rows are padded with zeros to one of
+16 row counts per octave (:func:`_bucket`) or cut into blocks of :data:`BLOCKS` rows, and the
+weight gradient is summed over fixed-size blocks. Layers narrower than :data:`MIN_MACS_PER_ROW`
+stay on MKL, where padding and per-call costs outweigh oneDNN's faster products.
 
 :class:`Linear` is ``nn.Linear`` (same parameters, same state-dict keys) that calls :func:`linear`
 when its ``fast`` flag is set (the model's fast path, :meth:`fimp.model.FIMP.set_fast_path`).
@@ -47,7 +49,7 @@ def onednn_enabled() -> bool:
 
     ``FIMP_ONEDNN=0`` never, ``FIMP_ONEDNN=1`` wherever this PyTorch build has oneDNN's linear;
     unset (default): where it has it and the CPU has AVX-512 (where it was measured faster than
-    MKL; on AVX2-only CPUs both run at about the same speed and MKL is kept). Read once per process.
+    MKL; on CPUs without AVX-512 it was not measured, and MKL is kept). Read once per process.
     """
     flag = os.environ.get("FIMP_ONEDNN", "").strip()
     if flag == "0":

@@ -242,6 +242,9 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
         torch.set_num_threads(int(tr["threads"]))
     malloc_tuned = bool(tr.get("malloc_tune", True)) and _on_cpu(tr) and tune_glibc_malloc()
     cpu_kernels = _cpu_kernels() if _on_cpu(tr) else []
+    from fimp.model.linear import onednn_enabled
+
+    cpu_onednn = _on_cpu(tr) and onednn_enabled()
     L.seed_everything(int(cfg["seed"]), workers=True, verbose=False)
 
     dm = make_datamodule(cfg)
@@ -363,6 +366,7 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
         "num_parameters": int(sum(p.numel() for p in module.model.parameters())),
         "malloc_tuned": malloc_tuned,
         "cpu_kernels": cpu_kernels,  # the C kernels of fimp.model.kernels this run used
+        "cpu_onednn": cpu_onednn,  # linear products on oneDNN (fimp.model.linear; AVX-512 CPUs, FIMP_ONEDNN)
         "is_global_zero": bool(trainer.is_global_zero),
     }
     if trainer.is_global_zero:
