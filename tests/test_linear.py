@@ -35,6 +35,24 @@ def test_env_switch_turns_onednn_off(monkeypatch):
         lin.onednn_enabled.cache_clear()
 
 
+def test_default_is_amd_with_avx512_only(monkeypatch):
+    """Unset FIMP_ONEDNN: on only where oneDNN was measured faster (AMD with AVX-512), never on Intel."""
+    monkeypatch.delenv("FIMP_ONEDNN", raising=False)
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX512")
+    available = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+    try:
+        for vendor, want in (("AuthenticAMD", available), ("GenuineIntel", False), ("", False)):
+            monkeypatch.setattr(lin, "_cpu_vendor", lambda v=vendor: v)
+            lin.onednn_enabled.cache_clear()
+            assert lin.onednn_enabled() is want, vendor
+        monkeypatch.setattr(lin, "_cpu_vendor", lambda: "AuthenticAMD")
+        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX2")
+        lin.onednn_enabled.cache_clear()
+        assert lin.onednn_enabled() is False
+    finally:
+        lin.onednn_enabled.cache_clear()
+
+
 def test_bucket_bounds_the_row_counts():
     for m in [1, 100, 255, 256, 257, 3840, 12800, 19200, 19201, 115200, 310174]:
         p = lin._bucket(m)

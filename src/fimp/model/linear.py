@@ -43,13 +43,26 @@ MIN_MACS_PER_ROW = 64 * 128
 BLOCKS = tuple(1 << j for j in range(14, 7, -1))  # 16 384 ... 256
 
 
+def _cpu_vendor() -> str:
+    """The CPU's vendor string (``AuthenticAMD``, ``GenuineIntel``, ...) from /proc/cpuinfo, or ""."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("vendor_id"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return ""
+
+
 @functools.cache
 def onednn_enabled() -> bool:
     """Whether :func:`linear` runs its products on oneDNN.
 
     ``FIMP_ONEDNN=0`` never, ``FIMP_ONEDNN=1`` wherever this PyTorch build has oneDNN's linear;
-    unset (default): where it has it and the CPU has AVX-512 (where it was measured faster than
-    MKL; on CPUs without AVX-512 it was not measured, and MKL is kept). Read once per process.
+    unset (default): where it has it and the CPU is an AMD one with AVX-512, where it was measured
+    faster than MKL (whose code path there is about half as fast). On Intel CPUs MKL is Intel's own
+    and on CPUs without AVX-512 it was not measured, so MKL is kept. Read once per process.
     """
     flag = os.environ.get("FIMP_ONEDNN", "").strip()
     if flag == "0":
@@ -58,9 +71,10 @@ def onednn_enabled() -> bool:
     if flag == "1" or not available:
         return available
     try:
-        return torch.backends.cpu.get_cpu_capability() == "AVX512"
+        avx512 = torch.backends.cpu.get_cpu_capability() == "AVX512"
     except (AttributeError, RuntimeError):
         return False
+    return avx512 and _cpu_vendor() == "AuthenticAMD"
 
 
 def _bucket(m: int) -> int:

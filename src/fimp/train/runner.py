@@ -366,7 +366,7 @@ def fit(cfg: dict, resume: bool = False, model_factory: Callable | None = None) 
         "num_parameters": int(sum(p.numel() for p in module.model.parameters())),
         "malloc_tuned": malloc_tuned,
         "cpu_kernels": cpu_kernels,  # the C kernels of fimp.model.kernels this run used
-        "cpu_onednn": cpu_onednn,  # linear products on oneDNN (fimp.model.linear; AVX-512 CPUs, FIMP_ONEDNN)
+        "cpu_onednn": cpu_onednn,  # linear products on oneDNN (fimp.model.linear; AMD CPUs with AVX-512, FIMP_ONEDNN)
         "is_global_zero": bool(trainer.is_global_zero),
     }
     if trainer.is_global_zero:
