@@ -55,11 +55,11 @@ def test_default_is_amd_with_avx512_only(monkeypatch):
 
 def test_bucket_bounds_the_row_counts():
     for m in [1, 100, 255, 256, 257, 3840, 12800, 19200, 19201, 115200, 310174]:
-        p = lin._bucket(m)
+        p = lin.bucket_rows(m)
         assert p >= m and p >= 256
         assert p <= max(m * (1 + 1 / 16), m + 255)  # 1/16 more, or under one block of 256
     # a batch whose rows drift between 10 000 and 20 000 compiles at most ~2 x 16 kernels per layer
-    assert len({lin._bucket(m) for m in range(10_000, 20_001)}) <= 34
+    assert len({lin.bucket_rows(m) for m in range(10_000, 20_001)}) <= 34
 
 
 @needs_onednn
@@ -136,8 +136,8 @@ def test_gru_kernel_with_onednn_state_products_equals_nn_gru(onednn, monkeypatch
     if kernels.kernel("gru") is None:
         pytest.skip("no C compiler here: the GRU loop runs its PyTorch version")
     used = []
-    real = future._use_onednn
-    monkeypatch.setattr(future, "_use_onednn", lambda *a: used.append(real(*a)) or used[-1])
+    real = future.use_onednn
+    monkeypatch.setattr(future, "use_onednn", lambda *a: used.append(real(*a)) or used[-1])
     torch.manual_seed(3)
     gru = torch.nn.GRU(64, 64, batch_first=True)  # [192, 64] state weights: on oneDNN
     x = torch.randn(rows, 2, 64, requires_grad=True)

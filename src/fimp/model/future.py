@@ -31,7 +31,7 @@ from fimp.model.layers import (
     _run_chunks,
     _use_kernel,
 )
-from fimp.model.linear import BLOCKS, _bucket, _use_onednn, linear
+from fimp.model.linear import BLOCKS, bucket_rows, linear, onednn_product, use_onednn
 from fimp.model.matching import FutureMatching, Matches, partner_list
 
 __all__ = ["FutureDecoder", "TemporalAttention", "zone_gru"]
@@ -96,9 +96,9 @@ class _GRUKernel(torch.autograd.Function):
         fwd, chunks, w_t = _kernel_fn("gru", "fimp_gru_forward", gi.dtype), _kernel_chunks(r), w_hh.t()
         # the hidden-state product on oneDNN (fimp.model.linear): the state copied into a zero-padded
         # block of a fixed row count, the gates read from the first r rows of the product
-        dnn = _use_onednn(gi, w_hh, b_hh) and r >= BLOCKS[-1]
+        dnn = use_onednn(gi, w_hh, b_hh) and r >= BLOCKS[-1]
         if dnn:
-            h_pad, w_c = gi.new_zeros(_bucket(r), c), w_hh.contiguous()
+            h_pad, w_c = gi.new_zeros(bucket_rows(r), c), w_hh.contiguous()
 
         def gates(r0: int, r1: int, zone, gh, hp, hp_stride: int, ht, st) -> int:
             return fwd(_off(zone, r0, s * c3), s * c3, _off(gh, r0, c3), _off(hp, r0, hp_stride), hp_stride, r1 - r0, c,
@@ -108,7 +108,7 @@ class _GRUKernel(torch.autograd.Function):
         for t in range(steps):
             if dnn:
                 h_pad[:r].copy_(h0 if t == 0 else out[:, t - 1])
-                gh = torch.ops.mkldnn._linear_pointwise(h_pad, w_c, b_hh, "none", [], "")
+                gh = onednn_product(h_pad, w_c, b_hh)
             else:
                 torch.addmm(b_hh, hp, w_t, out=gh)
             _run_chunks(functools.partial(gates, zone=gi[:, t // repeat], gh=gh, hp=hp, hp_stride=hp_stride, ht=out[:, t],
@@ -128,7 +128,7 @@ class _GRUKernel(torch.autograd.Function):
         g = g.contiguous()
         d_gi, carry = g.new_empty(r, s, 3 * c), g.new_zeros(r, c)
         # with oneDNN the gate gradients live in a zero-padded block (rows past r stay 0)
-        dgh = g.new_zeros(_bucket(r), 3 * c) if ctx.dnn else g.new_empty(r, 3 * c)
+        dgh = g.new_zeros(bucket_rows(r), 3 * c) if ctx.dnn else g.new_empty(r, 3 * c)
         w_t = w_hh.t().contiguous() if ctx.dnn else None
         d_w, d_b = torch.zeros_like(w_hh), g.new_zeros(3 * c)
         bwd, chunks = _kernel_fn("gru", "fimp_gru_backward", g.dtype), _kernel_chunks(r)
@@ -145,7 +145,7 @@ class _GRUKernel(torch.autograd.Function):
             d_w.addmm_(dgh[:r].t(), hp)
             d_b += dgh[:r].sum(0)
             if ctx.dnn:  # the gradient into the previous state
-                carry.add_(torch.ops.mkldnn._linear_pointwise(dgh, w_t, None, "none", [], "")[:r])
+                carry.add_(onednn_product(dgh, w_t)[:r])
             else:
                 carry.addmm_(dgh, w_hh)
         return d_gi, carry, d_w, d_b, None

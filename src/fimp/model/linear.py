@@ -13,7 +13,7 @@ The results equal ``F.linear``'s up to float32 rounding (another summation order
 
 oneDNN compiles a kernel per problem shape (0.2-3 ms) and caches it, so products whose row count
 changes from batch to batch would compile on every call: the rows are padded with zeros to one of
-16 row counts per octave (:func:`_bucket`) or cut into blocks of :data:`BLOCKS` rows, and the
+16 row counts per octave (:func:`bucket_rows`) or cut into blocks of :data:`BLOCKS` rows, and the
 weight gradient is summed over fixed-size blocks. Layers narrower than :data:`MIN_MACS_PER_ROW`
 stay on MKL, where padding and per-call costs outweigh oneDNN's faster products.
 
@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["BLOCKS", "MIN_MACS_PER_ROW", "Linear", "linear", "onednn_enabled"]
+__all__ = ["BLOCKS", "MIN_MACS_PER_ROW", "Linear", "bucket_rows", "linear", "onednn_enabled", "onednn_product", "use_onednn"]
 
 #: the fewest multiply-adds per row (in x out features) for oneDNN: narrower layers stay on MKL. On
 #: SUMO batches whose size changes every step (measured after 40 warm-up steps, paired against MKL
@@ -77,7 +77,13 @@ def onednn_enabled() -> bool:
     return avx512 and _cpu_vendor() == "AuthenticAMD"
 
 
-def _bucket(m: int) -> int:
+def onednn_product(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None) -> torch.Tensor:
+    """``x @ w.T + b`` by oneDNN in one call (its kernel compiled once per shape: give ``x`` a row
+    count from :func:`bucket_rows` to reuse it)."""
+    return torch.ops.mkldnn._linear_pointwise(x, w, b, "none", [], "")
+
+
+def bucket_rows(m: int) -> int:
     """``m`` rounded up to a multiple of 2**(floor(log2 m) - 4) (at least 256): 16 row counts per
     octave, at most 1/16 more rows."""
     q = max(256, 1 << max(0, m.bit_length() - 5))
@@ -88,26 +94,22 @@ def _rows_product(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, view
     """``x @ w.T + b`` for contiguous ``x`` [m, k], ``w`` [n, k] on oneDNN over a fixed set of row
     counts, so that its compiled kernels are reused from batch to batch.
 
-    ``m`` on the set (:func:`_bucket`): one call. Else, with ``view_ok`` and k <= n, the rows are
-    copied into :func:`_bucket` rows (the extra ones zero) and the result is a view of the first
+    ``m`` on the set (:func:`bucket_rows`): one call. Else, with ``view_ok`` and k <= n, the rows are
+    copied into :func:`bucket_rows` rows (the extra ones zero) and the result is a view of the first
     ``m`` rows; otherwise the rows are cut into blocks of :data:`BLOCKS` whose outputs are copied
     into place, and the remainder (under 256 rows) goes to MKL.
     """
     m, k = x.shape
-    lp = torch.ops.mkldnn._linear_pointwise
-    pad = _bucket(m)
+    pad = bucket_rows(m)
     if pad == m:
-        return lp(x, w, b, "none", [], "")
+        return onednn_product(x, w, b)
     if view_ok and k <= w.shape[0]:
-        xp = x.new_empty(pad, k)
-        xp[:m].copy_(x)
-        xp[m:].zero_()
-        return lp(xp, w, b, "none", [], "")[:m]
+        return onednn_product(F.pad(x, (0, 0, 0, pad - m)), w, b)[:m]
     out = x.new_empty(m, w.shape[0])
     i = 0
     for blk in BLOCKS:
         while m - i >= blk:
-            out[i:i + blk].copy_(lp(x[i:i + blk], w, b, "none", [], ""))
+            out[i:i + blk].copy_(onednn_product(x[i:i + blk], w, b))
             i += blk
     if i < m:
         if b is None:
@@ -134,12 +136,11 @@ def _weight_grad(g: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     blocks = m // bs
     if min(k, n) < WGRAD_MIN_SIDE or max(k, n) < WGRAD_MIN_WIDE or blocks < 2:
         return torch.mm(g.t(), x)
-    lp = torch.ops.mkldnn._linear_pointwise
     # the wider side as oneDNN's weight operand ([out, B] x [B, in] -> out x in): the faster layout
     a, c = (g, x) if k > n else (x, g)
-    acc = lp(a[:bs].t(), c[:bs].t(), None, "none", [], "")
+    acc = onednn_product(a[:bs].t(), c[:bs].t())
     for i in range(1, blocks):
-        acc.add_(lp(a[i * bs:(i + 1) * bs].t(), c[i * bs:(i + 1) * bs].t(), None, "none", [], ""))
+        acc.add_(onednn_product(a[i * bs:(i + 1) * bs].t(), c[i * bs:(i + 1) * bs].t()))
     if blocks * bs < m:
         acc.addmm_(a[blocks * bs:].t(), c[blocks * bs:])
     return acc if k > n else acc.t()
@@ -166,28 +167,29 @@ class _OneDNNLinear(torch.autograd.Function):
         return d_x, d_w, d_b
 
 
-def _use_onednn(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> bool:
+def use_onednn(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> bool:
+    """Whether :func:`linear` puts ``F.linear(x, w, b)`` on oneDNN (its docstring says when)."""
     if x.device.type != "cpu" or x.dim() < 2 or torch.jit.is_tracing() or torch.is_autocast_enabled("cpu"):
         return False
     if x.dtype != torch.float32 or w.dtype != torch.float32 or (b is not None and b.dtype != torch.float32):
         return False
     if x.numel() < BLOCKS[-1] * x.shape[-1] or w.shape[0] * w.shape[1] < MIN_MACS_PER_ROW or not onednn_enabled():
         return False
-    return not (hasattr(torch, "onnx") and torch.onnx.is_in_onnx_export())
+    return not torch.onnx.is_in_onnx_export()
 
 
 def linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None) -> torch.Tensor:
     """``F.linear(x, w, b)``; on the CPU in float32 with at least :data:`BLOCKS`\\ [-1] rows and
-    :data:`MIN_MACS_PER_ROW` multiply-adds per row its products on oneDNN where :func:`onednn_enabled` (module docstring). Not under autocast, tracing
-    or ONNX export (plain ``F.linear`` there)."""
-    if not _use_onednn(x, w, b):
+    :data:`MIN_MACS_PER_ROW` multiply-adds per row its products on oneDNN where :func:`onednn_enabled`
+    (module docstring). Not under autocast, tracing or ONNX export (plain ``F.linear`` there)."""
+    if not use_onednn(x, w, b):
         return F.linear(x, w, b)
     rows = x.reshape(-1, x.shape[-1]).contiguous()
     w = w.contiguous()
     m, n = rows.shape[0], w.shape[0]
     if not (torch.is_grad_enabled() and (x.requires_grad or w.requires_grad or (b is not None and b.requires_grad))):
         return _rows_product(rows, w, b, view_ok=True).view(*x.shape[:-1], n)
-    pad = _bucket(m)
+    pad = bucket_rows(m)
     if pad != m and rows.shape[1] <= n:
         # zero rows up to a row count of the set (copying the narrower side, the input), sliced off
         # again outside the Function; their gradient rows are zero and drop out of the weight's
