@@ -1144,6 +1144,92 @@ def test_blocked_short_attention_equals_sdpa_and_passes_gradcheck(steps, kernel,
     assert float((g32 - r32).abs().max()) < 1e-4
 
 
+def _step_reference(q, kv, mask, heads):
+    """Masked attention of ``step_attention``'s layouts by PyTorch's SDPA over split heads."""
+    if kv is None:
+        c = q.shape[-1] // 3
+        q, kv = q[..., :c], q[..., c:]
+    r, c = q.shape[0], q.shape[-1]
+    qh, kh, vh = (t.reshape(r, t.shape[1], heads, -1).transpose(1, 2) for t in (q, *kv.split(c, -1)))
+    out = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=mask[:, None, None, :])
+    return out.transpose(1, 2).reshape(r, -1, c)
+
+
+@pytest.mark.parametrize("head_dim", [4, 8, 16, 32])
+@pytest.mark.parametrize("fused", [True, False])
+def test_step_attention_equals_sdpa_and_passes_gradcheck(fused, head_dim):
+    """The motion encoder's masked step attention (C kernel ``steps.c`` on the projections as they
+    are, 16 rows per vector group: 37 rows leave a partial group) equals SDPA over split heads,
+    outputs and gradients, with masked keys (a row with one key only, a masked key of every row)
+    and passes a float64 gradcheck; over 16 channels per head it runs the matmul fallback."""
+    from fimp.model import kernels, layers
+
+    rows, steps, heads = 37, 7, 2
+    c = heads * head_dim
+    g = torch.Generator().manual_seed(head_dim)
+    mask = torch.rand(rows, steps, generator=g) > 0.4
+    mask[:, -1] = True  # the token: always a key
+    mask[:, 2] = False
+    mask[5] = False
+    mask[5, -1] = True
+    if fused:
+        inputs = (torch.randn(rows, steps, 3 * c, generator=g, dtype=torch.float64, requires_grad=True),)
+    else:  # one query (the last motion-encoder layer)
+        inputs = (torch.randn(rows, 1, c, generator=g, dtype=torch.float64, requires_grad=True),
+                  torch.randn(rows, steps, 2 * c, generator=g, dtype=torch.float64, requires_grad=True))
+    kv = None if fused else inputs[1]
+    out, ref = layers.step_attention(inputs[0], kv, mask, heads), _step_reference(inputs[0], kv, mask, heads)
+    kernel = kernels.kernel("steps") is not None and head_dim <= layers.STEP_MAX_HEAD_DIM
+    assert (type(out.grad_fn).__name__ == "_StepKernelBackward") == kernel
+    assert out.shape == (rows, steps if fused else 1, c)
+    assert float((out - ref).detach().abs().max()) < 1e-12
+    weight = torch.randn(out.shape, generator=g, dtype=torch.float64)
+    grads = torch.autograd.grad((out * weight).sum(), inputs)
+    refs = torch.autograd.grad((ref * weight).sum(), inputs)
+    for got, want in zip(grads, refs, strict=True):
+        assert float((got - want).abs().max()) < 1e-10
+    key_grad = grads[0][..., c:2 * c] if fused else grads[1][..., :c]
+    assert float(key_grad[:, 2].abs().max()) == 0.0  # a masked key gets no gradient
+    assert float(key_grad.abs().max()) > 0
+    small = tuple(t[:18, -5:].detach().clone().requires_grad_() for t in inputs)  # steps 2 .. 6
+    assert torch.autograd.gradcheck(
+        lambda *x: layers.step_attention(x[0], None if fused else x[1], mask[:18, -5:], heads), small)
+    as32 = tuple(t.detach().float().requires_grad_() for t in inputs)
+    kv32 = None if fused else as32[1]
+    out32, ref32 = layers.step_attention(as32[0], kv32, mask, heads), _step_reference(as32[0], kv32, mask, heads)
+    assert float((out32 - ref32).detach().abs().max()) < 1e-5
+    for got, want in zip(torch.autograd.grad((out32 * weight.float()).sum(), as32),
+                         torch.autograd.grad((ref32 * weight.float()).sum(), as32), strict=True):
+        assert float((got - want).abs().max()) < 1e-4
+
+
+def test_step_attention_kernel_gives_the_same_bits_on_two_threads():
+    """The kernel's rows split between torch's threads at multiples of its 16-row groups, so two
+    threads give exactly the one-thread outputs and gradients."""
+    from fimp.model import kernels, layers
+
+    if kernels.kernel("steps") is None:
+        pytest.skip("no C compiler here: the step attention runs its matmul version")
+    g = torch.Generator().manual_seed(1)
+    qkv = torch.randn(601, 9, 3 * 32, generator=g, requires_grad=True)
+    mask = torch.rand(601, 9, generator=g) > 0.3
+    mask[:, -1] = True
+    weight = torch.randn(601, 9, 32, generator=g)
+    assert layers._lane_chunks(601) == [(0, 601)] or all(a % layers.STEP_LANES == 0 for a, _ in layers._lane_chunks(601))
+    results = []
+    threads = torch.get_num_threads()
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            out = layers.step_attention(qkv, None, mask, 8)
+            results.append((out.detach(), torch.autograd.grad((out * weight).sum(), qkv)[0]))
+            if n == 2:
+                assert len(layers._lane_chunks(601)) == 2
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(results[0][0], results[1][0]) and torch.equal(results[0][1], results[1][1])
+
+
 @pytest.mark.parametrize("history", [False, True])
 def test_blocked_listed_attention_in_the_model_equals_gathered_tensors(history, monkeypatch):
     """Training over partner lists with the blocked attention (the default) gives the outputs and

@@ -215,6 +215,103 @@ def _bmm_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_mask: 
     return torch.bmm(torch.softmax(logits, dim=-1), v.reshape(r * h, sk, d)).view(r, h, sq, d)
 
 
+def step_attention(q: torch.Tensor, kv: torch.Tensor | None, key_mask: torch.Tensor, heads: int) -> torch.Tensor:
+    """Masked multi-head attention over short sequences (the motion encoder's steps) from
+    projections whose heads are not split.
+
+    ``kv`` None: ``q`` is a fused projection qkv [R, S, 3C] and every step queries; else ``q``
+    [R, S_q, C] queries the keys and values of ``kv`` [R, S, 2C] ([k | v]). ``key_mask`` [R, S],
+    True = key; every row keeps a key. Returns [R, S_q, C], heads merged. Where the C kernel
+    ``fimp/model/kernels/steps.c`` builds (CPU, float32 / float64) it runs on the projections as
+    they are (:class:`_StepKernel`: no head split / merge copies, no [R * heads] batch of tiny
+    matmuls); else :func:`_bmm_attention`. Same function; the kernel's is not twice differentiable.
+    """
+    c = q.shape[-1] // 3 if kv is None else q.shape[-1]
+    if (_use_kernel("steps", q) and (kv is None or kv.dtype == q.dtype) and c % heads == 0
+            and c // heads <= STEP_MAX_HEAD_DIM):
+        return _StepKernel.apply(q, kv, key_mask, heads)
+    r = q.shape[0]
+    if kv is None:
+        qq, k, v = q.reshape(r, -1, 3, heads, c // heads).permute(2, 0, 3, 1, 4).contiguous().unbind(0)
+    else:
+        qq = _split_heads(q, heads).contiguous()
+        k, v = kv.reshape(r, -1, 2, heads, c // heads).permute(2, 0, 3, 1, 4).contiguous().unbind(0)
+    return _merge_heads(_bmm_attention(qq, k, v, key_mask))
+
+
+#: rows per vector group of ``steps.c`` (its STEPS_LANES): a kernel call's rows start at a multiple
+STEP_LANES = 16
+#: the most channels per head ``steps.c`` is compiled for (its STEPS_MAX_D); wider heads use the matmuls
+STEP_MAX_HEAD_DIM = 16
+
+
+def _lane_chunks(rows: int) -> list[tuple[int, int]]:
+    """:func:`_kernel_chunks` cut at multiples of :data:`STEP_LANES` rows."""
+    cuts = sorted({min(rows, -(-a // STEP_LANES) * STEP_LANES) for a, _ in _kernel_chunks(rows)} | {rows})
+    return [(a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=True) if b > a] or [(0, rows)]
+
+
+class _StepKernel(torch.autograd.Function):
+    """:func:`step_attention` by the C kernel ``fimp/model/kernels/steps.c`` (forward and backward)."""
+
+    @staticmethod
+    def _layout(q: torch.Tensor, kv: torch.Tensor | None) -> tuple:
+        """(S_q, S, C, q row / step strides, k and v offsets in kv's tensor, kv row / step strides)."""
+        if kv is None:
+            s, c3 = q.shape[1:]
+            c = c3 // 3
+            return s, s, c, s * c3, c3, c, 2 * c, s * c3, c3
+        (sq, c), s = q.shape[1:], kv.shape[1]
+        return sq, s, c, sq * c, c, 0, c, s * 2 * c, 2 * c
+
+    @staticmethod
+    def forward(ctx, q, kv, key_mask, heads):  # type: ignore[override]
+        q = q.contiguous()
+        kv = None if kv is None else kv.contiguous()
+        src = q if kv is None else kv
+        sq, s, c, q_row, q_step, k_off, v_off, kv_row, kv_step = _StepKernel._layout(q, kv)
+        r, esz = q.shape[0], q.element_size()
+        scale = 1.0 / math.sqrt(c // heads)
+        mask = key_mask.to(torch.bool).contiguous()
+        # the weights in the kernel's layout: groups of STEP_LANES rows, the rows innermost
+        out, att = q.new_empty(r, sq, c), q.new_empty(-(-r // STEP_LANES) * STEP_LANES, sq, heads, s)
+        fn = _kernel_fn("steps", "fimp_steps_forward", q.dtype)
+
+        def run(r0: int, r1: int) -> int:
+            kv0 = src.data_ptr() + r0 * kv_row * esz
+            return fn(_off(q, r0, q_row), q_row, q_step, kv0 + k_off * esz, kv0 + v_off * esz, kv_row, kv_step,
+                      _off(mask, r0, s), r1 - r0, sq, s, c, heads, scale, _off(out, r0, sq * c),
+                      _off(att, r0, sq * heads * s))
+
+        if any(_run_chunks(run, _lane_chunks(r))):
+            raise MemoryError("step attention kernel: out of memory")
+        ctx.save_for_backward(q, src, att)
+        ctx.fused, ctx.scale, ctx.heads = kv is None, scale, heads
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):  # type: ignore[override]
+        q, src, att = ctx.saved_tensors
+        kv = None if ctx.fused else src
+        sq, s, c, q_row, q_step, k_off, v_off, kv_row, kv_step = _StepKernel._layout(q, kv)
+        r, esz, h = q.shape[0], q.element_size(), ctx.heads
+        g = g.contiguous()
+        d_q = torch.empty_like(q)
+        d_src = d_q if kv is None else torch.empty_like(kv)
+        fn = _kernel_fn("steps", "fimp_steps_backward", q.dtype)
+
+        def run(r0: int, r1: int) -> int:
+            kv0, d0 = src.data_ptr() + r0 * kv_row * esz, d_src.data_ptr() + r0 * kv_row * esz
+            return fn(_off(g, r0, sq * c), _off(q, r0, q_row), q_row, q_step, kv0 + k_off * esz, kv0 + v_off * esz,
+                      kv_row, kv_step, _off(att, r0, sq * h * s), r1 - r0, sq, s, c, h, ctx.scale,
+                      _off(d_q, r0, q_row), d0 + k_off * esz, d0 + v_off * esz)
+
+        if any(_run_chunks(run, _lane_chunks(r))):
+            raise MemoryError("step attention kernel: out of memory")
+        return d_q, (None if kv is None else d_src), None, None
+
+
 #: floats of one block's [rows, S, S, C] products in :func:`short_attention` (about the 1 MB L2 cache
 #: of the dev CPU, as :data:`LISTED_BLOCK_FLOATS`)
 SHORT_BLOCK_FLOATS = 1 << 18
@@ -440,9 +537,9 @@ class SelfAttentionBlock(nn.Module):
 
     Fast path (``fast``): unmasked attention under autograd uses :func:`short_attention` (its
     backward is faster on CPU than the fused kernel's for the Z zones), without autograd over at
-    most :data:`SHORT_ATTENTION_MAX` steps :func:`_short_attention_nograd`, masked attention under
-    autograd :func:`_bmm_attention`, else one contiguous q/k/v copy for the fused kernel; same
-    function.
+    most :data:`SHORT_ATTENTION_MAX` steps :func:`_short_attention_nograd`, masked attention
+    :func:`step_attention` (the motion encoder's steps), else one contiguous q/k/v copy for the
+    fused kernel; same function.
     """
 
     def __init__(self, dim: int, heads: int, ffn_ratio: int, dropout: float) -> None:
@@ -465,6 +562,8 @@ class SelfAttentionBlock(nn.Module):
             return self._forward_rows(x, key_mask)
         if self.fast and key_mask is None and n <= SHORT_ATTENTION_MAX and not torch.jit.is_tracing():
             o = _short_attention_nograd(self.qkv(self.norm1(x)), h)
+        elif self.fast and key_mask is not None and not torch.jit.is_tracing():
+            o = step_attention(self.qkv(self.norm1(x)), None, key_mask, h)
         else:
             qkv = self.qkv(self.norm1(x)).reshape(r, n, 3, h, c // h).permute(2, 0, 3, 1, 4)
             if self.fast:
@@ -481,11 +580,7 @@ class SelfAttentionBlock(nn.Module):
         h = self.heads
         rows = x.reshape(r * n, c)
         qkv = self.qkv(self.norm1(rows)).view(r, n, 3 * c)
-        if key_mask is None:
-            o = short_attention(qkv, h)
-        else:
-            qkv = qkv.view(r, n, 3, h, c // h).permute(2, 0, 3, 1, 4).contiguous()
-            o = _merge_heads(_bmm_attention(*qkv.unbind(0), key_mask))
+        o = short_attention(qkv, h) if key_mask is None else step_attention(qkv, None, key_mask, h)
         rows = rows + self.drop(self.out(o.reshape(r * n, c)))
         rows = rows + self.drop(self.ffn(self.norm2(rows)))
         return rows.view(r, n, c)
@@ -503,11 +598,13 @@ class SelfAttentionBlock(nn.Module):
         h = self.heads
         hx = self.norm1(x)
         w, b = self.qkv.weight, self.qkv.bias
-        q = linear(hx[:, -1:], w[:c], b[:c]).reshape(r, 1, h, c // h).transpose(1, 2)  # [R, h, 1, d]
-        kv = linear(hx, w[c:], b[c:]).reshape(r, n, 2, h, c // h).permute(2, 0, 3, 1, 4).contiguous()
-        if self.fast and key_mask is not None and torch.is_grad_enabled():
-            o = _merge_heads(_bmm_attention(q.contiguous(), *kv.unbind(0), key_mask))  # [R, 1, C]
+        q = linear(hx[:, -1:], w[:c], b[:c])  # [R, 1, C]
+        kv = linear(hx, w[c:], b[c:])  # [R, S, 2C]
+        if self.fast and key_mask is not None and not torch.jit.is_tracing():
+            o = step_attention(q, kv, key_mask, h)  # [R, 1, C]
         else:
+            q = q.reshape(r, 1, h, c // h).transpose(1, 2)  # [R, h, 1, d]
+            kv = kv.reshape(r, n, 2, h, c // h).permute(2, 0, 3, 1, 4).contiguous()
             mask = None if key_mask is None else key_mask[:, None, None, :]
             o = _merge_heads(_attend(q, kv[0], kv[1], mask))  # [R, 1, C]
         y = x[:, -1:] + self.drop(self.out(o))
