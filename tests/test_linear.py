@@ -151,3 +151,36 @@ def test_gru_kernel_with_onednn_state_products_equals_nn_gru(onednn, monkeypatch
     for a, b in zip(torch.autograd.grad((got * g).sum(), inputs), torch.autograd.grad((want * g).sum(), inputs),
                     strict=True):
         assert float((a - b).abs().max()) <= 1e-5 * float(b.abs().max())
+
+
+@needs_onednn
+@pytest.mark.parametrize("rows", [300, 4096, 19200])  # padded to 304 / on the set / padded to 19 456
+def test_feed_forward_equals_linear_relu_linear(onednn, rows):
+    """The fused feed-forward (both products and input gradients on oneDNN, the ReLU fused, the
+    hidden layer kept inside one Function) gives F.linear(relu(F.linear(x))): output, input
+    gradient and all four parameter gradients, also with zero-padded rows and a 3-D input."""
+    g = torch.Generator().manual_seed(rows)
+    w1, b1 = torch.randn(128, 32, generator=g) / 6, torch.randn(128, generator=g)
+    w2, b2 = torch.randn(32, 128, generator=g) / 11, torch.randn(32, generator=g)
+    params = [p.requires_grad_() for p in (w1, b1, w2, b2)]
+    x = torch.randn(rows // 4, 4, 32, generator=g, requires_grad=True)
+    weight = torch.randn(rows // 4, 4, 32, generator=g)
+    out = lin.feed_forward(x, *params)
+    assert type(out.grad_fn).__name__ != "AddmmBackward0"  # the oneDNN Function ran
+    ref = F.linear(F.relu(F.linear(x, w1, b1)), w2, b2)
+    assert out.shape == ref.shape
+    assert torch.allclose(out, ref, atol=1e-5, rtol=1e-5)
+    grads = torch.autograd.grad((out * weight).sum(), [x, *params])
+    refs = torch.autograd.grad((ref * weight).sum(), [x, *params])
+    for name, got, want in zip(["x", "w1", "b1", "w2", "b2"], grads, refs, strict=True):
+        assert torch.allclose(got, want, atol=1e-3, rtol=1e-4), name
+
+
+def test_feed_forward_stays_plain_where_onednn_does_not_run(monkeypatch):
+    monkeypatch.setenv("FIMP_ONEDNN", "0")
+    lin.onednn_enabled.cache_clear()
+    try:
+        x, w1, b1, w2, b2 = torch.randn(3000, 16), torch.randn(64, 16), torch.randn(64), torch.randn(16, 64), torch.randn(16)
+        assert torch.equal(lin.feed_forward(x, w1, b1, w2, b2), F.linear(F.relu(F.linear(x, w1, b1)), w2, b2))
+    finally:
+        lin.onednn_enabled.cache_clear()

@@ -1144,6 +1144,49 @@ def test_blocked_short_attention_equals_sdpa_and_passes_gradcheck(steps, kernel,
     assert float((g32 - r32).abs().max()) < 1e-4
 
 
+@pytest.mark.parametrize("threads", [1, 2])
+def test_layer_norm_kernel_equals_torch_and_passes_gradcheck(threads):
+    """The fast LayerNorm (C kernel ``norm.c``, rows split between torch's threads and the weight /
+    bias gradients summed over them) equals nn.LayerNorm, outputs and gradients, in float64 and
+    float32, on a 3-D input; its output may be changed in place (the MLP's ReLU); without ``fast``
+    it is nn.LayerNorm itself."""
+    from fimp.model import kernels
+    from fimp.model.layers import LayerNorm
+
+    if kernels.kernel("norm") is None:
+        pytest.skip("no C compiler here: LayerNorm runs PyTorch's")
+    g = torch.Generator().manual_seed(threads)
+    ln = LayerNorm(24).double()
+    with torch.no_grad():
+        ln.weight.uniform_(0.5, 1.5, generator=g)
+        ln.bias.normal_(generator=g)
+    ref = torch.nn.LayerNorm(24).double()
+    ref.load_state_dict(ln.state_dict())
+    x = (torch.randn(300, 3, 24, generator=g, dtype=torch.float64) * 3 + 1).requires_grad_()
+    weight = torch.randn(300, 3, 24, generator=g, dtype=torch.float64)
+    saved = torch.get_num_threads()
+    try:
+        torch.set_num_threads(threads)
+        ln.fast = True
+        out = ln(x)
+        assert type(out.grad_fn).__name__ == "_NormKernelBackward" and out.shape == x.shape
+        want = ref(x)
+        assert float((out - want).detach().abs().max()) < 1e-12
+        grads = torch.autograd.grad((out * weight).sum(), (x, ln.weight, ln.bias))
+        refs = torch.autograd.grad((want * weight).sum(), (x, ref.weight, ref.bias))
+        for got, exp in zip(grads, refs, strict=True):
+            assert float((got - exp).abs().max()) < 1e-10
+        assert torch.autograd.gradcheck(ln, (x[:7].detach().clone().requires_grad_(),))
+        torch.relu_(ln(x))  # in place after it, as the MLP does: allowed (its output is not a view)
+        ln32, ref32, x32 = ln.float(), ref.float(), x.detach().float()
+        assert float((ln32(x32) - ref32(x32)).detach().abs().max()) < 1e-5
+        ln32.fast = False
+        with torch.no_grad():
+            assert torch.equal(ln32(x32), ref32(x32))
+    finally:
+        torch.set_num_threads(saved)
+
+
 def _step_reference(q, kv, mask, heads):
     """Masked attention of ``step_attention``'s layouts by PyTorch's SDPA over split heads."""
     if kv is None:

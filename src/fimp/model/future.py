@@ -21,6 +21,7 @@ from fimp.model.history import to_dense
 from fimp.model.lanes import LaneSet
 from fimp.model.layers import (
     CrossAttentionBlock,
+    LayerNorm,
     MultiMLP,
     PairAttentionBlock,
     SelfAttentionBlock,
@@ -197,7 +198,7 @@ class TemporalAttention(nn.Module):
         self.layers = nn.ModuleList(
             SelfAttentionBlock(c, cfg.heads, cfg.ffn_ratio, cfg.dropout) for _ in range(cfg.temporal_layers)
         )
-        self.norm = nn.LayerNorm(c)
+        self.norm = LayerNorm(c)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Args: x [R, Z, C]. Returns [R, Z, C]."""

@@ -9,7 +9,7 @@ from fimp.data.features import Batch
 from fimp.data.geometry import agent_neighbours
 from fimp.model.config import FIMPConfig
 from fimp.model.lanes import LaneSet
-from fimp.model.layers import MLP, CrossAttentionBlock, PairAttentionBlock, PartnerList, SelfAttentionBlock
+from fimp.model.layers import MLP, CrossAttentionBlock, LayerNorm, PairAttentionBlock, PartnerList, SelfAttentionBlock
 
 __all__ = ["MotionEncoder", "HistoryEncoder", "to_dense", "neighbour_list"]
 
@@ -70,7 +70,7 @@ class MotionEncoder(nn.Module):
         self.layers = nn.ModuleList(
             SelfAttentionBlock(c, cfg.heads, cfg.ffn_ratio, cfg.dropout) for _ in range(cfg.encoder_layers)
         )
-        self.norm = nn.LayerNorm(c)
+        self.norm = LayerNorm(c)
 
     def forward(self, disp: torch.Tensor, mask: torch.Tensor, agent_type: torch.Tensor) -> torch.Tensor:
         """Args: disp [A, T_h, 2] motion vectors, mask [A, T_h], agent_type [A]. Returns H [A, C]."""

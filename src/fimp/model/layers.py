@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from fimp.model.linear import Linear, linear
+from fimp.model.linear import Linear, feed_forward, linear, use_onednn
 
 __all__ = [
     "Dropout",
@@ -109,6 +109,62 @@ def _on_rows(fn, x: torch.Tensor) -> torch.Tensor:
     return y.view(*x.shape[:-1], y.shape[-1])
 
 
+class LayerNorm(nn.LayerNorm):
+    """``nn.LayerNorm`` (same parameters and state-dict keys) that, when ``fast``, runs the C kernel
+    ``fimp/model/kernels/norm.c`` where it builds (CPU, float32 / float64, one normalized
+    dimension, with weight and bias): forward and backward about 2-3x faster than PyTorch's at
+    the model's 32 or 64 channels (:class:`_NormKernel`). Same function up to float rounding."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.fast = False
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if (self.fast and self.weight is not None and self.bias is not None and len(self.normalized_shape) == 1
+                and x.dtype == self.weight.dtype and _use_kernel("norm", x)):
+            return _NormKernel.apply(x, self.weight, self.bias, self.eps)
+        return super().forward(x)
+
+
+class _NormKernel(torch.autograd.Function):
+    """:class:`LayerNorm` by the C kernel ``norm.c``: rows split between torch's threads, the
+    weight and bias gradients summed over the threads' partial sums."""
+
+    @staticmethod
+    def forward(ctx, x, w, b, eps):  # type: ignore[override]
+        c = x.shape[-1]
+        rows = x.reshape(-1, c).contiguous()
+        r, w, b = rows.shape[0], w.contiguous(), b.contiguous()
+        # y in x's shape (contiguous, so addressed as rows): a view would forbid the in-place ReLU after it
+        y, mean, rstd = rows.new_empty(x.shape), rows.new_empty(r), rows.new_empty(r)
+        fn = _kernel_fn("norm", "fimp_norm_forward", rows.dtype)
+        _run_chunks(lambda r0, r1: fn(_off(rows, r0, c), w.data_ptr(), b.data_ptr(), eps, r1 - r0, c, _off(y, r0, c),
+                                      _off(mean, r0, 1), _off(rstd, r0, 1)), _kernel_chunks(r))
+        ctx.save_for_backward(rows, w, mean, rstd)
+        return y
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):  # type: ignore[override]
+        rows, w, mean, rstd = ctx.saved_tensors
+        r, c = rows.shape
+        g2 = g.reshape(r, c).contiguous()
+        dx = torch.empty_like(rows)
+        chunks = _kernel_chunks(r)
+        parts = rows.new_empty(len(chunks), 2, c)  # per chunk: its rows' dw, db
+        slot = {r0: i for i, (r0, _) in enumerate(chunks)}
+        fn = _kernel_fn("norm", "fimp_norm_backward", rows.dtype)
+
+        def run(r0: int, r1: int) -> int:
+            dw = _off(parts, slot[r0], 2 * c)
+            return fn(_off(g2, r0, c), _off(rows, r0, c), _off(mean, r0, 1), _off(rstd, r0, 1), w.data_ptr(), r1 - r0,
+                      c, _off(dx, r0, c), dw, dw + c * rows.element_size())
+
+        _run_chunks(run, chunks)
+        dwb = parts.sum(0)
+        return dx.view(g.shape), dwb[0], dwb[1], None
+
+
 class MLP(nn.Module):
     """Linear -> LayerNorm -> ReLU -> Linear (the embedding MLP used everywhere).
 
@@ -120,7 +176,7 @@ class MLP(nn.Module):
         super().__init__()
         d_hidden = d_hidden or max(d_in, d_out)
         self.net = nn.Sequential(
-            Linear(d_in, d_hidden), nn.LayerNorm(d_hidden), nn.ReLU(inplace=True), Linear(d_hidden, d_out)
+            Linear(d_in, d_hidden), LayerNorm(d_hidden), nn.ReLU(inplace=True), Linear(d_hidden, d_out)
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -164,6 +220,9 @@ class FeedForward(nn.Module):
         self.net = nn.Sequential(Linear(dim, dim * ratio), nn.ReLU(inplace=True), Linear(dim * ratio, dim))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        up, down = self.net[0], self.net[2]
+        if up.fast and use_onednn(x, up.weight, up.bias, min_macs=0):  # one oneDNN Function (feed_forward)
+            return feed_forward(x, up.weight, up.bias, down.weight, down.bias)
         return _on_rows(self.net, x)
 
 
@@ -546,10 +605,10 @@ class SelfAttentionBlock(nn.Module):
         super().__init__()
         self.heads = heads
         self.fast = False
-        self.norm1 = nn.LayerNorm(dim)
+        self.norm1 = LayerNorm(dim)
         self.qkv = Linear(dim, 3 * dim)
         self.out = Linear(dim, dim)
-        self.norm2 = nn.LayerNorm(dim)
+        self.norm2 = LayerNorm(dim)
         self.ffn = FeedForward(dim, ffn_ratio, dropout)
         self.drop = Dropout(dropout)
 
@@ -630,11 +689,11 @@ class CrossAttentionBlock(nn.Module):
         super().__init__()
         self.heads = heads
         self.fast = False
-        self.norm_q = nn.LayerNorm(dim)
+        self.norm_q = LayerNorm(dim)
         self.q = Linear(dim, dim)
         self.kv = Linear(dim, 2 * dim)
         self.out = Linear(dim, dim)
-        self.norm2 = nn.LayerNorm(dim)
+        self.norm2 = LayerNorm(dim)
         self.ffn = FeedForward(dim, ffn_ratio, dropout)
         self.drop = Dropout(dropout)
         self.distance_scale = float(distance_scale)
@@ -766,13 +825,13 @@ class PairAttentionBlock(nn.Module):
         self.bag_rows = 1024  # rows per block of _listed_bags (temporaries ~5 MB at C = 128, k = 10)
         self.blocked = True  # under autograd: listed_attention (False: the plain gathered tensors)
         self.listed_rows: int | None = None  # rows per block of listed_attention (None: its default)
-        self.norm_q = nn.LayerNorm(dim)
+        self.norm_q = LayerNorm(dim)
         self.q = Linear(dim, dim)
         self.src = MLP(dim, dim)
         self.rel = MLP(4, dim)
         self.kv = Linear(dim, 2 * dim)
         self.out = Linear(dim, dim)
-        self.norm2 = nn.LayerNorm(dim)
+        self.norm2 = LayerNorm(dim)
         self.ffn = FeedForward(dim, ffn_ratio, dropout)
         self.drop = Dropout(dropout)
 

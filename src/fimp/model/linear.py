@@ -31,7 +31,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["BLOCKS", "MIN_MACS_PER_ROW", "Linear", "bucket_rows", "linear", "onednn_enabled", "onednn_product", "use_onednn"]
+__all__ = [
+    "BLOCKS", "MIN_MACS_PER_ROW", "Linear", "bucket_rows", "feed_forward", "linear", "onednn_enabled", "onednn_product",
+    "use_onednn",
+]
 
 #: the fewest multiply-adds per row (in x out features) for oneDNN: narrower layers stay on MKL. On
 #: SUMO batches whose size changes every step (measured after 40 warm-up steps, paired against MKL
@@ -167,13 +170,14 @@ class _OneDNNLinear(torch.autograd.Function):
         return d_x, d_w, d_b
 
 
-def use_onednn(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> bool:
-    """Whether :func:`linear` puts ``F.linear(x, w, b)`` on oneDNN (its docstring says when)."""
+def use_onednn(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, min_macs: int = MIN_MACS_PER_ROW) -> bool:
+    """Whether :func:`linear` puts ``F.linear(x, w, b)`` on oneDNN (its docstring says when;
+    ``min_macs``: the fewest multiply-adds per row)."""
     if x.device.type != "cpu" or x.dim() < 2 or torch.jit.is_tracing() or torch.is_autocast_enabled("cpu"):
         return False
     if x.dtype != torch.float32 or w.dtype != torch.float32 or (b is not None and b.dtype != torch.float32):
         return False
-    if x.numel() < BLOCKS[-1] * x.shape[-1] or w.shape[0] * w.shape[1] < MIN_MACS_PER_ROW or not onednn_enabled():
+    if x.numel() < BLOCKS[-1] * x.shape[-1] or w.shape[0] * w.shape[1] < min_macs or not onednn_enabled():
         return False
     return not torch.onnx.is_in_onnx_export()
 
@@ -197,6 +201,44 @@ def linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None) -> t
     else:
         y = _OneDNNLinear.apply(rows, w, b)
     return y.view(*x.shape[:-1], n)
+
+
+class _OneDNNFeedForward(torch.autograd.Function):
+    """``relu(x W1^T + b1) W2^T + b2`` on rows whose count is on :func:`bucket_rows`' set: both
+    products (the ReLU fused into the first) and both input gradients on oneDNN, the weight
+    gradients by :func:`_weight_grad`. The hidden layer never leaves the Function, so padded rows
+    cost only copies of the narrow input and output."""
+
+    @staticmethod
+    def forward(ctx, x, w1, b1, w2, b2):  # type: ignore[override]
+        hid = torch.ops.mkldnn._linear_pointwise(x, w1, b1, "relu", [], "")
+        ctx.save_for_backward(x, hid, w1, w2)
+        return onednn_product(hid, w2, b2)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):  # type: ignore[override]
+        x, hid, w1, w2 = ctx.saved_tensors
+        g = g.contiguous()
+        d_hid = onednn_product(g, w2.t().contiguous())
+        torch.ops.aten.threshold_backward.grad_input(d_hid, hid, 0, grad_input=d_hid)  # the ReLU's, in place
+        d_x = onednn_product(d_hid, w1.t().contiguous()) if ctx.needs_input_grad[0] else None
+        return d_x, _weight_grad(d_hid, x), d_hid.sum(0), _weight_grad(g, hid), g.sum(0)
+
+
+def feed_forward(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch.Tensor, b2: torch.Tensor) -> torch.Tensor:
+    """``F.linear(F.relu(F.linear(x, w1, b1)), w2, b2)`` (the transformer feed-forward); where
+    :func:`use_onednn` allows (any width: the padding costs only the narrow input and output) as
+    one oneDNN Function over :func:`bucket_rows` rows, else those three calls."""
+    if not use_onednn(x, w1, b1, min_macs=0) or b1 is None or b2 is None:
+        return F.linear(F.relu(F.linear(x, w1, b1)), w2, b2)
+    rows = x.reshape(-1, x.shape[-1]).contiguous()
+    m = rows.shape[0]
+    pad = bucket_rows(m)
+    if pad != m:  # zero rows, sliced off again: their output gradient is zero, so they add nothing
+        rows = F.pad(rows, (0, 0, 0, pad - m))
+    y = _OneDNNFeedForward.apply(rows, w1.contiguous(), b1, w2.contiguous(), b2)
+    return (y[:m] if pad != m else y).view(*x.shape[:-1], w2.shape[0])
 
 
 class Linear(nn.Linear):
