@@ -1145,16 +1145,17 @@ def test_blocked_short_attention_equals_sdpa_and_passes_gradcheck(steps, kernel,
 
 
 @pytest.mark.parametrize("threads", [1, 2])
-def test_layer_norm_kernel_equals_torch_and_passes_gradcheck(threads):
+def test_layer_norm_kernel_equals_torch_and_passes_gradcheck(threads, monkeypatch):
     """The fast LayerNorm (C kernel ``norm.c``, rows split between torch's threads and the weight /
     bias gradients summed over them) equals nn.LayerNorm, outputs and gradients, in float64 and
     float32, on a 3-D input; its output may be changed in place (the MLP's ReLU); without ``fast``
     it is nn.LayerNorm itself."""
-    from fimp.model import kernels
+    from fimp.model import kernels, layers
     from fimp.model.layers import LayerNorm
 
     if kernels.kernel("norm") is None:
         pytest.skip("no C compiler here: LayerNorm runs PyTorch's")
+    monkeypatch.setattr(layers, "NORM_MIN_ROWS", 256)  # 900 rows: two chunks on two threads
     g = torch.Generator().manual_seed(threads)
     ln = LayerNorm(24).double()
     with torch.no_grad():
@@ -1168,6 +1169,7 @@ def test_layer_norm_kernel_equals_torch_and_passes_gradcheck(threads):
     try:
         torch.set_num_threads(threads)
         ln.fast = True
+        assert len(layers._kernel_chunks(900, layers.NORM_MIN_ROWS)) == threads
         out = ln(x)
         assert type(out.grad_fn).__name__ == "_NormKernelBackward" and out.shape == x.shape
         want = ref(x)

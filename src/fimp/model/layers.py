@@ -139,7 +139,7 @@ class _NormKernel(torch.autograd.Function):
         y, mean, rstd = rows.new_empty(x.shape), rows.new_empty(r), rows.new_empty(r)
         fn = _kernel_fn("norm", "fimp_norm_forward", rows.dtype)
         _run_chunks(lambda r0, r1: fn(_off(rows, r0, c), w.data_ptr(), b.data_ptr(), eps, r1 - r0, c, _off(y, r0, c),
-                                      _off(mean, r0, 1), _off(rstd, r0, 1)), _kernel_chunks(r))
+                                      _off(mean, r0, 1), _off(rstd, r0, 1)), _kernel_chunks(r, NORM_MIN_ROWS))
         ctx.save_for_backward(rows, w, mean, rstd)
         return y
 
@@ -150,7 +150,7 @@ class _NormKernel(torch.autograd.Function):
         r, c = rows.shape
         g2 = g.reshape(r, c).contiguous()
         dx = torch.empty_like(rows)
-        chunks = _kernel_chunks(r)
+        chunks = _kernel_chunks(r, NORM_MIN_ROWS)
         parts = rows.new_empty(len(chunks), 2, c)  # per chunk: its rows' dw, db
         slot = {r0: i for i, (r0, _) in enumerate(chunks)}
         fn = _kernel_fn("norm", "fimp_norm_backward", rows.dtype)
@@ -413,13 +413,18 @@ def _kernel_fn(name: str, fn: str, dtype: torch.dtype):
 
 #: fewest rows (or elements / 64 for dropout) per thread of a kernel call: below, one thread
 KERNEL_MIN_ROWS = 256
+#: fewest rows per thread of a LayerNorm kernel call. Measured on the 2-core dev CPU (2 threads, right
+#: after a parallel PyTorch op, forward + backward at 32 channels): 19 200 rows on two threads 1.34 ms
+#: against 0.89 on one, 115 200 rows 4.4 against 4.3, 310 000 rows 46 against 57 (a second thread
+#: starts late while PyTorch's OpenMP workers still spin, which costs more than the short call gains)
+NORM_MIN_ROWS = 1 << 16
 _POOL: list = []  # [(workers, ThreadPoolExecutor)] of the kernels' row chunks
 
 
-def _kernel_chunks(rows: int) -> list[tuple[int, int]]:
+def _kernel_chunks(rows: int, min_rows: int = KERNEL_MIN_ROWS) -> list[tuple[int, int]]:
     """Contiguous row ranges [r0, r1), one per torch thread (``torch.get_num_threads()``); one
-    range where the rows are few."""
-    t = max(1, min(torch.get_num_threads(), rows // KERNEL_MIN_ROWS))
+    range where the rows are few (under ``min_rows`` per thread)."""
+    t = max(1, min(torch.get_num_threads(), rows // min_rows))
     cuts = [rows * i // t for i in range(t + 1)]
     return [(a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=True) if b > a] or [(0, rows)]
 
@@ -438,9 +443,11 @@ def _run_chunks(fn, chunks: list[tuple[int, int]]) -> list:
         return [fn(*chunks[0])]
     from concurrent.futures import ThreadPoolExecutor
 
-    if not _POOL or _POOL[0][0] < len(chunks):  # (workers, pool), grown when torch gets more threads
-        _POOL[:] = [(len(chunks), ThreadPoolExecutor(max_workers=len(chunks), thread_name_prefix="fimp-kernel"))]
-    return list(_POOL[0][1].map(lambda ab: fn(*ab), chunks))
+    if not _POOL or _POOL[0][0] < len(chunks) - 1:  # (workers, pool), grown when torch gets more threads
+        _POOL[:] = [(len(chunks) - 1, ThreadPoolExecutor(max_workers=len(chunks) - 1, thread_name_prefix="fimp-kernel"))]
+    rest = [_POOL[0][1].submit(fn, *ab) for ab in chunks[1:]]
+    first = fn(*chunks[0])  # the calling thread takes the first chunk: one thread fewer to hand off to
+    return [first, *(f.result() for f in rest)]
 
 
 def _off(t: torch.Tensor | None, rows: int, per_row: int) -> int | None:
