@@ -421,10 +421,10 @@ NORM_MIN_ROWS = 1 << 16
 _POOL: list = []  # [(workers, ThreadPoolExecutor)] of the kernels' row chunks
 
 
-def _kernel_chunks(rows: int, min_rows: int = KERNEL_MIN_ROWS) -> list[tuple[int, int]]:
+def _kernel_chunks(rows: int, min_rows: int | None = None) -> list[tuple[int, int]]:
     """Contiguous row ranges [r0, r1), one per torch thread (``torch.get_num_threads()``); one
-    range where the rows are few (under ``min_rows`` per thread)."""
-    t = max(1, min(torch.get_num_threads(), rows // min_rows))
+    range where the rows are few (under ``min_rows`` per thread, default :data:`KERNEL_MIN_ROWS`)."""
+    t = max(1, min(torch.get_num_threads(), rows // (KERNEL_MIN_ROWS if min_rows is None else min_rows)))
     cuts = [rows * i // t for i in range(t + 1)]
     return [(a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=True) if b > a] or [(0, rows)]
 
