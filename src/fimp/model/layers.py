@@ -298,7 +298,7 @@ def step_attention(q: torch.Tensor, kv: torch.Tensor | None, key_mask: torch.Ten
     return _merge_heads(_bmm_attention(qq, k, v, key_mask))
 
 
-#: rows per vector group of ``steps.c`` (its STEPS_LANES): a kernel call's rows start at a multiple
+#: rows per vector group of ``steps.c`` (its STEPS_LANES): every kernel call's rows start at a multiple of it
 STEP_LANES = 16
 #: the most channels per head ``steps.c`` is compiled for (its STEPS_MAX_D); wider heads use the matmuls
 STEP_MAX_HEAD_DIM = 16

@@ -23,6 +23,8 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "vexp.h"
+
 
 #define STEPS_LANES 16
 /* the most channels per head (C / H): 4, 8 and 16 are compiled, others return 2 */
@@ -37,22 +39,14 @@ static inline __attribute__((always_inline)) steps_vf steps_self(steps_vi32 m, s
     return (steps_vf)(((steps_vi32)a & m) | ((steps_vi32)b & ~m));
 }
 
-/* fimp_expf of vexp.h on a whole vector (the same steps and constants, so the same values) */
+/* fimp_expf of vexp.h on a whole vector (its FIMP_EXPF_CORE: the same steps and constants, so the same values) */
 static inline __attribute__((always_inline)) steps_vf steps_vexpf(steps_vf x) {
     const steps_vf zero = {0};
     const steps_vi32 low = x < -87.0f;
     steps_vf xc = steps_self(low, zero - 87.0f, x);
     xc = steps_self(xc > 88.0f, zero + 88.0f, xc);
-    const steps_vf n = (xc * 1.44269504088896341f + 12582912.0f) - 12582912.0f;
-    steps_vf r = xc - n * 0.693359375f;
-    r = r - n * -2.12194440e-4f;
-    steps_vf p = zero + 1.9875691500e-4f;
-    p = p * r + 1.3981999507e-3f;
-    p = p * r + 8.3334519073e-3f;
-    p = p * r + 4.1665795894e-2f;
-    p = p * r + 1.6666665459e-1f;
-    p = p * r + 5.0000001201e-1f;
-    p = p * (r * r) + r + 1.0f;
+    steps_vf n, p;
+    FIMP_EXPF_CORE(steps_vf, xc, n, p);
     const steps_vi32 bits = (__builtin_convertvector(n, steps_vi32) + 127) << 23;
     return steps_self(low, zero, p * (steps_vf)bits);
 }
