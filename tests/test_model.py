@@ -1200,13 +1200,14 @@ def _step_reference(q, kv, mask, heads):
     return out.transpose(1, 2).reshape(r, -1, c)
 
 
-@pytest.mark.parametrize("head_dim", [4, 8, 16, 32])
+@pytest.mark.parametrize("head_dim", [2, 4, 6, 8, 12, 16, 32])
 @pytest.mark.parametrize("fused", [True, False])
 def test_step_attention_equals_sdpa_and_passes_gradcheck(fused, head_dim):
     """The motion encoder's masked step attention (C kernel ``steps.c`` on the projections as they
     are, 16 rows per vector group: 37 rows leave a partial group) equals SDPA over split heads,
     outputs and gradients, with masked keys (a row with one key only, a masked key of every row)
-    and passes a float64 gradcheck; over 16 channels per head it runs the matmul fallback."""
+    and passes a float64 gradcheck; with other than 4, 8 or 16 channels per head (the kernel's compiled
+    cases) it runs the matmul fallback instead of failing."""
     from fimp.model import kernels, layers
 
     rows, steps, heads = 37, 7, 2
@@ -1224,7 +1225,7 @@ def test_step_attention_equals_sdpa_and_passes_gradcheck(fused, head_dim):
                   torch.randn(rows, steps, 2 * c, generator=g, dtype=torch.float64, requires_grad=True))
     kv = None if fused else inputs[1]
     out, ref = layers.step_attention(inputs[0], kv, mask, heads), _step_reference(inputs[0], kv, mask, heads)
-    kernel = kernels.kernel("steps") is not None and head_dim <= layers.STEP_MAX_HEAD_DIM
+    kernel = kernels.kernel("steps") is not None and head_dim in layers.STEP_HEAD_DIMS
     assert (type(out.grad_fn).__name__ == "_StepKernelBackward") == kernel
     assert out.shape == (rows, steps if fused else 1, c)
     assert float((out - ref).detach().abs().max()) < 1e-12

@@ -287,7 +287,7 @@ def step_attention(q: torch.Tensor, kv: torch.Tensor | None, key_mask: torch.Ten
     """
     c = q.shape[-1] // 3 if kv is None else q.shape[-1]
     if (_use_kernel("steps", q) and (kv is None or kv.dtype == q.dtype) and c % heads == 0
-            and c // heads <= STEP_MAX_HEAD_DIM):
+            and c // heads in STEP_HEAD_DIMS):
         return _StepKernel.apply(q, kv, key_mask, heads)
     r = q.shape[0]
     if kv is None:
@@ -300,8 +300,8 @@ def step_attention(q: torch.Tensor, kv: torch.Tensor | None, key_mask: torch.Ten
 
 #: rows per vector group of ``steps.c`` (its STEPS_LANES): every kernel call's rows start at a multiple of it
 STEP_LANES = 16
-#: the most channels per head ``steps.c`` is compiled for (its STEPS_MAX_D); wider heads use the matmuls
-STEP_MAX_HEAD_DIM = 16
+#: the channels per head ``steps.c`` is compiled for (its dispatcher's cases); other heads use the matmuls
+STEP_HEAD_DIMS = (4, 8, 16)
 
 
 def _lane_chunks(rows: int) -> list[tuple[int, int]]:
