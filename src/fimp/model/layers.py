@@ -112,8 +112,8 @@ def _on_rows(fn, x: torch.Tensor) -> torch.Tensor:
 class LayerNorm(nn.LayerNorm):
     """``nn.LayerNorm`` (same parameters and state-dict keys) that, when ``fast``, runs the C kernel
     ``fimp/model/kernels/norm.c`` where it builds (CPU, float32 / float64, one normalized
-    dimension, with weight and bias): forward and backward about 2-3x faster than PyTorch's at
-    the model's 32 or 64 channels (:class:`_NormKernel`). Same function up to float rounding."""
+    dimension, with weight and bias; :class:`_NormKernel`): faster than PyTorch's forward and
+    backward at the model's 32 or 64 channels on the dev CPUs. Same function up to float rounding."""
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)

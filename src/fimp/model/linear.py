@@ -80,10 +80,11 @@ def onednn_enabled() -> bool:
     return avx512 and _cpu_vendor() == "AuthenticAMD"
 
 
-def onednn_product(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None) -> torch.Tensor:
-    """``x @ w.T + b`` by oneDNN in one call (its kernel compiled once per shape: give ``x`` a row
-    count from :func:`bucket_rows` to reuse it)."""
-    return torch.ops.mkldnn._linear_pointwise(x, w, b, "none", [], "")
+def onednn_product(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None, post: str = "none") -> torch.Tensor:
+    """``x @ w.T + b`` by oneDNN in one call, with ``post`` (oneDNN's name of a pointwise op, e.g.
+    ``"relu"``) fused into it (its kernel compiled once per shape: give ``x`` a row count from
+    :func:`bucket_rows` to reuse it)."""
+    return torch.ops.mkldnn._linear_pointwise(x, w, b, post, [], "")
 
 
 def bucket_rows(m: int) -> int:
@@ -211,7 +212,7 @@ class _OneDNNFeedForward(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, w1, b1, w2, b2):  # type: ignore[override]
-        hid = torch.ops.mkldnn._linear_pointwise(x, w1, b1, "relu", [], "")
+        hid = onednn_product(x, w1, b1, post="relu")
         ctx.save_for_backward(x, hid, w1, w2)
         return onednn_product(hid, w2, b2)
 
