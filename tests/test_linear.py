@@ -184,3 +184,74 @@ def test_feed_forward_stays_plain_where_onednn_does_not_run(monkeypatch):
         assert torch.equal(lin.feed_forward(x, w1, b1, w2, b2), F.linear(F.relu(F.linear(x, w1, b1)), w2, b2))
     finally:
         lin.onednn_enabled.cache_clear()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("shape", [(300, 4), (6, 7, 2), (50, 8)])
+def test_narrow_input_linear_equals_f_linear_with_gradients(dtype, shape, monkeypatch):
+    """Layers of at most NARROW_IN_FEATURES inputs run _NarrowLinear under autograd (its weight
+    gradient in the other product order): the same output and gradients as F.linear; wider
+    layers, and the same layer without autograd, stay on F.linear."""
+    monkeypatch.setenv("FIMP_ONEDNN", "0")
+    lin.onednn_enabled.cache_clear()
+    try:
+        torch.manual_seed(0)
+        calls = []
+        orig = lin._NarrowLinear.apply
+        monkeypatch.setattr(lin._NarrowLinear, "apply", lambda *a: calls.append(1) or orig(*a))
+        x = torch.randn(*shape, dtype=dtype, requires_grad=True)
+        w = torch.randn(64, shape[-1], dtype=dtype, requires_grad=True)
+        b = torch.randn(64, dtype=dtype, requires_grad=True)
+        g = torch.randn(*shape[:-1], 64, dtype=dtype)
+        y = lin.linear(x, w, b)
+        assert calls == [1] and y.shape == (*shape[:-1], 64)
+        got = torch.autograd.grad(y, (x, w, b), g)
+        want_y = F.linear(x, w, b)
+        want = torch.autograd.grad(want_y, (x, w, b), g)
+        tol = 1e-5 if dtype == torch.float32 else 1e-12
+        torch.testing.assert_close(y, want_y, atol=tol, rtol=tol)
+        for a, e in zip(got, want, strict=True):
+            torch.testing.assert_close(a, e, atol=tol * 10, rtol=tol)
+        with torch.no_grad():
+            lin.linear(x, w, b)
+        lin.linear(torch.randn(30, 16, dtype=dtype), torch.randn(8, 16, dtype=dtype, requires_grad=True))
+        assert calls == [1]
+        assert torch.autograd.gradcheck(lambda a, c: lin.linear(a, c), (x.detach()[:3].double().requires_grad_(),
+                                                                      w.detach().double().requires_grad_()))
+    finally:
+        lin.onednn_enabled.cache_clear()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_mkl_feed_forward_equals_linear_relu_linear_with_gradients(dtype, monkeypatch):
+    """Without oneDNN, under autograd, feed_forward is one MKL Function (_FeedForward): the same
+    output, input gradient and four parameter gradients as F.linear(relu(F.linear(x))), on a 3-D
+    input with hidden units that are exactly 0 (their gradient must not pass); without autograd
+    it is the plain ops."""
+    monkeypatch.setenv("FIMP_ONEDNN", "0")
+    lin.onednn_enabled.cache_clear()
+    try:
+        g = torch.Generator().manual_seed(5)
+        w1, b1 = torch.randn(64, 16, generator=g, dtype=dtype), torch.randn(64, generator=g, dtype=dtype)
+        w1[:8] = 0.0
+        b1[:8] = 0.0  # hidden units 0..7 are exactly 0 for every row: the ReLU's gradient there is 0
+        w2, b2 = torch.randn(16, 64, generator=g, dtype=dtype), torch.randn(16, generator=g, dtype=dtype)
+        params = [p.requires_grad_() for p in (w1, b1, w2, b2)]
+        x = torch.randn(20, 7, 16, generator=g, dtype=dtype, requires_grad=True)
+        weight = torch.randn(20, 7, 16, generator=g, dtype=dtype)
+        out = lin.feed_forward(x, *params)
+        assert type(out.grad_fn).__name__ == "ViewBackward0"
+        assert "FeedForward" in type(out.grad_fn.next_functions[0][0]).__name__
+        ref = F.linear(F.relu(F.linear(x, w1, b1)), w2, b2)
+        tol = 1e-5 if dtype == torch.float32 else 1e-12
+        torch.testing.assert_close(out, ref, atol=tol, rtol=tol)
+        grads = torch.autograd.grad((out * weight).sum(), [x, *params])
+        refs = torch.autograd.grad((ref * weight).sum(), [x, *params])
+        for name, got, want in zip(["x", "w1", "b1", "w2", "b2"], grads, refs, strict=True):
+            torch.testing.assert_close(got, want, atol=tol * 100, rtol=tol, msg=name)
+        assert torch.all(grads[1][:8] == 0) and torch.all(grads[2][:8] == 0)
+        with torch.no_grad():
+            plain = lin.feed_forward(x, *params)
+        assert plain.grad_fn is None and torch.equal(plain, F.linear(F.relu(F.linear(x, w1, b1)), w2, b2))
+    finally:
+        lin.onednn_enabled.cache_clear()

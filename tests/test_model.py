@@ -1549,3 +1549,43 @@ def test_lanes_embedded_padded_only_without_autograd_where_padding_is_small():
     model.set_fast_path(False)
     with torch.no_grad():
         assert model.lanes(_batch(make_synthetic_scene(num_agents=30, num_lanes=400, seed=0))).packed["keys"] is not None
+
+
+@pytest.mark.parametrize("block_floats", [1 << 18, 200])
+@pytest.mark.parametrize("bias_kind", ["mask", "shared", "per_row"])
+def test_key_attention_equals_sdpa_with_gradients(block_floats, bias_kind, monkeypatch):
+    """key_attention (keys = values) under autograd (the blocked matmul Function) equals SDPA in
+    values and in the gradients of queries, keys and a float bias; 200 floats per block cut the
+    7 rows into blocks of 1 (13 keys x 9 queries = 117 floats per row): many blocks, an uneven end."""
+    from fimp.model import layers
+
+    monkeypatch.setattr(layers, "KEY_BLOCK_FLOATS", block_floats)
+    torch.manual_seed(3)
+    r, nq, nk, d = 7, 9, 13, 16
+    q = torch.randn(r, nq, d, dtype=torch.float64, requires_grad=True)
+    keys = torch.randn(r, nk, d, dtype=torch.float64, requires_grad=True)
+    keep = torch.rand(r, nk) > 0.4
+    keep[:, 3] = True  # every row keeps a key
+    if bias_kind == "mask":
+        mask = keep[:, None, :]
+    else:
+        rows = 1 if bias_kind == "shared" else nq
+        mask = torch.randn(r, rows, nk, dtype=torch.float64).masked_fill(~keep[:, None, :], float("-inf"))
+        mask.requires_grad_()
+    g = torch.randn(r, nq, d, dtype=torch.float64)
+    y = layers.key_attention(q, keys, mask, 0.3)
+    grads = torch.autograd.grad(y, [q, keys] + ([mask] if mask.requires_grad else []), g)
+    with torch.no_grad():  # the reference: SDPA on the same inputs (the Function runs only under autograd)
+        ref = layers.key_attention(q, keys, mask, 0.3)
+    _close(y, ref, atol=1e-12)
+    qr, kr = q.detach().requires_grad_(), keys.detach().requires_grad_()
+    mr = mask.detach().requires_grad_() if mask.requires_grad else mask
+    kk = kr[:, None]
+    want = F.scaled_dot_product_attention(qr[:, None], kk, kk, attn_mask=mr[:, None], scale=0.3)[:, 0]
+    wgrads = torch.autograd.grad(want, [qr, kr] + ([mr] if mask.requires_grad else []), g)
+    for a, b in zip(grads, wgrads, strict=True):
+        _close(a, b, atol=1e-10)
+    if bias_kind == "per_row":  # masked keys get no bias gradient
+        assert torch.all(grads[2][~keep[:, None, :].expand(r, nq, nk)] == 0)
+    if block_floats == 200:
+        assert torch.autograd.gradcheck(lambda a, b: layers.key_attention(a, b, keep[:, None, :], 0.3), (q, keys))

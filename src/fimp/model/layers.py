@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from fimp.model.linear import Linear, feed_forward, linear, use_onednn
+from fimp.model.linear import Linear, feed_forward, linear
 
 __all__ = [
     "Dropout",
@@ -221,7 +221,7 @@ class FeedForward(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         up, down = self.net[0], self.net[2]
-        if up.fast and use_onednn(x, up.weight, up.bias, min_macs=0):  # one oneDNN Function (feed_forward)
+        if up.fast:  # one oneDNN or MKL Function where feed_forward has one, else the three layers
             return feed_forward(x, up.weight, up.bias, down.weight, down.bias)
         return _on_rows(self.net, x)
 
@@ -272,6 +272,82 @@ def _bmm_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_mask: 
     logits = torch.baddbmm(bias, q.reshape(r * h, sq, d), k.reshape(r * h, sk, d).transpose(1, 2),
                            alpha=1.0 / math.sqrt(d))
     return torch.bmm(torch.softmax(logits, dim=-1), v.reshape(r * h, sk, d)).view(r, h, sq, d)
+
+
+#: floats of one block's logits in :func:`key_attention` (rows x queries x keys): the blocks' logits
+#: and gathered keys stay in the 1 MB L2 / the L3 between the matmuls of a block. On the 1-thread
+#: dev CPU (Zen 3, future agent-lane at C = 64: 133 agents x 48 query rows x 596 keys) 2^16 - 2^18
+#: floats measured alike, one block for all rows about 15% slower
+KEY_BLOCK_FLOATS = 1 << 18
+
+
+def key_attention(q: torch.Tensor, keys: torch.Tensor, mask: torch.Tensor, scale: float) -> torch.Tensor:
+    """``softmax(scale * q keys^T + mask) keys`` per row: attention whose values are its keys.
+
+    q [R, Q, D] query rows, keys [R, K, D] (the keys are the values), mask [R, 1, K] bool (True =
+    key) or an additive float bias [R, 1 | Q, K] (-inf on the masked keys; it may carry a
+    gradient). Every query row keeps a key. The lane attention's absorbed form
+    (:meth:`CrossAttentionBlock._absorbed`). Under autograd on CPU it runs as blocked batched
+    matmuls (:class:`_KeyAttention`: one key gradient instead of a key and a value gradient summed,
+    no recomputed logits; measured on the dev CPU 15-25% less forward + backward time than the fused
+    SDPA kernel at 8 - 48 query rows); else (inference, CUDA, autocast) as SDPA. Same function.
+    """
+    if (q.device.type == "cpu" and torch.is_grad_enabled() and not torch.jit.is_tracing()
+            and not torch.is_autocast_enabled("cpu") and q.dtype in (torch.float32, torch.float64)
+            and q.dtype == keys.dtype):
+        if mask.dtype == torch.bool:
+            mask = torch.zeros(mask.shape, dtype=q.dtype, device=q.device).masked_fill_(~mask, float("-inf"))
+        return _KeyAttention.apply(q.contiguous(), keys.contiguous(), mask.to(q.dtype).contiguous(), scale)
+    kk = keys[:, None]
+    return F.scaled_dot_product_attention(q[:, None], kk, kk, attn_mask=mask[:, None], scale=scale)[:, 0]
+
+
+class _KeyAttention(torch.autograd.Function):
+    """:func:`key_attention` under autograd: per block of rows (:data:`KEY_BLOCK_FLOATS`) one
+    ``baddbmm`` for the logits, an in-place softmax and one ``bmm``. Keeps the probabilities
+    [R, Q, K] for the backward (no recomputation); the key gradient is ``P^T dO + scale dS^T q``."""
+
+    @staticmethod
+    def forward(ctx, q, keys, bias, scale):  # type: ignore[override]
+        r, nq, _ = q.shape
+        nk = keys.shape[1]
+        out, p = q.new_empty(q.shape), q.new_empty(r, nq, nk)
+        step = max(1, KEY_BLOCK_FLOATS // max(1, nq * nk))
+        kt = keys.transpose(1, 2)
+        for i in range(0, r, step):
+            s = slice(i, i + step)
+            torch.baddbmm(bias[s], q[s], kt[s], alpha=scale, out=p[s])
+            torch.ops.aten._softmax.out(p[s], -1, False, out=p[s])
+            torch.bmm(p[s], keys[s], out=out[s])
+        ctx.save_for_backward(q, keys, p, out)
+        ctx.scale, ctx.step = scale, step
+        ctx.bias_rows = bias.shape[1]
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):  # type: ignore[override]
+        q, keys, p, out = ctx.saved_tensors
+        scale, step = ctx.scale, ctx.step
+        want_q, want_k, want_b = ctx.needs_input_grad[:3]
+        g = g.contiguous()
+        dq = torch.empty_like(q) if want_q else None
+        dk = torch.empty_like(keys) if want_k else None
+        db = q.new_empty(q.shape[0], ctx.bias_rows, keys.shape[1]) if want_b else None
+        delta = (g * out).sum(-1, keepdim=True)  # [R, Q, 1]: sum_j P_j dP_j = dO . O
+        for i in range(0, q.shape[0], step):
+            s = slice(i, i + step)
+            ds = torch.bmm(g[s], keys[s].transpose(1, 2))  # dP
+            ds.sub_(delta[s]).mul_(p[s])  # the logits' gradient P * (dP - delta)
+            if dq is not None:
+                torch.bmm(ds, keys[s], out=dq[s])
+                dq[s].mul_(scale)
+            if dk is not None:
+                torch.bmm(p[s].transpose(1, 2), g[s], out=dk[s])  # as values
+                dk[s].baddbmm_(ds.transpose(1, 2), q[s], alpha=scale)  # as keys
+            if db is not None:
+                db[s] = ds if ctx.bias_rows == ds.shape[1] else ds.sum(1, keepdim=True)
+        return dq, dk, db, None
 
 
 def step_attention(q: torch.Tensor, kv: torch.Tensor | None, key_mask: torch.Tensor, heads: int) -> torch.Tensor:
@@ -792,11 +868,12 @@ class CrossAttentionBlock(nn.Module):
                               lambda: (w @ kp.weight, w @ kp.bias + bias))
         ck = w.shape[1]
         wk, wv = w[:c].reshape(h, d, ck), w[c:].reshape(h, d, ck)
-        qt = torch.einsum("rqhd,hdk->rhqk", q.reshape(r, nq, h, d), wk).reshape(r, 1, h * nq, ck)
-        kk = keys[:, None]
-        if mask.dtype != torch.bool:  # per-head float mask [R, h, 1, K] -> the [R, 1, h * Q, K] rows of qt
-            mask = mask.expand(r, h, nq, mask.shape[-1]).reshape(r, 1, h * nq, mask.shape[-1])
-        ctx = F.scaled_dot_product_attention(qt, kk, kk, attn_mask=mask, scale=1.0 / math.sqrt(d))
+        qt = torch.einsum("rqhd,hdk->rhqk", q.reshape(r, nq, h, d), wk).reshape(r, h * nq, ck)
+        if mask.dtype != torch.bool:  # per-head float mask [R, h, 1, K] -> the [R, h * Q, K] rows of qt
+            mask = mask.expand(r, h, nq, mask.shape[-1]).reshape(r, h * nq, mask.shape[-1])
+        else:
+            mask = mask.reshape(r, 1, mask.shape[-1])
+        ctx = key_attention(qt, keys, mask, 1.0 / math.sqrt(d))
         return torch.einsum("rhqk,hdk->rqhd", ctx.reshape(r, h, nq, ck), wv).reshape(r, nq, c) + bias[c:]
 
 

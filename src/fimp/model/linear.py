@@ -183,11 +183,49 @@ def use_onednn(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, min_mac
     return not torch.onnx.is_in_onnx_export()
 
 
+#: layers with at most this many input features take :class:`_NarrowLinear` under autograd on the CPU
+NARROW_IN_FEATURES = 8
+
+
+class _NarrowLinear(torch.autograd.Function):
+    """``F.linear`` on rows [m, k] with few input features (pose MLPs: k = 2 or 4), its weight
+    gradient computed as ``(x^T g)^T`` instead of ``g^T x``: MKL runs the [n, m] x [m, k] product of
+    autograd's order at about a tenth of its speed when k is this small (measured on the 1-thread
+    Zen 3 dev CPU, 25 600 rows, 4 -> 64 features: 3.7 against 0.35 ms). Same values up to rounding."""
+
+    @staticmethod
+    def forward(ctx, x, w, b):  # type: ignore[override]
+        ctx.save_for_backward(x, w)
+        ctx.has_bias = b is not None
+        return F.linear(x, w, b)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):  # type: ignore[override]
+        x, w = ctx.saved_tensors
+        g = g.contiguous()
+        d_x = torch.mm(g, w) if ctx.needs_input_grad[0] else None
+        d_w = torch.mm(x.t(), g).t().contiguous() if ctx.needs_input_grad[1] else None
+        d_b = g.sum(0) if ctx.has_bias and ctx.needs_input_grad[2] else None
+        return d_x, d_w, d_b
+
+
+def _narrow(x: torch.Tensor, w: torch.Tensor) -> bool:
+    """Whether :func:`linear` takes :class:`_NarrowLinear` (CPU, autograd on the weight, no autocast / tracing)."""
+    return (w.shape[1] <= NARROW_IN_FEATURES and x.device.type == "cpu" and torch.is_grad_enabled() and w.requires_grad
+            and x.dtype == w.dtype and not torch.jit.is_tracing() and not torch.is_autocast_enabled("cpu")
+            and not torch.onnx.is_in_onnx_export())
+
+
 def linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None) -> torch.Tensor:
     """``F.linear(x, w, b)``; on the CPU in float32 with at least :data:`BLOCKS`\\ [-1] rows and
     :data:`MIN_MACS_PER_ROW` multiply-adds per row its products on oneDNN where :func:`onednn_enabled`
-    (module docstring). Not under autocast, tracing or ONNX export (plain ``F.linear`` there)."""
+    (module docstring); layers of at most :data:`NARROW_IN_FEATURES` inputs under autograd by
+    :class:`_NarrowLinear`. Not under autocast, tracing or ONNX export (plain ``F.linear`` there)."""
     if not use_onednn(x, w, b):
+        if _narrow(x, w):
+            rows = x.reshape(-1, x.shape[-1])
+            return _NarrowLinear.apply(rows, w, b).view(*x.shape[:-1], w.shape[0])
         return F.linear(x, w, b)
     rows = x.reshape(-1, x.shape[-1]).contiguous()
     w = w.contiguous()
@@ -227,12 +265,43 @@ class _OneDNNFeedForward(torch.autograd.Function):
         return d_x, _weight_grad(d_hid, x), d_hid.sum(0), _weight_grad(g, hid), g.sum(0)
 
 
+class _FeedForward(torch.autograd.Function):
+    """``relu(x W1^T + b1) W2^T + b2`` on rows [m, k] by MKL as one autograd node: the ReLU in place
+    on the hidden layer, its backward in place on the hidden gradient, every gradient product in the
+    order that needs no transposed copy. The same products as the three autograd nodes of
+    ``F.linear -> F.relu -> F.linear``, without their copy and allocations of [m, 4C] tensors
+    (measured at C = 64 on 19 200 rows, 1-thread Zen 3: forward + backward about 62 -> 60 ms)."""
+
+    @staticmethod
+    def forward(ctx, x, w1, b1, w2, b2):  # type: ignore[override]
+        hid = torch.addmm(b1, x, w1.t()).relu_()
+        ctx.save_for_backward(x, hid, w1, w2)
+        return torch.addmm(b2, hid, w2.t())
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):  # type: ignore[override]
+        x, hid, w1, w2 = ctx.saved_tensors
+        g = g.contiguous()
+        d_hid = torch.mm(g, w2)
+        torch.ops.aten.threshold_backward.grad_input(d_hid, hid, 0, grad_input=d_hid)  # the ReLU's, in place
+        d_x = torch.mm(d_hid, w1) if ctx.needs_input_grad[0] else None
+        return d_x, torch.mm(d_hid.t(), x), d_hid.sum(0), torch.mm(g.t(), hid), g.sum(0)
+
+
 def feed_forward(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch.Tensor, b2: torch.Tensor) -> torch.Tensor:
     """``F.linear(F.relu(F.linear(x, w1, b1)), w2, b2)`` (the transformer feed-forward); where
     :func:`use_onednn` allows (any width: the padding costs only the narrow input and output) as
-    one oneDNN Function over :func:`bucket_rows` rows, else those three calls."""
+    one oneDNN Function over :func:`bucket_rows` rows; else on the CPU under autograd (float32 /
+    float64, no autocast or tracing) as one MKL Function (:class:`_FeedForward`); else those three calls."""
     if not use_onednn(x, w1, b1, min_macs=0) or b1 is None or b2 is None:
-        return F.linear(F.relu(F.linear(x, w1, b1)), w2, b2)
+        if (b1 is not None and b2 is not None and x.device.type == "cpu" and torch.is_grad_enabled()
+                and x.dtype in (torch.float32, torch.float64) and x.dtype == w1.dtype == w2.dtype
+                and not torch.jit.is_tracing() and not torch.is_autocast_enabled("cpu")
+                and not torch.onnx.is_in_onnx_export()):
+            rows = x.reshape(-1, x.shape[-1])
+            return _FeedForward.apply(rows, w1, b1, w2, b2).view(*x.shape[:-1], w2.shape[0])
+        return F.linear(F.relu(F.linear(x, w1, b1), inplace=True), w2, b2)  # in place: a fresh hidden layer
     rows = x.reshape(-1, x.shape[-1]).contiguous()
     m = rows.shape[0]
     pad = bucket_rows(m)
