@@ -9,6 +9,11 @@
  * The same maths as the blocked PyTorch version; here the keys and values of a slot are read
  * straight from the two tables and never stored, and every per-slot product stays in registers.
  * Serial on purpose: the backward adds into rows of kv_src / kv_rel shared by many slots.
+ * The softmax runs over all heads of a slot at once (heads innermost, so the loops vectorize) with
+ * float's exp from vexp.h (glibc's scalar expf was about a third of the forward: at C = 64 on the
+ * 1-thread Zen 3 dev CPU, 19 200 rows x 10 slots, the forward of 3 layers measured 51 -> 36 ms).
+ * The rows of the tables a slot reads (and, in the backward, adds into) are prefetched whole,
+ * LISTED_AHEAD slots ahead: they are scattered over tables of several MB (backward 102 -> 94 ms).
  * Compiled on first use by fimp.model.kernels (C99, no PyTorch headers); double and float.
  */
 #include <math.h>
@@ -16,6 +21,17 @@
 #include <stdlib.h>
 
 #include "softmax.h"
+#include "vexp.h"
+
+#ifndef LISTED_AHEAD
+#define LISTED_AHEAD 2 /* 1, 2, 4, 6, 10 measured: 2 - 10 alike, 1 slower */
+#endif
+/* prefetch the n floats / doubles at p, one cache line (64 bytes) at a time */
+#define LISTED_PREFETCH(p, n, rw)                                                                    \
+    do {                                                                                             \
+        const char *p_ = (const char *)(p);                                                          \
+        for (int64_t o_ = 0; o_ < (int64_t)(n) * (int64_t)sizeof(*(p)); o_ += 64) __builtin_prefetch(p_ + o_, rw); \
+    } while (0)
 
 #define DEFINE_LISTED(T, SUF, EXP)                                                                   \
 static inline __attribute__((always_inline)) int                                                   \
@@ -24,15 +40,16 @@ listed_forward_##SUF(const T *q, const T *kv_src, const T *kv_rel, const T *bias
                      int64_t R, int64_t K, int64_t C, int64_t H, T scale, T *msg, T *att,            \
                      const int64_t d) {                                                              \
     const int64_t C2 = 2 * C;                                                                        \
-    T *logit = (T *)malloc(sizeof(T) * (size_t)(K * H));                                             \
+    T *logit = (T *)malloc(sizeof(T) * (size_t)(K * H + 2 * H));                                     \
     if (!logit) return 1;                                                                            \
+    T *mx = logit + K * H, *sum = mx + H;                                                            \
     for (int64_t r = 0; r < R; r++) {                                                                \
         const T *qr = q + r * C;                                                                     \
         for (int64_t s = 0; s < K; s++) {                                                            \
             const int64_t slot = r * K + s;                                                          \
-            if (slot + 2 < R * K) {                                                                  \
-                __builtin_prefetch(kv_src + src_rows[slot + 2] * C2);                                \
-                __builtin_prefetch(kv_rel + (pair ? pair[slot + 2] : slot + 2) * C2);                \
+            if (slot + LISTED_AHEAD < R * K) {                                                                  \
+                LISTED_PREFETCH(kv_src + src_rows[slot + LISTED_AHEAD] * C2, C, 0);                                \
+                LISTED_PREFETCH(kv_rel + (pair ? pair[slot + LISTED_AHEAD] : slot + LISTED_AHEAD) * C2, C, 0);                \
             }                                                                                        \
             const T *ks = kv_src + src_rows[slot] * C2;                                              \
             const T *kr = kv_rel + (pair ? pair[slot] : slot) * C2;                                  \
@@ -43,24 +60,28 @@ listed_forward_##SUF(const T *q, const T *kv_src, const T *kv_rel, const T *bias
             }                                                                                        \
         }                                                                                            \
         T *ar = att + r * K * H;                                                                     \
-        for (int64_t h = 0; h < H; h++) {                                                            \
-            T mx = -INFINITY, sum = 0;                                                               \
-            for (int64_t s = 0; s < K; s++)                                                          \
-                if (keep[r * K + s] && logit[s * H + h] > mx) mx = logit[s * H + h];                 \
-            for (int64_t s = 0; s < K; s++) {                                                        \
-                T e = keep[r * K + s] ? EXP(logit[s * H + h] - mx) : (T)0;                           \
+        /* the softmax over the slots, all heads at once (heads innermost: the loops vectorize) */   \
+        for (int64_t h = 0; h < H; h++) { mx[h] = -INFINITY; sum[h] = 0; }                           \
+        for (int64_t s = 0; s < K; s++)                                                              \
+            if (keep[r * K + s])                                                                     \
+                for (int64_t h = 0; h < H; h++) mx[h] = logit[s * H + h] > mx[h] ? logit[s * H + h] : mx[h]; \
+        for (int64_t s = 0; s < K; s++) {                                                            \
+            if (!keep[r * K + s]) { for (int64_t h = 0; h < H; h++) ar[s * H + h] = 0; continue; }   \
+            for (int64_t h = 0; h < H; h++) {                                                        \
+                const T e = EXP(logit[s * H + h] - mx[h]);                                           \
                 ar[s * H + h] = e;                                                                   \
-                sum += e;                                                                            \
+                sum[h] += e;                                                                         \
             }                                                                                        \
-            for (int64_t s = 0; s < K; s++) ar[s * H + h] /= sum;                                    \
         }                                                                                            \
+        for (int64_t s = 0; s < K; s++)                                                              \
+            for (int64_t h = 0; h < H; h++) ar[s * H + h] /= sum[h];                                 \
         T *mr = msg + r * C;                                                                         \
         for (int64_t c = 0; c < C; c++) mr[c] = 0;                                                   \
         for (int64_t s = 0; s < K; s++) {                                                            \
             const int64_t slot = r * K + s;                                                          \
-            if (slot + 2 < R * K) {                                                                  \
-                __builtin_prefetch(kv_src + src_rows[slot + 2] * C2 + C);                            \
-                __builtin_prefetch(kv_rel + (pair ? pair[slot + 2] : slot + 2) * C2 + C);            \
+            if (slot + LISTED_AHEAD < R * K) {                                                                  \
+                LISTED_PREFETCH(kv_src + src_rows[slot + LISTED_AHEAD] * C2 + C, C, 0);                            \
+                LISTED_PREFETCH(kv_rel + (pair ? pair[slot + LISTED_AHEAD] : slot + LISTED_AHEAD) * C2 + C, C, 0);            \
             }                                                                                        \
             if (!keep[slot]) continue;                                                               \
             const T *vs = kv_src + src_rows[slot] * C2 + C;                                          \
@@ -88,9 +109,11 @@ listed_backward_##SUF(const T *g, const T *q, const T *kv_src, const T *kv_rel, 
         /* d_att[s, h] = value_s,h . g_h, and the values' gradients a[s, h] * g */                   \
         for (int64_t s = 0; s < K; s++) {                                                            \
             const int64_t slot = r * K + s;                                                          \
-            if (slot + 2 < R * K) {                                                                  \
-                __builtin_prefetch(d_src + src_rows[slot + 2] * C2 + C, 1);                          \
-                __builtin_prefetch(d_rel + (pair ? pair[slot + 2] : slot + 2) * C2 + C, 1);          \
+            if (slot + LISTED_AHEAD < R * K) {                                                                  \
+                LISTED_PREFETCH(d_src + src_rows[slot + LISTED_AHEAD] * C2 + C, C, 1);                          \
+                LISTED_PREFETCH(d_rel + (pair ? pair[slot + LISTED_AHEAD] : slot + LISTED_AHEAD) * C2 + C, C, 1);          \
+                LISTED_PREFETCH(kv_src + src_rows[slot + LISTED_AHEAD] * C2 + C, C, 0);                         \
+                LISTED_PREFETCH(kv_rel + (pair ? pair[slot + LISTED_AHEAD] : slot + LISTED_AHEAD) * C2 + C, C, 0);         \
             }                                                                                        \
             if (!keep[slot]) { for (int64_t h = 0; h < H; h++) dl[s * H + h] = 0; continue; }        \
             const int64_t j = src_rows[slot], p = pair ? pair[slot] : slot;                          \
@@ -119,9 +142,11 @@ listed_backward_##SUF(const T *g, const T *q, const T *kv_src, const T *kv_rel, 
                 for (int64_t h = 0; h < H; h++) acc += dl[s * H + h];                                \
                 d_bias[slot] = acc;                                                                  \
             }                                                                                        \
-            if (slot + 2 < R * K) {                                                                  \
-                __builtin_prefetch(d_src + src_rows[slot + 2] * C2, 1);                              \
-                __builtin_prefetch(d_rel + (pair ? pair[slot + 2] : slot + 2) * C2, 1);              \
+            if (slot + LISTED_AHEAD < R * K) {                                                                  \
+                LISTED_PREFETCH(d_src + src_rows[slot + LISTED_AHEAD] * C2, C, 1);                              \
+                LISTED_PREFETCH(d_rel + (pair ? pair[slot + LISTED_AHEAD] : slot + LISTED_AHEAD) * C2, C, 1);              \
+                LISTED_PREFETCH(kv_src + src_rows[slot + LISTED_AHEAD] * C2, C, 0);                             \
+                LISTED_PREFETCH(kv_rel + (pair ? pair[slot + LISTED_AHEAD] : slot + LISTED_AHEAD) * C2, C, 0);             \
             }                                                                                        \
             if (!keep[slot]) continue;                                                               \
             const int64_t j = src_rows[slot], p = pair ? pair[slot] : slot;                          \
@@ -175,5 +200,5 @@ int fimp_listed_backward_##SUF(const T *g, const T *q, const T *kv_src, const T 
     }                                                                                                \
 }
 
-DEFINE_LISTED(float, f32, expf)
+DEFINE_LISTED(float, f32, fimp_expf)
 DEFINE_LISTED(double, f64, exp)
