@@ -542,8 +542,9 @@ class _ShortKernel(torch.autograd.Function):
         qkv = qkv.contiguous()
         out, att = qkv.new_empty(r, s, c), qkv.new_empty(r, s, s, heads)
         fn = _kernel_fn("short", "fimp_short_forward", qkv.dtype)
-        _run_chunks(lambda r0, r1: fn(_off(qkv, r0, s * c3), r1 - r0, s, c, heads, scale, _off(out, r0, s * c),
-                                      _off(att, r0, s * s * heads)), _kernel_chunks(r))
+        if any(_run_chunks(lambda r0, r1: fn(_off(qkv, r0, s * c3), r1 - r0, s, c, heads, scale, _off(out, r0, s * c),
+                                             _off(att, r0, s * s * heads)), _kernel_chunks(r))):
+            raise MemoryError("zone attention kernel: out of memory")
         ctx.save_for_backward(qkv, att)
         ctx.scale, ctx.heads = scale, heads
         return out

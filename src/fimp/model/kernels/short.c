@@ -4,7 +4,8 @@
  * heads of d = C / H consecutive channels. logits[i, j, h] = scale * q_i,h . k_j,h, softmax over
  * the keys j, out[r, i] = sum_j a[i, j, h(c)] v_j. Rows are independent and each row's S x 3C
  * values fit in L1, so the loops read qkv once and keep every product in registers; only the
- * weights att [R, S, S, H] are stored for the backward.
+ * weights att [R, S, S, H] are stored for the backward. The softmax runs over all heads at once
+ * with float's exp from vexp.h (glibc's scalar expf was a large part of the forward).
  * Compiled on first use by fimp.model.kernels (C99, no PyTorch headers); double and float.
  */
 #include <math.h>
@@ -12,12 +13,16 @@
 #include <stdlib.h>
 
 #include "softmax.h"
+#include "vexp.h"
 
 #define DEFINE_SHORT(T, SUF, EXP)                                                                    \
 static inline __attribute__((always_inline)) int                                                   \
 short_forward_##SUF(const T *qkv, int64_t R, int64_t S, int64_t C, int64_t H, T scale, T *out,       \
                     T *att, const int64_t d) {                                                       \
     const int64_t C3 = 3 * C;                                                                        \
+    T *mx = (T *)malloc(sizeof(T) * (size_t)(2 * H));                                                \
+    if (!mx) return 1;                                                                               \
+    T *sum = mx + H;                                                                                 \
     for (int64_t r = 0; r < R; r++) {                                                                \
         const T *x = qkv + r * S * C3;                                                               \
         T *ar = att + r * S * S * H, *o = out + r * S * C;                                           \
@@ -32,12 +37,18 @@ short_forward_##SUF(const T *qkv, int64_t R, int64_t S, int64_t C, int64_t H, T 
                     ai[j * H + h] = acc * scale;                                                     \
                 }                                                                                    \
             }                                                                                        \
-            for (int64_t h = 0; h < H; h++) {                                                        \
-                T mx = -INFINITY, sum = 0;                                                           \
-                for (int64_t j = 0; j < S; j++) if (ai[j * H + h] > mx) mx = ai[j * H + h];          \
-                for (int64_t j = 0; j < S; j++) { T e = EXP(ai[j * H + h] - mx); ai[j * H + h] = e; sum += e; } \
-                for (int64_t j = 0; j < S; j++) ai[j * H + h] /= sum;                                \
-            }                                                                                        \
+            /* the softmax over the keys, all heads at once (heads innermost: the loops vectorize) */ \
+            for (int64_t h = 0; h < H; h++) { mx[h] = ai[h]; sum[h] = 0; }                           \
+            for (int64_t j = 1; j < S; j++)                                                          \
+                for (int64_t h = 0; h < H; h++) mx[h] = ai[j * H + h] > mx[h] ? ai[j * H + h] : mx[h]; \
+            for (int64_t j = 0; j < S; j++)                                                          \
+                for (int64_t h = 0; h < H; h++) {                                                    \
+                    const T e = EXP(ai[j * H + h] - mx[h]);                                          \
+                    ai[j * H + h] = e;                                                               \
+                    sum[h] += e;                                                                     \
+                }                                                                                    \
+            for (int64_t j = 0; j < S; j++)                                                          \
+                for (int64_t h = 0; h < H; h++) ai[j * H + h] /= sum[h];                             \
             T *oi = o + i * C;                                                                       \
             for (int64_t c = 0; c < C; c++) oi[c] = 0;                                               \
             for (int64_t j = 0; j < S; j++) {                                                        \
@@ -49,6 +60,7 @@ short_forward_##SUF(const T *qkv, int64_t R, int64_t S, int64_t C, int64_t H, T 
             }                                                                                        \
         }                                                                                            \
     }                                                                                                \
+    free(mx);                                                                                        \
     return 0;                                                                                        \
 }                                                                                                    \
                                                                                                      \
@@ -111,5 +123,5 @@ int fimp_short_backward_##SUF(const T *g, const T *qkv, const T *att, int64_t R,
     }                                                                                                \
 }
 
-DEFINE_SHORT(float, f32, expf)
+DEFINE_SHORT(float, f32, fimp_expf)
 DEFINE_SHORT(double, f64, exp)
