@@ -483,8 +483,10 @@ class LaneEncoder(nn.Module):
             first = torch.cumsum(counts, 0) - counts  # entry index of every agent's first lane
             slot = torch.arange(agent.shape[0], device=union.device) - first[agent]
 
+        at = agent * union.shape[-1] + lane  # every entry in the [A * L] masks: one flat gather per mask
+
         def pick(mask: torch.Tensor | None) -> torch.Tensor | None:
-            return None if mask is None else mask[agent, lane]
+            return None if mask is None else mask.reshape(-1).index_select(0, at)
 
         return GatheredIndex(bi, agent, lane, slot, a, k, pick(hist), pick(fut), pick(union))
 
@@ -495,17 +497,23 @@ class LaneEncoder(nn.Module):
             return None
         am = batch.agent_mask
         scene = g.scene[g.agent]
+        nl = batch.lane_start.shape[1]
+        flat = scene * nl + g.lane  # every entry's lane in the [B * L] lanes: one index for every lane table
+
+        def lanes_at(table: torch.Tensor) -> torch.Tensor:  # table [B, L, F] -> [P, F]
+            return table.reshape(-1, table.shape[-1]).index_select(0, flat)
+
         # the kept lanes only, each in its agent's frame: [P, 2] (P entries)
         s_g, v_g = lanes_in_agent_frames(
-            batch.pos[am][g.agent][:, None], batch.heading[am][g.agent][:, None],
-            batch.lane_start[scene, g.lane][:, None], batch.lane_end[scene, g.lane][:, None],
+            batch.pos[am].index_select(0, g.agent)[:, None], batch.heading[am].index_select(0, g.agent)[:, None],
+            lanes_at(batch.lane_start)[:, None], lanes_at(batch.lane_end)[:, None],
         )
         s_g, v_g = s_g[:, 0, 0], v_g[:, 0, 0]
         context = None
         if self.context:
             ctx = lane_context_features(batch.lane_start, batch.lane_end, batch.lane_attr, batch.lane_mask, self.scale)
-            context = ctx[scene, g.lane]
-        feats = self.inputs(s_g, v_g, self.onehot(batch.lane_attr[scene, g.lane]), context)
+            context = lanes_at(ctx)
+        feats = self.inputs(s_g, v_g, self.onehot(lanes_at(batch.lane_attr)), context)
         # the last Linear of the MLP is folded into each attention's K/V projection on the fast path
         padded_keys = None
         if self._embed_padded(g, feats.shape[0]):
