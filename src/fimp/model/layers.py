@@ -374,7 +374,9 @@ def step_attention(q: torch.Tensor, kv: torch.Tensor | None, key_mask: torch.Ten
     return _merge_heads(_bmm_attention(qq, k, v, key_mask))
 
 
-#: rows per vector group of ``steps.c`` (its STEPS_LANES): every kernel call's rows start at a multiple of it
+#: every kernel call of ``steps.c`` starts at a multiple of this many rows, and its weights are allocated
+#: for the rows rounded up to it: a multiple of the kernel's rows per vector group (its STEPS_LANES,
+#: 16 with AVX-512, else 8)
 STEP_LANES = 16
 #: the channels per head ``steps.c`` is compiled for (its dispatcher's cases); other heads use the matmuls
 STEP_HEAD_DIMS = (4, 8, 16)

@@ -14,7 +14,7 @@
  * stored for the backward in the same lane layout: att [R / STEPS_LANES (rounded up)][Sq][H][S][lane].
  * A row without any key gets zero output and weights (the model never builds one: the motion
  * encoder's token is always a key). A call's rows must start at a multiple of STEPS_LANES of the
- * whole tensor's (att is addressed per group of lanes).
+ * whole tensor's (att is addressed per group of lanes; its rows are allocated rounded up to 16).
  * Compiled on first use by fimp.model.kernels (C99, no PyTorch headers); float and double
  * (steps_body.h, included once per type).
  */
@@ -26,7 +26,15 @@
 #include "vexp.h"
 
 
+/* rows per vector group: one 512-bit vector of floats with AVX-512; two 256-bit ones would hold 16
+ * rows without it, but then a head's d = 8 accumulators alone take all sixteen AVX2 registers and
+ * spill (measured on the 1-thread Zen 3, C = 64, 640 rows x 21 steps: forward 18.4 -> 6.1 ms and
+ * backward 21.6 -> 9.4 ms with 8 rows). The Python side cuts rows at multiples of 16 (both counts). */
+#if defined(__AVX512F__)
 #define STEPS_LANES 16
+#else
+#define STEPS_LANES 8
+#endif
 /* the most channels per head (C / H): 4, 8 and 16 are compiled, others return 2 */
 #define STEPS_MAX_D 16
 
