@@ -1189,6 +1189,111 @@ def test_layer_norm_kernel_equals_torch_and_passes_gradcheck(threads, monkeypatc
         torch.set_num_threads(saved)
 
 
+def _zero_channel_norm(c: int, dtype: torch.dtype, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """LayerNorm weight and bias for the fused ReLU's tests: channels 0-2 have weight 0 and bias 0
+    (pre-activation exactly 0 in every row: the ReLU's output is 0 there and passes no gradient),
+    channel 3 bias -0.5 and channel 4 bias 0.5 (always cut, always passed); the rest random."""
+    w = torch.empty(c, dtype=dtype).uniform_(0.5, 1.5, generator=g)
+    b = torch.randn(c, generator=g, dtype=dtype)
+    w[:5] = 0.0
+    b[:3], b[3], b[4] = 0.0, -0.5, 0.5
+    return w, b
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_layer_norm_relu_kernel_equals_torch_and_passes_gradcheck(dtype, threads, monkeypatch):
+    """The LayerNorm kernel with its ReLU fused (``_NormKernel`` with relu, :meth:`MLP.hidden`) equals
+    ``F.relu(F.layer_norm(.))``, outputs and the gradients of input, weight and bias, on one and two
+    threads; where the pre-activation is exactly 0 the gradient is cut (PyTorch's ReLU: it passes
+    only where the output is > 0), so a backward without the mask, or one passing it at 0, fails."""
+    from fimp.model import kernels, layers
+
+    if kernels.kernel("norm") is None:
+        pytest.skip("no C compiler here: LayerNorm runs PyTorch's")
+    monkeypatch.setattr(layers, "NORM_MIN_ROWS", 256)  # 900 rows: two chunks on two threads
+    g = torch.Generator().manual_seed(10 + threads)
+    c = 24
+    w, b = _zero_channel_norm(c, torch.float64, g)
+    x = torch.randn(300, 3, c, generator=g, dtype=torch.float64) * 3 + 1
+    weight = torch.randn(300, 3, c, generator=g, dtype=torch.float64)
+    w, b, x, weight = (t.to(dtype) for t in (w, b, x, weight))
+    w, b, x = (t.requires_grad_() for t in (w, b, x))
+    tol_y, tol_g = (1e-12, 1e-10) if dtype == torch.float64 else (1e-5, 1e-4)
+    saved = torch.get_num_threads()
+    try:
+        torch.set_num_threads(threads)
+        assert len(layers._kernel_chunks(900, layers.NORM_MIN_ROWS)) == threads
+        out = layers._NormKernel.apply(x, w, b, 1e-5, True)
+        assert type(out.grad_fn).__name__ == "_NormKernelBackward" and out.shape == x.shape
+        want = F.relu(F.layer_norm(x, (c,), w, b, 1e-5))
+        assert float((out - want).detach().abs().max()) < tol_y
+        assert bool((out[..., :4] == 0).all()) and bool((out[..., 4] > 0).all())
+        assert 0.2 < float((out[..., 5:] == 0).double().mean()) < 0.8  # both sides of the ReLU elsewhere
+        grads = torch.autograd.grad((out * weight).sum(), (x, w, b))
+        refs = torch.autograd.grad((want * weight).sum(), (x, w, b))
+        for got, exp in zip(grads, refs, strict=True):
+            assert float((got - exp).abs().max()) < tol_g * max(1.0, float(exp.abs().max()))
+        d_w, d_b = grads[1:]
+        assert bool((d_b[:4] == 0).all()) and bool((d_w[:4] == 0).all())  # cut at exactly 0 and below
+        assert float(d_b[4].abs()) > 1.0  # passed above 0
+        # the unmasked LayerNorm's gradient differs: the mask is what the test pins
+        plain = torch.autograd.grad((F.layer_norm(x, (c,), w, b, 1e-5) * weight).sum(), (x, w, b))
+        assert all(float((p - r).abs().max()) > 1.0 for p, r in zip(plain, refs, strict=True))
+        if dtype == torch.float64:
+            wg, bg = (t.detach().clone().uniform_(0.5, 1.5, generator=g) for t in (w, b))  # no kinks at 0
+            args = (x[:7].detach().clone().requires_grad_(), wg.requires_grad_(), bg.requires_grad_())
+            assert torch.autograd.gradcheck(lambda *a: layers._NormKernel.apply(*a, 1e-5, True), args)
+    finally:
+        torch.set_num_threads(saved)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_mlp_fast_fuses_relu_into_layer_norm_same_function(dtype, monkeypatch):
+    """MLP with ``fast`` (Linear -> LayerNorm kernel with the ReLU fused -> Linear) equals MLP without
+    it, outputs and every gradient, also where pre-activations are exactly 0; :meth:`MLP.hidden`
+    equals ``net[:-1]``; the modules themselves run where the kernel does not (not fast, autocast)."""
+    from fimp.model import kernels, layers
+    from fimp.model.layers import MLP
+
+    if kernels.kernel("norm") is None:
+        pytest.skip("no C compiler here: LayerNorm runs PyTorch's")
+    monkeypatch.setattr(layers, "NORM_MIN_ROWS", 256)
+    g = torch.Generator().manual_seed(7)
+    mlp = MLP(6, 24).to(dtype)
+    w, b = _zero_channel_norm(24, dtype, g)
+    with torch.no_grad():
+        mlp.net[1].weight.copy_(w)
+        mlp.net[1].bias.copy_(b)
+    x = torch.randn(300, 3, 6, generator=g, dtype=dtype).requires_grad_()
+    weight = torch.randn(300, 3, 24, generator=g, dtype=dtype)
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    saved = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        results = {}
+        for fast in (False, True):
+            for mod in mlp.modules():
+                if hasattr(mod, "fast"):
+                    mod.fast = fast
+            hid = mlp.hidden(x)
+            assert type(hid.grad_fn).__name__ == ("_NormKernelBackward" if fast else "ReluBackward0")
+            assert float((hid - mlp.net[:-1](x)).detach().abs().max()) < tol
+            out = mlp(x)
+            assert out.shape == (300, 3, 24)
+            results[fast] = (out, torch.autograd.grad((out * weight).sum(), (x, *mlp.parameters())))
+        (out0, grads0), (out1, grads1) = results[False], results[True]
+        assert float((out1 - out0).detach().abs().max()) < tol
+        for got, exp in zip(grads1, grads0, strict=True):
+            assert float((got - exp).abs().max()) < 10 * tol * max(1.0, float(exp.abs().max()))
+        assert bool((grads1[3][:3] == 0).all()) and bool((grads1[4][:3] == 0).all())  # LayerNorm weight, bias
+        if dtype == torch.float32:
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                assert type(mlp.hidden(x).grad_fn).__name__ != "_NormKernelBackward"
+    finally:
+        torch.set_num_threads(saved)
+
+
 def _step_reference(q, kv, mask, heads):
     """Masked attention of ``step_attention``'s layouts by PyTorch's SDPA over split heads."""
     if kv is None:

@@ -518,9 +518,9 @@ class LaneEncoder(nn.Module):
         padded_keys = None
         if self._embed_padded(g, feats.shape[0]):
             # straight into the padded [A, K] layout (empty slots embed zero features; masked)
-            padded_keys, keys = self.mlp.net[:-1](g.layout(feats)), None
+            padded_keys, keys = self.mlp.hidden(g.layout(feats)), None
         else:
-            keys = self.mlp.net[:-1](feats) if self.fast else self.mlp(feats)
+            keys = self.mlp.hidden(feats) if self.fast else self.mlp(feats)
         hist, fut = g.history, g.future
         hist_dist = fut_dist = None
         if self.distance_bias:

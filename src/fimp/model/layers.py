@@ -119,34 +119,44 @@ class LayerNorm(nn.LayerNorm):
         super().__init__(*args, **kwargs)
         self.fast = False
 
+    def uses_kernel(self, x: torch.Tensor) -> bool:
+        """Whether :meth:`forward` on ``x`` runs the C kernel (:class:`_NormKernel`)."""
+        return (self.fast and self.weight is not None and self.bias is not None and len(self.normalized_shape) == 1
+                and x.dtype == self.weight.dtype and _use_kernel("norm", x))
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if (self.fast and self.weight is not None and self.bias is not None and len(self.normalized_shape) == 1
-                and x.dtype == self.weight.dtype and _use_kernel("norm", x)):
-            return _NormKernel.apply(x, self.weight, self.bias, self.eps)
+        if self.uses_kernel(x):
+            return _NormKernel.apply(x, self.weight, self.bias, self.eps, False)
         return super().forward(x)
 
 
 class _NormKernel(torch.autograd.Function):
     """:class:`LayerNorm` by the C kernel ``norm.c``: rows split between torch's threads, the
-    weight and bias gradients summed over the threads' partial sums."""
+    weight and bias gradients summed over the threads' partial sums.
+
+    With ``relu`` it is ``relu(LayerNorm(x))`` in one pass (:meth:`MLP.hidden`): the backward masks
+    the incoming gradient by the saved output as ``threshold_backward(g, y, 0)`` does (zero where
+    ``y <= 0``). Saving ``y`` costs no memory: the unfused ReLU saves the same output for its
+    backward (and the next Linear keeps it as its input)."""
 
     @staticmethod
-    def forward(ctx, x, w, b, eps):  # type: ignore[override]
+    def forward(ctx, x, w, b, eps, relu):  # type: ignore[override]
         c = x.shape[-1]
         rows = x.reshape(-1, c).contiguous()
         r, w, b = rows.shape[0], w.contiguous(), b.contiguous()
         # y in x's shape (contiguous, so addressed as rows): a view would forbid the in-place ReLU after it
         y, mean, rstd = rows.new_empty(x.shape), rows.new_empty(r), rows.new_empty(r)
         fn = _kernel_fn("norm", "fimp_norm_forward", rows.dtype)
-        _run_chunks(lambda r0, r1: fn(_off(rows, r0, c), w.data_ptr(), b.data_ptr(), eps, r1 - r0, c, _off(y, r0, c),
-                                      _off(mean, r0, 1), _off(rstd, r0, 1)), _kernel_chunks(r, NORM_MIN_ROWS))
-        ctx.save_for_backward(rows, w, mean, rstd)
+        _run_chunks(lambda r0, r1: fn(_off(rows, r0, c), w.data_ptr(), b.data_ptr(), eps, r1 - r0, c, int(relu),
+                                      _off(y, r0, c), _off(mean, r0, 1), _off(rstd, r0, 1)),
+                    _kernel_chunks(r, NORM_MIN_ROWS))
+        ctx.save_for_backward(rows, w, mean, rstd, y if relu else None)
         return y
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, g):  # type: ignore[override]
-        rows, w, mean, rstd = ctx.saved_tensors
+        rows, w, mean, rstd, y = ctx.saved_tensors
         r, c = rows.shape
         g2 = g.reshape(r, c).contiguous()
         dx = torch.empty_like(rows)
@@ -157,12 +167,12 @@ class _NormKernel(torch.autograd.Function):
 
         def run(r0: int, r1: int) -> int:
             dw = _off(parts, slot[r0], 2 * c)
-            return fn(_off(g2, r0, c), _off(rows, r0, c), _off(mean, r0, 1), _off(rstd, r0, 1), w.data_ptr(), r1 - r0,
-                      c, _off(dx, r0, c), dw, dw + c * rows.element_size())
+            return fn(_off(g2, r0, c), _off(rows, r0, c), _off(y, r0, c), _off(mean, r0, 1), _off(rstd, r0, 1),
+                      w.data_ptr(), r1 - r0, c, _off(dx, r0, c), dw, dw + c * rows.element_size())
 
         _run_chunks(run, chunks)
         dwb = parts.sum(0)
-        return dx.view(g.shape), dwb[0], dwb[1], None
+        return dx.view(g.shape), dwb[0], dwb[1], None, None
 
 
 class MLP(nn.Module):
@@ -170,6 +180,8 @@ class MLP(nn.Module):
 
     The hidden width defaults to ``max(d_in, d_out)``: a narrow output head (4 or 1 numbers)
     must not squeeze through a LayerNorm of that width (LayerNorm(1) outputs only zeros).
+    Where the LayerNorm runs its C kernel (fast path, :meth:`LayerNorm.uses_kernel`) the ReLU is
+    fused into it (:meth:`hidden`): no separate ReLU pass forward or backward, same values.
     """
 
     def __init__(self, d_in: int, d_out: int, d_hidden: int | None = None) -> None:
@@ -179,8 +191,20 @@ class MLP(nn.Module):
             Linear(d_in, d_hidden), LayerNorm(d_hidden), nn.ReLU(inplace=True), Linear(d_hidden, d_out)
         )
 
+    def hidden(self, x: torch.Tensor) -> torch.Tensor:
+        """The hidden layer ``relu(LayerNorm(Linear(x)))`` (``self.net[:-1](x)``): where the LayerNorm
+        runs its C kernel, with the ReLU in the kernel (:class:`_NormKernel` with ``relu``); else the
+        three modules themselves (not fast, not CPU, autocast, tracing)."""
+        h = self.net[0](x)
+        norm = self.net[1]
+        if norm.uses_kernel(h):
+            return _NormKernel.apply(h, norm.weight, norm.bias, norm.eps, True)
+        return self.net[2](norm(h))
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return _on_rows(self.net, x)
+        if not self.net[1].fast:
+            return _on_rows(self.net, x)
+        return _on_rows(lambda t: self.net[3](self.hidden(t)), x)
 
 
 class MultiMLP(nn.Module):
@@ -968,9 +992,9 @@ class PairAttentionBlock(nn.Module):
         b, g, n, c = x.shape
         h, d = self.heads, c // self.heads
         qh = _split_heads(q, h)  # [B, G, h, N, d]
-        kv_src = linear(self.src.net[:-1](x), *self._src_kv())
+        kv_src = linear(self.src.hidden(x), *self._src_kv())
         ks, vs = (_split_heads(t, h) for t in kv_src.chunk(2, dim=-1))  # [B, G, h, N, d]
-        rel_h = self.rel.net[:-1](rel)  # [B, N, N, C_r] hidden layer of the pair MLP
+        rel_h = self.rel.hidden(rel)  # [B, N, N, C_r] hidden layer of the pair MLP
         if g * h <= self.rel.net[-1].in_features:
             return self._absorbed_pairs(qh, ks, vs, rel_h, allowed, bias)
         kv_rel = linear(rel_h, *self._rel_kv())
@@ -1038,9 +1062,9 @@ class PairAttentionBlock(nn.Module):
         h, d = self.heads, c // self.heads
         k = partners.valid.shape[1]
         q = self.q(self.norm_q(x))  # [R, C]
-        kv_src = linear(self.src.net[:-1](x), *self._src_kv())  # [R, 2C]
+        kv_src = linear(self.src.hidden(x), *self._src_kv())  # [R, 2C]
         # the pair MLP runs only on the distinct listed pairs, not on all B * N * N
-        rel_h = self.rel.net[:-1](rel.reshape(-1, rel.shape[-1]).index_select(0, partners.pairs))  # [P, C_r]
+        rel_h = self.rel.hidden(rel.reshape(-1, rel.shape[-1]).index_select(0, partners.pairs))  # [P, C_r]
         heads = _head_indicator(c, h, x)
         if self._absorb_listed(r, k, rel_h.shape[0]):
             msg = self._listed_absorbed(q, kv_src, rel_h, partners, heads)

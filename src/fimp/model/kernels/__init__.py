@@ -3,7 +3,8 @@
 ``listed.c``: the listed agent-agent attention (:func:`fimp.model.layers.listed_attention`);
 ``short.c``: the attention over the Z zones (:func:`fimp.model.layers.short_attention`);
 ``steps.c``: the masked attention over the motion encoder's history steps (:func:`fimp.model.layers.step_attention`);
-``norm.c``: LayerNorm's forward and backward (:class:`fimp.model.layers.LayerNorm`);
+``norm.c``: LayerNorm's forward and backward (:class:`fimp.model.layers.LayerNorm`; with the ReLU after it
+fused in, :meth:`fimp.model.layers.MLP.hidden`);
 ``dropout.c``: dropout's mask, output and backward in one pass each (:class:`fimp.model.layers.Dropout`);
 ``gru.c``: the GRU gates of every step of :func:`fimp.model.future.zone_gru` under autograd, forward
 and backward (its float sigmoid / tanh on the vectorizable exp of ``vexp.h``); ``softmax.h``: the
@@ -105,7 +106,7 @@ _SIGNATURES = {
     "listed": {"fimp_listed_forward": "PPPPPPPIIIIRPP", "fimp_listed_backward": "PPPPPPPPIIIIRPPPP"},
     "short": {"fimp_short_forward": "PIIIIRPP", "fimp_short_backward": "PPPIIIIRP"},
     "steps": {"fimp_steps_forward": "PIIPPIIPIIIIIRPP", "fimp_steps_backward": "PPIIPPIIPIIIIIRPPP"},
-    "norm": {"fimp_norm_forward": "PPPRIIPPP", "fimp_norm_backward": "PPPPPIIPPP"},
+    "norm": {"fimp_norm_forward": "PPPRIIIPPP", "fimp_norm_backward": "PPPPPPIIPPP"},
     "dropout": {"fimp_dropout_forward": "PPPIURUU", "fimp_dropout_backward": "PPIRP"},
     "gru": {"fimp_gru_forward": "PIPPIIIPIP", "fimp_gru_backward": "PIPPPIIIPPII"},
 }
