@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 
 import numpy as np
 import pytest
@@ -561,6 +562,109 @@ def test_zone_gru_kernel_equals_nn_gru_and_passes_gradcheck(steps, repeat):
         return _GRUKernel.apply(gi, h0, w_hh, b_hh, repeat)
 
     assert torch.autograd.gradcheck(fn, (x.requires_grad_(), h0.requires_grad_(), *params))
+
+
+def _fimp_expf(x: torch.Tensor) -> torch.Tensor:
+    """fimp_expf of kernels/vexp.h in float32 PyTorch ops, one rounding each, in the C order."""
+    xc = torch.where(x < -87.0, -87.0, torch.where(x > 88.0, 88.0, x))
+    n = (xc * 1.44269504088896341 + 12582912.0) - 12582912.0
+    r = xc - n * 0.693359375
+    r = r - n * -2.12194440e-4
+    p = torch.full_like(x, 1.9875691500e-4)
+    for coef in (1.3981999507e-3, 8.3334519073e-3, 4.1665795894e-2, 1.6666665459e-1, 5.0000001201e-1):
+        p = p * r + coef
+    p = p * (r * r) + r + 1.0
+    two_n = ((n.to(torch.int32) + 127) << 23).view(torch.float32)
+    return torch.where(x < -87.0, 0.0, p * two_n)
+
+
+def _kernel_cc_contracts() -> bool:
+    """Whether the kernels' compiler (as fimp.model.kernels picks it) is Clang, which fuses a * b + c
+    into one rounding by default (GCC does not under -std=c99)."""
+    import shutil
+    import subprocess
+
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+    return "clang" in subprocess.run([cc, "--version"], capture_output=True, text=True).stdout.lower()
+
+
+@pytest.mark.parametrize("c", [8, 12, 24, 40, 64, 72, 3])
+def test_gru_kernel_float_equals_its_scalar_formula_bit_for_bit(c):
+    """The float GRU kernel (vectors of 4 or 8 columns in passes of up to 64, the rest by scalar code)
+    gives, bit for bit, the scalar formula of the gates (fimp_expf's steps, 1 / (1 + e^-x),
+    1 - 2 / (1 + e^2x), n + z (h - n)) in float32 PyTorch ops, on the strided rows zone_gru passes and
+    at the exp's clamps (-87 / 88, also for 2x), and its backward the plain products (built by Clang,
+    whose fused multiply-adds round once: to 1e-5); a NaN pre-activation stays NaN; and zone_gru on
+    the kernel equals nn.GRU at these widths."""
+    from fimp.model import kernels
+    from fimp.model.future import _GRUKernel, zone_gru
+    from fimp.model.layers import _kernel_fn
+
+    if kernels.kernel("gru") is None:
+        pytest.skip("no C compiler here: the GRU loop runs its PyTorch version")
+    fused = _kernel_cc_contracts()
+
+    def same(got: torch.Tensor, ref: torch.Tensor) -> bool:
+        if fused:
+            return torch.allclose(got, ref, rtol=1e-5, atol=1e-5)
+        return torch.equal(got.view(torch.int32), ref.view(torch.int32))
+
+    g = torch.Generator().manual_seed(c)
+    rows, s, f32 = 21, 3, torch.float32
+    for gain in (1.0, 30.0):
+        gi = torch.randn(rows, s, 3 * c, generator=g) * gain
+        gh = torch.randn(rows, 3 * c, generator=g) * gain
+        special = torch.tensor([100.0, -100.0, 87.5, -87.0, -87.01, 88.0, 88.3, -43.5, -43.49, 44.0, 44.1, 0.0])
+        gi.view(-1)[: len(special)], gh.view(-1)[: len(special)] = special, 0.0
+        k = min(len(special), 3 * c)
+        gi[1, 1, -k:], gh[1, -k:] = special[:k], 0.0  # the last columns (the scalar tail where c % 8)
+        out = torch.randn(rows, s, c, generator=g)  # hp = out[:, 0], h' written to out[:, 1]
+        save = torch.empty(rows, 4 * c)
+        _kernel_fn("gru", "fimp_gru_forward", f32)(gi[:, 1].data_ptr(), s * 3 * c, gh.data_ptr(), out[:, 0].data_ptr(),
+                                                     s * c, rows, c, out[:, 1].data_ptr(), s * c, save.data_ptr())
+        a, b, hp = gi[:, 1], gh, out[:, 0]
+        rg = 1.0 / (1.0 + _fimp_expf(-(a[:, :c] + b[:, :c])))
+        zg = torch.ones(rows, c) / (1.0 + _fimp_expf(-(a[:, c:2 * c] + b[:, c:2 * c])))
+        hn = b[:, 2 * c:]
+        n = 1.0 - torch.full((rows, c), 2.0) / (1.0 + _fimp_expf(2.0 * (a[:, 2 * c:] + rg * hn)))
+        want = n + zg * (hp - n)
+        assert same(out[:, 1], want)
+        assert same(save, torch.cat([rg, zg, n, hn], 1))
+        # backward of the step: dh' = go + carry, the gate gradients as the plain products, dgi written / added
+        go, carry0 = torch.randn(rows, s, c, generator=g), torch.randn(rows, c, generator=g)
+        dgi0 = torch.randn(rows, s, 3 * c, generator=g)
+        for add in (0, 1):
+            carry, dgh, dgi = carry0.clone(), torch.empty(rows, 3 * c), dgi0.clone()
+            _kernel_fn("gru", "fimp_gru_backward", f32)(go[:, 2].data_ptr(), s * c, carry.data_ptr(), save.data_ptr(),
+                                                          hp.data_ptr(), s * c, rows, c, dgh.data_ptr(),
+                                                          dgi[:, 1].data_ptr(), s * 3 * c, add)
+            dh = go[:, 2] + carry0
+            dan = dh * (1 - zg) * (1 - n * n)
+            dar = dan * hn * rg * (1 - rg)
+            daz = dh * (hp - n) * zg * (1 - zg)
+            want_gi = dgi0[:, 1] + torch.cat([dar, daz, dan], 1) if add else torch.cat([dar, daz, dan], 1)
+            for got, ref in ((carry, dh * zg), (dgh, torch.cat([dar, daz, dan * rg], 1)), (dgi[:, 1], want_gi),
+                             (dgi[:, 0], dgi0[:, 0])):  # the other zone's slice untouched
+                assert same(got, ref)
+    gi = torch.zeros(2, 3 * c)
+    gi[0, 0] = gi[1, c - 1] = float("nan")
+    out, save = torch.empty(2, c), torch.empty(2, 4 * c)
+    _kernel_fn("gru", "fimp_gru_forward", f32)(gi.data_ptr(), 3 * c, torch.zeros(2, 3 * c).data_ptr(),
+                                                 torch.zeros(2, c).data_ptr(), c, 2, c, out.data_ptr(), c, save.data_ptr())
+    assert out[0, 0].isnan() and out[1, c - 1].isnan() and int(out.isnan().sum()) == 2
+    # the autograd path at this width: nn.GRU's outputs and gradients
+    torch.manual_seed(c)
+    gru = torch.nn.GRU(c, c, batch_first=True)
+    x, h0 = torch.randn(37, 2, c, requires_grad=True), torch.randn(37, c, requires_grad=True)
+    got = zone_gru(gru, x, h0, 3, fast=True)
+    assert type(got.grad_fn).__name__ == _GRUKernel.__name__ + "Backward"
+    want = gru(x.repeat_interleave(3, 1), h0[None])[0]
+    _close(got, want, atol=1e-5)
+    w = torch.randn(want.shape)
+    inputs = (x, h0, *gru.parameters())
+    for a, b in zip(torch.autograd.grad((got * w).sum(), inputs), torch.autograd.grad((want * w).sum(), inputs),
+                    strict=True):
+        assert float((a - b).abs().max()) <= 1e-5 * float(b.abs().max())
 
 
 def test_self_attention_paths_agree():
