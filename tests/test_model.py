@@ -1798,3 +1798,80 @@ def test_key_attention_equals_sdpa_with_gradients(block_floats, bias_kind, monke
         assert torch.all(grads[2][~keep[:, None, :].expand(r, nq, nk)] == 0)
     if block_floats == 200:
         assert torch.autograd.gradcheck(lambda a, b: layers.key_attention(a, b, keep[:, None, :], 0.3), (q, keys))
+
+
+@pytest.mark.parametrize("block_floats", [1 << 18, 100])
+def test_chunked_key_attention_equals_per_chunk_sdpa(block_floats, monkeypatch):
+    """_ChunkedKeyAttention (all chunks of a lane region in one node, the key gradient written into
+    the joined keys) equals SDPA per chunk: outputs and the gradients of the queries and the joined
+    keys; rows in no chunk get 0 and no gradient; masked slots get no key gradient."""
+    from fimp.model import layers
+
+    monkeypatch.setattr(layers, "KEY_BLOCK_FLOATS", block_floats)
+    torch.manual_seed(4)
+    a, nq, d = 9, 5, 8
+    q = torch.randn(a, nq, d, dtype=torch.float64, requires_grad=True)
+    rows = [torch.tensor([4, 0, 7]), torch.tensor([2, 5]), torch.tensor([8])]  # rows 1, 3, 6 in no chunk
+    widths = [6, 4, 3]
+    masks = []
+    for r, k in zip(rows, widths, strict=True):
+        m = torch.rand(len(r), k) > 0.3
+        m[:, 0] = True
+        masks.append(m)
+    joined = torch.randn(sum(len(r) * k for r, k in zip(rows, widths, strict=True)), d, dtype=torch.float64,
+                         requires_grad=True)
+    plan = list(zip(rows, masks, strict=True))
+    y = layers._ChunkedKeyAttention.apply(q, joined, plan, 0.4)
+    g = torch.randn(a, nq, d, dtype=torch.float64)
+    dq, dj = torch.autograd.grad(y, (q, joined), g)
+    want, off = torch.zeros(a, nq, d, dtype=torch.float64), 0
+    for r, m in plan:
+        n, k = m.shape
+        keys = joined[off:off + n * k].view(n, k, d)
+        off += n * k
+        kk = keys[:, None]
+        want = want.index_copy(0, r, F.scaled_dot_product_attention(q[r][:, None], kk, kk, attn_mask=m[:, None, None, :],
+                                                                     scale=0.4)[:, 0])
+    wq, wj = torch.autograd.grad(want, (q, joined), g)
+    _close(y, want, atol=1e-12)
+    _close(dq, wq, atol=1e-10)
+    _close(dj, wj, atol=1e-10)
+    assert torch.all(y[[1, 3, 6]] == 0) and torch.all(dq[[1, 3, 6]] == 0)
+    slot_kept = torch.cat([m.reshape(-1) for m in masks])
+    assert torch.all(dj[~slot_kept] == 0)
+
+
+def test_chunked_lane_attention_runs_as_one_node_under_autograd():
+    """The fast path's future agent-lane attention under autograd goes through _ChunkedKeyAttention
+    (one node for all chunks) and gives the same output and gradients as the per-chunk path."""
+    from fimp.model import layers
+
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(TINY, hidden=16, heads=4)
+    model = _model(cfg)
+    model.set_fast_path(True)
+    batch = _batch(_scene(1, agents=6), _scene(2, agents=4))
+    lanes = model.lanes(batch)
+    block = model.future.lane[0]
+    x = torch.randn(lanes.index.agents, cfg.num_modes, cfg.hidden, requires_grad=True)
+    y = block(x, lanes=lanes, region="future")
+    names, seen, todo = set(), set(), [y.grad_fn]
+    while todo:  # every node of the block's graph (the lane MLP's nodes included)
+        fn = todo.pop()
+        if fn is None or id(fn) in seen:
+            continue
+        seen.add(id(fn))
+        names.add(type(fn).__name__)
+        todo.extend(nxt for nxt, _ in fn.next_functions)
+    assert any("ChunkedKeyAttention" in n for n in names)
+    gx, gk = torch.autograd.grad(y.sum(), (x, lanes.packed["keys"]), retain_graph=True)
+    chunks = lanes.chunks("future")
+    joined, chunks.joined = chunks.joined, None  # the per-chunk path
+    try:
+        y2 = block(x, lanes=lanes, region="future")
+        gx2, gk2 = torch.autograd.grad(y2.sum(), (x, lanes.packed["keys"]))
+    finally:
+        chunks.joined = joined
+    _close(y, y2, atol=1e-5)
+    _close(gx, gx2, atol=1e-5)
+    _close(gk, gk2, atol=1e-5)

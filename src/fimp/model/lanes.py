@@ -202,6 +202,9 @@ class KeyChunks:
     parts: list[KeyChunk]
     has: torch.Tensor
     inv: torch.Tensor
+    #: the chunks' keys in one tensor [slots, C] (each part's keys a view of consecutive rows), where
+    #: they were gathered from the packed keys in one piece; else None
+    joined: torch.Tensor | None = None
 
 
 #: cost of one more chunk in the chunked lane attention, in padded key slots (per-op overhead of
@@ -346,6 +349,7 @@ class LaneSet:
             self._chunks[name] = KeyChunks([part], has, rows)
             return self._chunks[name]
         rows, pos, masks = [], [], []
+        joined = None
         for s, e in bounds:
             r = order[s:e]
             kc = counts[s]
@@ -363,7 +367,8 @@ class LaneSet:
             if padded is not None:  # gathered from the padded keys (no packed copy)
                 keys = padded.reshape(-1, padded.shape[-1]).index_select(0, self._flat_entries()[at]).split(sizes)
             else:
-                keys = self.packed["keys"].index_select(0, at).split(sizes)
+                joined = self.packed["keys"].index_select(0, at)
+                keys = joined.split(sizes)
             dist = self.packed[f"{name}_dist"]
             dist = [None] * len(sizes) if dist is None else dist.index_select(0, at).split(sizes)
             for r, m, kc, dc in zip(rows, masks, keys, dist, strict=True):
@@ -371,7 +376,7 @@ class LaneSet:
         inv = torch.zeros(a, dtype=torch.long, device=dev)
         if n:
             inv[torch.cat(rows)] = torch.arange(n, device=dev)
-        self._chunks[name] = KeyChunks(parts, cnt > 0, inv)
+        self._chunks[name] = KeyChunks(parts, cnt > 0, inv, joined)
         return self._chunks[name]
 
 

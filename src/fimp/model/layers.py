@@ -316,14 +316,89 @@ def key_attention(q: torch.Tensor, keys: torch.Tensor, mask: torch.Tensor, scale
     no recomputed logits; measured on the dev CPU 15-25% less forward + backward time than the fused
     SDPA kernel at 8 - 48 query rows); else (inference, CUDA, autocast) as SDPA. Same function.
     """
-    if (q.device.type == "cpu" and torch.is_grad_enabled() and not torch.jit.is_tracing()
-            and not torch.is_autocast_enabled("cpu") and q.dtype in (torch.float32, torch.float64)
-            and q.dtype == keys.dtype):
+    if _blocked_key_attention(q, keys):
         if mask.dtype == torch.bool:
             mask = torch.zeros(mask.shape, dtype=q.dtype, device=q.device).masked_fill_(~mask, float("-inf"))
         return _KeyAttention.apply(q.contiguous(), keys.contiguous(), mask.to(q.dtype).contiguous(), scale)
     kk = keys[:, None]
     return F.scaled_dot_product_attention(q[:, None], kk, kk, attn_mask=mask[:, None], scale=scale)[:, 0]
+
+
+def _blocked_key_attention(q: torch.Tensor, keys: torch.Tensor) -> bool:
+    """Whether :func:`key_attention` runs as blocked matmuls: CPU, autograd, float32 / float64, not
+    traced, not under autocast."""
+    return (q.device.type == "cpu" and torch.is_grad_enabled() and not torch.jit.is_tracing()
+            and not torch.is_autocast_enabled("cpu") and q.dtype in (torch.float32, torch.float64)
+            and q.dtype == keys.dtype)
+
+
+def _key_blocks(n: int, nq: int, nk: int) -> list[slice]:
+    """Blocks of about :data:`KEY_BLOCK_FLOATS` logits of ``n`` rows with ``nq x nk`` logits each."""
+    step = max(1, KEY_BLOCK_FLOATS // max(1, nq * nk))
+    return [slice(i, i + step) for i in range(0, n, step)]
+
+
+class _ChunkedKeyAttention(torch.autograd.Function):
+    """:func:`key_attention` of several chunks of rows (:meth:`CrossAttentionBlock._absorbed_chunks`):
+    chunk i's rows ``rows_i`` of ``q`` [A, Q, D] attend to their keys, consecutive rows of ``joined``
+    [slots, D] viewed as [n_i, K_i, D], with the bool mask [n_i, K_i]. Output [A, Q, D] (0 on rows in
+    no chunk). As :class:`_KeyAttention` per chunk; the key gradient is written straight into one
+    [slots, D] tensor (the gradient of ``joined``)."""
+
+    @staticmethod
+    def forward(ctx, q, joined, plan, scale):  # type: ignore[override]
+        out = q.new_zeros(q.shape)
+        nq = q.shape[1]
+        probs, off = [], 0
+        for rows, mask in plan:
+            n, nk = mask.shape
+            keys = joined[off:off + n * nk].view(n, nk, -1)
+            off += n * nk
+            qp = q.index_select(0, rows)
+            bias = torch.zeros(n, 1, nk, dtype=q.dtype, device=q.device).masked_fill_(~mask[:, None, :], float("-inf"))
+            p, op = q.new_empty(n, nq, nk), q.new_empty(n, nq, q.shape[2])
+            kt = keys.transpose(1, 2)
+            for s in _key_blocks(n, nq, nk):
+                torch.baddbmm(bias[s], qp[s], kt[s], alpha=scale, out=p[s])
+                torch.ops.aten._softmax.out(p[s], -1, False, out=p[s])
+                torch.bmm(p[s], keys[s], out=op[s])
+            out.index_copy_(0, rows, op)
+            probs.append((p, op))
+        ctx.save_for_backward(q, joined)
+        ctx.plan, ctx.probs, ctx.scale = plan, probs, scale
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):  # type: ignore[override]
+        q, joined = ctx.saved_tensors
+        scale = ctx.scale
+        g = g.contiguous()
+        nq = q.shape[1]
+        dq = q.new_zeros(q.shape) if ctx.needs_input_grad[0] else None
+        dj = torch.empty_like(joined) if ctx.needs_input_grad[1] else None
+        off = 0
+        for (rows, mask), (p, op) in zip(ctx.plan, ctx.probs, strict=True):
+            n, nk = mask.shape
+            keys = joined[off:off + n * nk].view(n, nk, -1)
+            dk = None if dj is None else dj[off:off + n * nk].view(n, nk, -1)
+            off += n * nk
+            qp, gp = q.index_select(0, rows), g.index_select(0, rows)
+            delta = (gp * op).sum(-1, keepdim=True)  # [n, Q, 1]
+            dqp = q.new_empty(n, nq, q.shape[2]) if dq is not None else None
+            for s in _key_blocks(n, nq, nk):
+                ds = torch.bmm(gp[s], keys[s].transpose(1, 2))  # dP
+                ds.sub_(delta[s]).mul_(p[s])  # the logits' gradient P * (dP - delta)
+                if dqp is not None:
+                    torch.bmm(ds, keys[s], out=dqp[s])
+                    dqp[s].mul_(scale)
+                if dk is not None:
+                    torch.bmm(p[s].transpose(1, 2), gp[s], out=dk[s])  # as values
+                    dk[s].baddbmm_(ds.transpose(1, 2), qp[s], alpha=scale)  # as keys
+            if dq is not None:
+                dq.index_copy_(0, rows, dqp)
+        ctx.probs = None
+        return dq, dj, None, None
 
 
 class _KeyAttention(torch.autograd.Function):
@@ -336,15 +411,13 @@ class _KeyAttention(torch.autograd.Function):
         r, nq, _ = q.shape
         nk = keys.shape[1]
         out, p = q.new_empty(q.shape), q.new_empty(r, nq, nk)
-        step = max(1, KEY_BLOCK_FLOATS // max(1, nq * nk))
         kt = keys.transpose(1, 2)
-        for i in range(0, r, step):
-            s = slice(i, i + step)
+        for s in _key_blocks(r, nq, nk):
             torch.baddbmm(bias[s], q[s], kt[s], alpha=scale, out=p[s])
             torch.ops.aten._softmax.out(p[s], -1, False, out=p[s])
             torch.bmm(p[s], keys[s], out=out[s])
         ctx.save_for_backward(q, keys, p, out)
-        ctx.scale, ctx.step = scale, step
+        ctx.scale = scale
         ctx.bias_rows = bias.shape[1]
         return out
 
@@ -352,15 +425,14 @@ class _KeyAttention(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, g):  # type: ignore[override]
         q, keys, p, out = ctx.saved_tensors
-        scale, step = ctx.scale, ctx.step
+        scale = ctx.scale
         want_q, want_k, want_b = ctx.needs_input_grad[:3]
         g = g.contiguous()
         dq = torch.empty_like(q) if want_q else None
         dk = torch.empty_like(keys) if want_k else None
         db = q.new_empty(q.shape[0], ctx.bias_rows, keys.shape[1]) if want_b else None
         delta = (g * out).sum(-1, keepdim=True)  # [R, Q, 1]: sum_j P_j dP_j = dO . O
-        for i in range(0, q.shape[0], step):
-            s = slice(i, i + step)
+        for s in _key_blocks(q.shape[0], q.shape[1], keys.shape[1]):
             ds = torch.bmm(g[s], keys[s].transpose(1, 2))  # dP
             ds.sub_(delta[s]).mul_(p[s])  # the logits' gradient P * (dP - delta)
             if dq is not None:
@@ -861,21 +933,50 @@ class CrossAttentionBlock(nn.Module):
 
     def _chunked(self, x: torch.Tensor, chunks, key_proj: nn.Linear | None) -> torch.Tensor:
         """Fast path over key chunks (:class:`fimp.model.lanes.KeyChunks`): per chunk the
-        attention of :meth:`_absorbed` over its own padded width, the outputs put back in row order."""
+        attention of :meth:`_absorbed` over its own padded width, the outputs put back in row order.
+        Under autograd on CPU without the distance bias, all chunks in one :class:`_ChunkedKeyAttention`."""
         if not chunks.parts:
             return x  # no query has a key
         q = _on_rows(lambda t: self.q(self.norm_q(t)), x)
-        outs = []
-        for part in chunks.parts:
-            mask = part.mask[:, None, None, :]
-            bias = self.logit_bias(part.dist)
-            if bias is not None:
-                mask = bias[:, :, None, :].masked_fill(~mask, float("-inf"))
-            outs.append(self._absorbed(q.index_select(0, part.rows), part.keys, mask, key_proj))
-        o = (outs[0] if len(outs) == 1 else torch.cat(outs)).index_select(0, chunks.inv)
+        if (chunks.joined is not None and self.logit_bias(chunks.parts[0].dist) is None
+                and _blocked_key_attention(q, chunks.joined)):
+            o = self._absorbed_chunks(q, chunks, key_proj)
+        else:
+            outs = []
+            for part in chunks.parts:
+                mask = part.mask[:, None, None, :]
+                bias = self.logit_bias(part.dist)
+                if bias is not None:
+                    mask = bias[:, :, None, :].masked_fill(~mask, float("-inf"))
+                outs.append(self._absorbed(q.index_select(0, part.rows), part.keys, mask, key_proj))
+            o = (outs[0] if len(outs) == 1 else torch.cat(outs)).index_select(0, chunks.inv)
         y = x + self.drop(_on_rows(self.out, o))
         y = y + self.drop(self.ffn(self.norm2(y)))
         return _keep_rows(chunks.has[:, None, None], y, x)
+
+    def _kv_folded(self, key_proj: nn.Linear | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The K/V projection (weight [2C, C_k], bias [2C]) with the key MLP's last Linear folded in."""
+        w, bias = self.kv.weight, self.kv.bias
+        if key_proj is not None:
+            kp = key_proj
+            w, bias = _folded(self, "kv", (w, bias, kp.weight, kp.bias),
+                              lambda: (w @ kp.weight, w @ kp.bias + bias))
+        return w, bias
+
+    def _absorbed_chunks(self, q: torch.Tensor, chunks, key_proj: nn.Linear | None) -> torch.Tensor:
+        """:meth:`_absorbed` of every chunk at once: the query-side projections on all rows in one
+        einsum each, the attention of all chunks in one :class:`_ChunkedKeyAttention` over the
+        chunks' joined keys (no per-chunk row gathers, no join of the chunks' outputs or key
+        gradients). Rows without keys get 0 (the caller keeps their input)."""
+        r, nq, c = q.shape
+        h, d = self.heads, c // self.heads
+        w, bias = self._kv_folded(key_proj)
+        ck = w.shape[1]
+        wk, wv = w[:c].reshape(h, d, ck), w[c:].reshape(h, d, ck)
+        qt = torch.einsum("rqhd,hdk->rhqk", q.reshape(r, nq, h, d), wk).reshape(r, h * nq, ck)
+        plan = [(p.rows, p.mask) for p in chunks.parts]
+        ctx = _ChunkedKeyAttention.apply(qt, chunks.joined, plan, 1.0 / math.sqrt(d))
+        return torch.einsum("rhqk,hdk->rqhd", ctx.reshape(r, h, nq, ck), wv).reshape(r, nq, c) + bias[c:]
 
     def _absorbed(self, q: torch.Tensor, keys: torch.Tensor, mask: torch.Tensor, key_proj: nn.Linear | None) -> torch.Tensor:
         """Fast path: the same attention with the K/V projections absorbed into the queries.
@@ -888,11 +989,7 @@ class CrossAttentionBlock(nn.Module):
         """
         r, nq, c = q.shape
         h, d = self.heads, c // self.heads
-        w, bias = self.kv.weight, self.kv.bias
-        if key_proj is not None:
-            kp = key_proj
-            w, bias = _folded(self, "kv", (w, bias, kp.weight, kp.bias),
-                              lambda: (w @ kp.weight, w @ kp.bias + bias))
+        w, bias = self._kv_folded(key_proj)
         ck = w.shape[1]
         wk, wv = w[:c].reshape(h, d, ck), w[c:].reshape(h, d, ck)
         qt = torch.einsum("rqhd,hdk->rhqk", q.reshape(r, nq, h, d), wk).reshape(r, h * nq, ck)
