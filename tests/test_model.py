@@ -769,6 +769,46 @@ def test_dropout_kernel_masks_are_seeded_independent_and_differentiated():
     assert y64.dtype == torch.float64 and 0 < int((y64 == 0).sum()) < 1001
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_dropout_residual_equals_add_of_dropout(dtype):
+    """Dropout.residual(x, z) = x + Dropout(z): under the same seed the fused kernel gives the same
+    mask and values bit for bit (odd length, NaN kept), the gradient g for x and the masked, scaled
+    g for z; in eval mode, without the fast flag and for broadcasting shapes it is the plain add."""
+    from fimp.model import kernels
+    from fimp.model.layers import Dropout
+
+    if kernels.kernel("dropout") is None:
+        pytest.skip("no C compiler here: dropout runs its PyTorch version")
+    d = Dropout(0.25).train()
+    d.fast = True
+    x = torch.randn(3, 50_001, dtype=dtype, requires_grad=True)
+    z = torch.randn(3, 50_001, dtype=dtype, requires_grad=True)
+    with torch.no_grad():
+        z[0, 7] = float("nan")
+    torch.manual_seed(3)
+    y = d.residual(x, z)
+    assert type(y.grad_fn).__name__ == "_DropoutResidualBackward"
+    torch.manual_seed(3)
+    want = x + d(z)
+    assert torch.equal(torch.nan_to_num(y, nan=123.0), torch.nan_to_num(want, nan=123.0))
+    assert bool(torch.isnan(y[0, 7]))
+    g = torch.randn_like(y)
+    gx, gz = torch.autograd.grad(y, (x, z), g)
+    wx, wz = torch.autograd.grad(want, (x, z), g)
+    assert torch.equal(gx, wx) and torch.equal(gz, wz)
+    assert 0.2 < float((gz == 0).to(dtype).mean()) < 0.3
+    d.eval()
+    assert torch.equal(torch.nan_to_num(d.residual(x, z), nan=1.0), torch.nan_to_num(x + z, nan=1.0))
+    d.train()
+    d.fast = False
+    torch.manual_seed(0)
+    y_plain = d.residual(x, z)
+    assert type(y_plain.grad_fn).__name__ == "AddBackward0"
+    d.fast = True
+    b = torch.randn(1, 50_001, dtype=dtype)
+    assert type(d.residual(b, z).grad_fn).__name__ == "AddBackward0"  # broadcast: the plain add
+
+
 def _all_grads(model: torch.nn.Module) -> dict[str, torch.Tensor]:
     return {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
 
@@ -1844,7 +1884,6 @@ def test_chunked_key_attention_equals_per_chunk_sdpa(block_floats, monkeypatch):
 def test_chunked_lane_attention_runs_as_one_node_under_autograd():
     """The fast path's future agent-lane attention under autograd goes through _ChunkedKeyAttention
     (one node for all chunks) and gives the same output and gradients as the per-chunk path."""
-    from fimp.model import layers
 
     torch.manual_seed(0)
     cfg = dataclasses.replace(TINY, hidden=16, heads=4)

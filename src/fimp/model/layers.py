@@ -61,6 +61,14 @@ class Dropout(nn.Module):
         scale = 2.0**31 / (2**31 - self.threshold)
         return x * (rnd >= self.threshold).to(x.dtype).mul_(scale)
 
+    def residual(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """``x + self(z)``: a residual branch ``z`` added to its input ``x``; where the dropout kernel
+        runs, the add is in its pass (:class:`_DropoutResidual`: the same mask and values)."""
+        if (self.training and self.p != 0.0 and self.fast and x.shape == z.shape and x.dtype == z.dtype
+                and _use_kernel("dropout", z) and x.device == z.device and not torch.is_autocast_enabled("cpu")):
+            return _DropoutResidual.apply(x, z, self.p)
+        return x + self(z)
+
     def extra_repr(self) -> str:
         return f"p={self.p}"
 
@@ -78,8 +86,8 @@ class _DropoutKernel(torch.autograd.Function):
         x = x.contiguous()
         out, keep = torch.empty_like(x), torch.empty(x.shape, dtype=torch.uint8)
         fn = _kernel_fn("dropout", "fimp_dropout_forward", x.dtype)
-        _run_chunks(lambda a, b: fn(_off(x, a, 1), _off(out, a, 1), _off(keep, a, 1), b - a, threshold, scale, seed, a // 2),
-                    _element_chunks(x.numel()))
+        _run_chunks(lambda a, b: fn(_off(x, a, 1), None, _off(out, a, 1), _off(keep, a, 1), b - a, threshold, scale, seed,
+                                    a // 2), _element_chunks(x.numel()))
         ctx.save_for_backward(keep)
         ctx.scale = scale
         return out
@@ -94,6 +102,37 @@ class _DropoutKernel(torch.autograd.Function):
         _run_chunks(lambda a, b: fn(_off(g, a, 1), _off(keep, a, 1), b - a, ctx.scale, _off(d_x, a, 1)),
                     _element_chunks(g.numel()))
         return d_x, None
+
+
+class _DropoutResidual(torch.autograd.Function):
+    """``x + dropout(z)`` by the dropout kernel in one pass (:meth:`Dropout.residual`); the mask
+    drawn as by :class:`_DropoutKernel` (the same seed draw, so the same mask for the same generator
+    state). Gradients: ``g`` for ``x``, the masked and scaled ``g`` for ``z``."""
+
+    @staticmethod
+    def forward(ctx, x, z, p):  # type: ignore[override]
+        threshold = int(round(p * 2**32))
+        scale = 2.0**32 / (2**32 - threshold)  # 1 / P(keep)
+        seed = int(torch.empty((), dtype=torch.int64).random_())
+        x, z = x.contiguous(), z.contiguous()
+        out, keep = torch.empty_like(z), torch.empty(z.shape, dtype=torch.uint8)
+        fn = _kernel_fn("dropout", "fimp_dropout_forward", z.dtype)
+        _run_chunks(lambda a, b: fn(_off(z, a, 1), _off(x, a, 1), _off(out, a, 1), _off(keep, a, 1), b - a, threshold,
+                                    scale, seed, a // 2), _element_chunks(z.numel()))
+        ctx.save_for_backward(keep)
+        ctx.scale = scale
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):  # type: ignore[override]
+        (keep,) = ctx.saved_tensors
+        g = g.contiguous()
+        d_z = torch.empty_like(g)
+        fn = _kernel_fn("dropout", "fimp_dropout_backward", g.dtype)
+        _run_chunks(lambda a, b: fn(_off(g, a, 1), _off(keep, a, 1), b - a, ctx.scale, _off(d_z, a, 1)),
+                    _element_chunks(g.numel()))
+        return g, d_z, None
 
 
 def _on_rows(fn, x: torch.Tensor) -> torch.Tensor:
@@ -811,8 +850,8 @@ class SelfAttentionBlock(nn.Module):
                 qkv = qkv.contiguous()  # the fused kernel is much slower on strided views
             mask = None if key_mask is None else key_mask[:, None, None, :]
             o = _merge_heads(_attend(qkv[0], qkv[1], qkv[2], mask))
-        x = x + self.drop(self.out(o))
-        return x + self.drop(self.ffn(self.norm2(x)))
+        x = self.drop.residual(x, self.out(o))
+        return self.drop.residual(x, self.ffn(self.norm2(x)))
 
     def _forward_rows(self, x: torch.Tensor, key_mask: torch.Tensor | None) -> torch.Tensor:
         """:meth:`forward`'s fast path under autograd: the per-position layers on [R * S, C] rows
@@ -822,8 +861,8 @@ class SelfAttentionBlock(nn.Module):
         rows = x.reshape(r * n, c)
         qkv = self.qkv(self.norm1(rows)).view(r, n, 3 * c)
         o = short_attention(qkv, h) if key_mask is None else step_attention(qkv, None, key_mask, h)
-        rows = rows + self.drop(self.out(o.reshape(r * n, c)))
-        rows = rows + self.drop(self.ffn(self.norm2(rows)))
+        rows = self.drop.residual(rows, self.out(o.reshape(r * n, c)))
+        rows = self.drop.residual(rows, self.ffn(self.norm2(rows)))
         return rows.view(r, n, c)
 
     def forward_last(self, x: torch.Tensor, key_mask: torch.Tensor | None = None, pos: torch.Tensor | None = None) -> torch.Tensor:
@@ -848,8 +887,8 @@ class SelfAttentionBlock(nn.Module):
             kv = kv.reshape(r, n, 2, h, c // h).permute(2, 0, 3, 1, 4).contiguous()
             mask = None if key_mask is None else key_mask[:, None, None, :]
             o = _merge_heads(_attend(q, kv[0], kv[1], mask))  # [R, 1, C]
-        y = x[:, -1:] + self.drop(self.out(o))
-        return y + self.drop(self.ffn(self.norm2(y)))
+        y = self.drop.residual(x[:, -1:], self.out(o))
+        return self.drop.residual(y, self.ffn(self.norm2(y)))
 
 
 class CrossAttentionBlock(nn.Module):
@@ -927,8 +966,8 @@ class CrossAttentionBlock(nn.Module):
             emb = keys if key_proj is None else key_proj(keys)  # Eq. 7 lane embedding L
             k, v = self.kv(emb).chunk(2, dim=-1)
             o = _merge_heads(_attend(_split_heads(q, h), _split_heads(k, h), _split_heads(v, h), mask))
-        y = x + self.drop(self.out(o))
-        y = y + self.drop(self.ffn(self.norm2(y)))
+        y = self.drop.residual(x, self.out(o))
+        y = self.drop.residual(y, self.ffn(self.norm2(y)))
         return torch.where(has[:, None, None], y, x)
 
     def _chunked(self, x: torch.Tensor, chunks, key_proj: nn.Linear | None) -> torch.Tensor:
@@ -950,8 +989,8 @@ class CrossAttentionBlock(nn.Module):
                     mask = bias[:, :, None, :].masked_fill(~mask, float("-inf"))
                 outs.append(self._absorbed(q.index_select(0, part.rows), part.keys, mask, key_proj))
             o = (outs[0] if len(outs) == 1 else torch.cat(outs)).index_select(0, chunks.inv)
-        y = x + self.drop(_on_rows(self.out, o))
-        y = y + self.drop(self.ffn(self.norm2(y)))
+        y = self.drop.residual(x, _on_rows(self.out, o))
+        y = self.drop.residual(y, self.ffn(self.norm2(y)))
         return _keep_rows(chunks.has[:, None, None], y, x)
 
     def _kv_folded(self, key_proj: nn.Linear | None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -1078,8 +1117,8 @@ class PairAttentionBlock(nn.Module):
                 logits = logits + bias[:, :, None]
             att = torch.softmax(logits.masked_fill(~allowed[:, :, None], float("-inf")), dim=-1)
             msg = torch.einsum("bghij,bgijhd->bgihd", att, v.reshape(b, g, n, n, h, d)).reshape(b, g, n, c)
-        y = x + self.drop(self.out(msg))
-        y = y + self.drop(self.ffn(self.norm2(y)))
+        y = self.drop.residual(x, self.out(msg))
+        y = self.drop.residual(y, self.ffn(self.norm2(y)))
         return torch.where(has[..., None], y, x)
 
     def _decomposed(
@@ -1184,8 +1223,8 @@ class PairAttentionBlock(nn.Module):
                 logits = logits + partners.bias[..., None]
             att = torch.softmax(logits.masked_fill(~partners.keep[..., None], float("-inf")), dim=1)  # [R, k, h]
             msg = ((att.view(r * k, h) @ heads.t()).view(r, k, c) * vals).sum(1)  # each channel weighted by its head
-        y = x + self.drop(self.out(msg))
-        y = y + self.drop(self.ffn(self.norm2(y)))
+        y = self.drop.residual(x, self.out(msg))
+        y = self.drop.residual(y, self.ffn(self.norm2(y)))
         return _keep_rows(partners.has[:, None], y, x)
 
     def _listed_bags(

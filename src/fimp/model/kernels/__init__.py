@@ -107,7 +107,7 @@ _SIGNATURES = {
     "short": {"fimp_short_forward": "PIIIIRPP", "fimp_short_backward": "PPPIIIIRP"},
     "steps": {"fimp_steps_forward": "PIIPPIIPIIIIIRPP", "fimp_steps_backward": "PPIIPPIIPIIIIIRPPP"},
     "norm": {"fimp_norm_forward": "PPPRIIIPPP", "fimp_norm_backward": "PPPPPPIIPPP"},
-    "dropout": {"fimp_dropout_forward": "PPPIURUU", "fimp_dropout_backward": "PPIRP"},
+    "dropout": {"fimp_dropout_forward": "PPPPIURUU", "fimp_dropout_backward": "PPIRP"},
     "gru": {"fimp_gru_forward": "PIPPIIIPIP", "fimp_gru_backward": "PIPPPIIIPPII"},
 }
 #: what each kernel computes, for the log line of a fallback

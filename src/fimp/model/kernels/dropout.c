@@ -6,9 +6,12 @@
  * split of the elements between threads gives the same mask) (Steele, Lea and Flood 2014;
  * the generator of java.util.SplittableRandom, which passes BigCrush). threshold =
  * round(p * 2^32), so the drop probability is p to within 2^-33. The caller draws ``seed`` from
- * PyTorch's generator, so torch.manual_seed makes the masks reproducible.
+ * PyTorch's generator, so torch.manual_seed makes the masks reproducible. With ``res`` the forward
+ * adds the residual branch's input in the same pass (out = res + dropout(x): one pass less than the
+ * dropout and the add; the same mask and values).
  * Compiled on first use by fimp.model.kernels (C99, no PyTorch headers); double and float.
  */
+#include <stddef.h>
 #include <stdint.h>
 
 static inline uint64_t splitmix64(uint64_t z) {
@@ -20,8 +23,10 @@ static inline uint64_t splitmix64(uint64_t z) {
 #define GAMMA 0x9E3779B97F4A7C15ULL
 
 #define DEFINE_DROPOUT(T, SUF)                                                                       \
-int fimp_dropout_forward_##SUF(const T *x, T *out, uint8_t *keep, int64_t n, uint64_t threshold,   \
-                                T scale, uint64_t seed, uint64_t word0) {                            \
+/* res NULL: out = dropout(x); else out = res + dropout(x) (the residual add in the same pass) */    \
+static inline __attribute__((always_inline)) void dropout_rows_##SUF(                               \
+        const T *x, const T *res, T *out, uint8_t *keep, int64_t n, uint64_t threshold, T scale,     \
+        uint64_t seed, uint64_t word0, const int add) {                                              \
     /* elements 2 w and 2 w + 1 of the whole tensor use word w; this call starts at word0 */         \
     int64_t i = 0;                                                                                   \
     for (uint64_t w = word0 + 1; i + 1 < n; i += 2, w++) {                                           \
@@ -29,14 +34,24 @@ int fimp_dropout_forward_##SUF(const T *x, T *out, uint8_t *keep, int64_t n, uin
         const uint8_t k0 = (r & 0xFFFFFFFFULL) >= threshold, k1 = (r >> 32) >= threshold;            \
         keep[i] = k0;                                                                                \
         keep[i + 1] = k1;                                                                            \
-        out[i] = x[i] * (k0 ? scale : (T)0); /* x * mask: NaN stays NaN */                                                           \
-        out[i + 1] = x[i + 1] * (k1 ? scale : (T)0);                                                   \
+        const T o0 = x[i] * (k0 ? scale : (T)0), o1 = x[i + 1] * (k1 ? scale : (T)0); /* NaN stays NaN */ \
+        out[i] = add ? res[i] + o0 : o0;                                                             \
+        out[i + 1] = add ? res[i + 1] + o1 : o1;                                                     \
     }                                                                                                \
     if (i < n) {                                                                                     \
-        const uint64_t r = splitmix64(seed + (word0 + (uint64_t)(i / 2) + 1) * GAMMA);                         \
+        const uint64_t r = splitmix64(seed + (word0 + (uint64_t)(i / 2) + 1) * GAMMA);               \
         keep[i] = (r & 0xFFFFFFFFULL) >= threshold;                                                  \
-        out[i] = x[i] * (keep[i] ? scale : (T)0);                                                    \
+        const T o = x[i] * (keep[i] ? scale : (T)0);                                                 \
+        out[i] = add ? res[i] + o : o;                                                               \
     }                                                                                                \
+}                                                                                                    \
+                                                                                                     \
+int fimp_dropout_forward_##SUF(const T *x, const T *res, T *out, uint8_t *keep, int64_t n,          \
+                                uint64_t threshold, T scale, uint64_t seed, uint64_t word0) {        \
+    if (res)                                                                                         \
+        dropout_rows_##SUF(x, res, out, keep, n, threshold, scale, seed, word0, 1);                  \
+    else                                                                                             \
+        dropout_rows_##SUF(x, NULL, out, keep, n, threshold, scale, seed, word0, 0);                 \
     return 0;                                                                                        \
 }                                                                                                    \
                                                                                                      \
