@@ -73,6 +73,32 @@ class Dropout(nn.Module):
         return f"p={self.p}"
 
 
+def _dropout_kernel_forward(ctx, z: torch.Tensor, res: torch.Tensor | None, p: float) -> torch.Tensor:
+    """``dropout(z)`` (``res + dropout(z)`` with a residual ``res``) by ``dropout.c``; keeps the mask in ``ctx``."""
+    threshold = int(round(p * 2**32))
+    scale = 2.0**32 / (2**32 - threshold)  # 1 / P(keep)
+    seed = int(torch.empty((), dtype=torch.int64).random_())
+    z = z.contiguous()
+    res = None if res is None else res.contiguous()
+    out, keep = torch.empty_like(z), torch.empty(z.shape, dtype=torch.uint8)
+    fn = _kernel_fn("dropout", "fimp_dropout_forward", z.dtype)
+    _run_chunks(lambda a, b: fn(_off(z, a, 1), _off(res, a, 1), _off(out, a, 1), _off(keep, a, 1), b - a, threshold, scale,
+                                seed, a // 2), _element_chunks(z.numel()))
+    ctx.save_for_backward(keep)
+    ctx.scale = scale
+    return out
+
+
+def _dropout_kernel_backward(ctx, g: torch.Tensor) -> torch.Tensor:
+    """The gradient of the dropped input: ``g`` masked and scaled by the forward's mask."""
+    (keep,) = ctx.saved_tensors
+    g = g.contiguous()
+    d = torch.empty_like(g)
+    fn = _kernel_fn("dropout", "fimp_dropout_backward", g.dtype)
+    _run_chunks(lambda a, b: fn(_off(g, a, 1), _off(keep, a, 1), b - a, ctx.scale, _off(d, a, 1)), _element_chunks(g.numel()))
+    return d
+
+
 class _DropoutKernel(torch.autograd.Function):
     """:class:`Dropout` by the C kernel ``fimp/model/kernels/dropout.c``: keep ``u >= round(p * 2**32)``
     for uniform 32-bit ``u`` from a SplitMix64 stream seeded by one draw of PyTorch's generator
@@ -80,28 +106,12 @@ class _DropoutKernel(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, p):  # type: ignore[override]
-        threshold = int(round(p * 2**32))
-        scale = 2.0**32 / (2**32 - threshold)  # 1 / P(keep)
-        seed = int(torch.empty((), dtype=torch.int64).random_())
-        x = x.contiguous()
-        out, keep = torch.empty_like(x), torch.empty(x.shape, dtype=torch.uint8)
-        fn = _kernel_fn("dropout", "fimp_dropout_forward", x.dtype)
-        _run_chunks(lambda a, b: fn(_off(x, a, 1), None, _off(out, a, 1), _off(keep, a, 1), b - a, threshold, scale, seed,
-                                    a // 2), _element_chunks(x.numel()))
-        ctx.save_for_backward(keep)
-        ctx.scale = scale
-        return out
+        return _dropout_kernel_forward(ctx, x, None, p)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, g):  # type: ignore[override]
-        (keep,) = ctx.saved_tensors
-        g = g.contiguous()
-        d_x = torch.empty_like(g)
-        fn = _kernel_fn("dropout", "fimp_dropout_backward", g.dtype)
-        _run_chunks(lambda a, b: fn(_off(g, a, 1), _off(keep, a, 1), b - a, ctx.scale, _off(d_x, a, 1)),
-                    _element_chunks(g.numel()))
-        return d_x, None
+        return _dropout_kernel_backward(ctx, g), None
 
 
 class _DropoutResidual(torch.autograd.Function):
@@ -111,28 +121,12 @@ class _DropoutResidual(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, z, p):  # type: ignore[override]
-        threshold = int(round(p * 2**32))
-        scale = 2.0**32 / (2**32 - threshold)  # 1 / P(keep)
-        seed = int(torch.empty((), dtype=torch.int64).random_())
-        x, z = x.contiguous(), z.contiguous()
-        out, keep = torch.empty_like(z), torch.empty(z.shape, dtype=torch.uint8)
-        fn = _kernel_fn("dropout", "fimp_dropout_forward", z.dtype)
-        _run_chunks(lambda a, b: fn(_off(z, a, 1), _off(x, a, 1), _off(out, a, 1), _off(keep, a, 1), b - a, threshold,
-                                    scale, seed, a // 2), _element_chunks(z.numel()))
-        ctx.save_for_backward(keep)
-        ctx.scale = scale
-        return out
+        return _dropout_kernel_forward(ctx, z, x, p)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, g):  # type: ignore[override]
-        (keep,) = ctx.saved_tensors
-        g = g.contiguous()
-        d_z = torch.empty_like(g)
-        fn = _kernel_fn("dropout", "fimp_dropout_backward", g.dtype)
-        _run_chunks(lambda a, b: fn(_off(g, a, 1), _off(keep, a, 1), b - a, ctx.scale, _off(d_z, a, 1)),
-                    _element_chunks(g.numel()))
-        return g, d_z, None
+        return g, _dropout_kernel_backward(ctx, g), None
 
 
 def _on_rows(fn, x: torch.Tensor) -> torch.Tensor:
@@ -377,6 +371,34 @@ def _key_blocks(n: int, nq: int, nk: int) -> list[slice]:
     return [slice(i, i + step) for i in range(0, n, step)]
 
 
+def _key_forward(q: torch.Tensor, keys: torch.Tensor, bias: torch.Tensor, scale: float, p: torch.Tensor,
+                 out: torch.Tensor) -> None:
+    """Per block of rows: the logits ``scale q keys^T + bias`` into ``p``, softmax in place, ``out = p keys``."""
+    kt = keys.transpose(1, 2)
+    for s in _key_blocks(q.shape[0], q.shape[1], keys.shape[1]):
+        torch.baddbmm(bias[s], q[s], kt[s], alpha=scale, out=p[s])
+        torch.ops.aten._softmax.out(p[s], -1, False, out=p[s])
+        torch.bmm(p[s], keys[s], out=out[s])
+
+
+def _key_backward(g: torch.Tensor, q: torch.Tensor, keys: torch.Tensor, p: torch.Tensor, out: torch.Tensor, scale: float,
+                  dq: torch.Tensor | None, dk: torch.Tensor | None, db: torch.Tensor | None = None) -> None:
+    """:func:`_key_forward`'s backward per block of rows into ``dq``, ``dk`` (keys as keys and as values) and
+    the bias gradient ``db`` (summed over the query rows where the bias has one row); None: not wanted."""
+    delta = (g * out).sum(-1, keepdim=True)  # [R, Q, 1]: sum_j P_j dP_j = dO . O
+    for s in _key_blocks(q.shape[0], q.shape[1], keys.shape[1]):
+        ds = torch.bmm(g[s], keys[s].transpose(1, 2))  # dP
+        ds.sub_(delta[s]).mul_(p[s])  # the logits' gradient P * (dP - delta)
+        if dq is not None:
+            torch.bmm(ds, keys[s], out=dq[s])
+            dq[s].mul_(scale)
+        if dk is not None:
+            torch.bmm(p[s].transpose(1, 2), g[s], out=dk[s])  # as values
+            dk[s].baddbmm_(ds.transpose(1, 2), q[s], alpha=scale)  # as keys
+        if db is not None:
+            db[s] = ds if db.shape[1] == ds.shape[1] else ds.sum(1, keepdim=True)
+
+
 class _ChunkedKeyAttention(torch.autograd.Function):
     """:func:`key_attention` of several chunks of rows (:meth:`CrossAttentionBlock._absorbed_chunks`):
     chunk i's rows ``rows_i`` of ``q`` [A, Q, D] attend to their keys, consecutive rows of ``joined``
@@ -396,11 +418,7 @@ class _ChunkedKeyAttention(torch.autograd.Function):
             qp = q.index_select(0, rows)
             bias = torch.zeros(n, 1, nk, dtype=q.dtype, device=q.device).masked_fill_(~mask[:, None, :], float("-inf"))
             p, op = q.new_empty(n, nq, nk), q.new_empty(n, nq, q.shape[2])
-            kt = keys.transpose(1, 2)
-            for s in _key_blocks(n, nq, nk):
-                torch.baddbmm(bias[s], qp[s], kt[s], alpha=scale, out=p[s])
-                torch.ops.aten._softmax.out(p[s], -1, False, out=p[s])
-                torch.bmm(p[s], keys[s], out=op[s])
+            _key_forward(qp, keys, bias, scale, p, op)
             out.index_copy_(0, rows, op)
             probs.append((p, op))
         ctx.save_for_backward(q, joined)
@@ -423,17 +441,8 @@ class _ChunkedKeyAttention(torch.autograd.Function):
             dk = None if dj is None else dj[off:off + n * nk].view(n, nk, -1)
             off += n * nk
             qp, gp = q.index_select(0, rows), g.index_select(0, rows)
-            delta = (gp * op).sum(-1, keepdim=True)  # [n, Q, 1]
             dqp = q.new_empty(n, nq, q.shape[2]) if dq is not None else None
-            for s in _key_blocks(n, nq, nk):
-                ds = torch.bmm(gp[s], keys[s].transpose(1, 2))  # dP
-                ds.sub_(delta[s]).mul_(p[s])  # the logits' gradient P * (dP - delta)
-                if dqp is not None:
-                    torch.bmm(ds, keys[s], out=dqp[s])
-                    dqp[s].mul_(scale)
-                if dk is not None:
-                    torch.bmm(p[s].transpose(1, 2), gp[s], out=dk[s])  # as values
-                    dk[s].baddbmm_(ds.transpose(1, 2), qp[s], alpha=scale)  # as keys
+            _key_backward(gp, qp, keys, p, op, scale, dqp, dk)
             if dq is not None:
                 dq.index_copy_(0, rows, dqp)
         ctx.probs = None
@@ -450,11 +459,7 @@ class _KeyAttention(torch.autograd.Function):
         r, nq, _ = q.shape
         nk = keys.shape[1]
         out, p = q.new_empty(q.shape), q.new_empty(r, nq, nk)
-        kt = keys.transpose(1, 2)
-        for s in _key_blocks(r, nq, nk):
-            torch.baddbmm(bias[s], q[s], kt[s], alpha=scale, out=p[s])
-            torch.ops.aten._softmax.out(p[s], -1, False, out=p[s])
-            torch.bmm(p[s], keys[s], out=out[s])
+        _key_forward(q, keys, bias, scale, p, out)
         ctx.save_for_backward(q, keys, p, out)
         ctx.scale = scale
         ctx.bias_rows = bias.shape[1]
@@ -470,18 +475,7 @@ class _KeyAttention(torch.autograd.Function):
         dq = torch.empty_like(q) if want_q else None
         dk = torch.empty_like(keys) if want_k else None
         db = q.new_empty(q.shape[0], ctx.bias_rows, keys.shape[1]) if want_b else None
-        delta = (g * out).sum(-1, keepdim=True)  # [R, Q, 1]: sum_j P_j dP_j = dO . O
-        for s in _key_blocks(q.shape[0], q.shape[1], keys.shape[1]):
-            ds = torch.bmm(g[s], keys[s].transpose(1, 2))  # dP
-            ds.sub_(delta[s]).mul_(p[s])  # the logits' gradient P * (dP - delta)
-            if dq is not None:
-                torch.bmm(ds, keys[s], out=dq[s])
-                dq[s].mul_(scale)
-            if dk is not None:
-                torch.bmm(p[s].transpose(1, 2), g[s], out=dk[s])  # as values
-                dk[s].baddbmm_(ds.transpose(1, 2), q[s], alpha=scale)  # as keys
-            if db is not None:
-                db[s] = ds if ctx.bias_rows == ds.shape[1] else ds.sum(1, keepdim=True)
+        _key_backward(g, q, keys, p, out, scale, dq, dk, db)
         return dq, dk, db, None
 
 
@@ -1007,15 +1001,26 @@ class CrossAttentionBlock(nn.Module):
         einsum each, the attention of all chunks in one :class:`_ChunkedKeyAttention` over the
         chunks' joined keys (no per-chunk row gathers, no join of the chunks' outputs or key
         gradients). Rows without keys get 0 (the caller keeps their input)."""
+        qt, value_out = self._absorbed_ends(q, key_proj)
+        plan = [(p.rows, p.mask) for p in chunks.parts]
+        scale = 1.0 / math.sqrt(q.shape[-1] // self.heads)
+        return value_out(_ChunkedKeyAttention.apply(qt, chunks.joined, plan, scale))
+
+    def _absorbed_ends(self, q: torch.Tensor, key_proj: nn.Linear | None):
+        """The two ends of the absorbed attention (:meth:`_absorbed`): the queries moved into the key
+        space, ``qt`` [R, heads * Q, C_k], and the map from the attention's output there back to the
+        message [R, Q, C] (the value projection and its bias)."""
         r, nq, c = q.shape
         h, d = self.heads, c // self.heads
         w, bias = self._kv_folded(key_proj)
         ck = w.shape[1]
         wk, wv = w[:c].reshape(h, d, ck), w[c:].reshape(h, d, ck)
         qt = torch.einsum("rqhd,hdk->rhqk", q.reshape(r, nq, h, d), wk).reshape(r, h * nq, ck)
-        plan = [(p.rows, p.mask) for p in chunks.parts]
-        ctx = _ChunkedKeyAttention.apply(qt, chunks.joined, plan, 1.0 / math.sqrt(d))
-        return torch.einsum("rhqk,hdk->rqhd", ctx.reshape(r, h, nq, ck), wv).reshape(r, nq, c) + bias[c:]
+
+        def value_out(ctx: torch.Tensor) -> torch.Tensor:
+            return torch.einsum("rhqk,hdk->rqhd", ctx.reshape(r, h, nq, ck), wv).reshape(r, nq, c) + bias[c:]
+
+        return qt, value_out
 
     def _absorbed(self, q: torch.Tensor, keys: torch.Tensor, mask: torch.Tensor, key_proj: nn.Linear | None) -> torch.Tensor:
         """Fast path: the same attention with the K/V projections absorbed into the queries.
@@ -1028,16 +1033,12 @@ class CrossAttentionBlock(nn.Module):
         """
         r, nq, c = q.shape
         h, d = self.heads, c // self.heads
-        w, bias = self._kv_folded(key_proj)
-        ck = w.shape[1]
-        wk, wv = w[:c].reshape(h, d, ck), w[c:].reshape(h, d, ck)
-        qt = torch.einsum("rqhd,hdk->rhqk", q.reshape(r, nq, h, d), wk).reshape(r, h * nq, ck)
+        qt, value_out = self._absorbed_ends(q, key_proj)
         if mask.dtype != torch.bool:  # per-head float mask [R, h, 1, K] -> the [R, h * Q, K] rows of qt
             mask = mask.expand(r, h, nq, mask.shape[-1]).reshape(r, h * nq, mask.shape[-1])
         else:
             mask = mask.reshape(r, 1, mask.shape[-1])
-        ctx = key_attention(qt, keys, mask, 1.0 / math.sqrt(d))
-        return torch.einsum("rhqk,hdk->rqhd", ctx.reshape(r, h, nq, ck), wv).reshape(r, nq, c) + bias[c:]
+        return value_out(key_attention(qt, keys, mask, 1.0 / math.sqrt(d)))
 
 
 #: floats of one block's gathered keys and values in :func:`listed_attention` (rows x k x 2C): about
