@@ -235,8 +235,6 @@ class MLP(nn.Module):
         return self.net[2](norm(h))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if not self.net[1].fast:
-            return _on_rows(self.net, x)
         return _on_rows(lambda t: self.net[3](self.hidden(t)), x)
 
 
@@ -314,6 +312,11 @@ def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tenso
     return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
 
 
+def _mask_bias(mask: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """A bool key mask (True = key) as the additive logit bias of ``like``'s dtype: 0 on keys, -inf elsewhere."""
+    return torch.zeros(mask.shape, dtype=like.dtype, device=like.device).masked_fill_(~mask, float("-inf"))
+
+
 def _bmm_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
     """:func:`_attend` as batched matmuls with the key mask [R, S_k] as an additive -inf bias.
 
@@ -324,8 +327,7 @@ def _bmm_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_mask: 
     """
     r, h, sq, d = q.shape
     sk = k.shape[2]
-    bias = torch.zeros(key_mask.shape, dtype=q.dtype, device=q.device).masked_fill_(~key_mask, float("-inf"))
-    bias = bias[:, None, None, :].expand(r, h, sq, sk).reshape(r * h, sq, sk)
+    bias = _mask_bias(key_mask, q)[:, None, None, :].expand(r, h, sq, sk).reshape(r * h, sq, sk)
     logits = torch.baddbmm(bias, q.reshape(r * h, sq, d), k.reshape(r * h, sk, d).transpose(1, 2),
                            alpha=1.0 / math.sqrt(d))
     return torch.bmm(torch.softmax(logits, dim=-1), v.reshape(r * h, sk, d)).view(r, h, sq, d)
@@ -351,7 +353,7 @@ def key_attention(q: torch.Tensor, keys: torch.Tensor, mask: torch.Tensor, scale
     """
     if _blocked_key_attention(q, keys):
         if mask.dtype == torch.bool:
-            mask = torch.zeros(mask.shape, dtype=q.dtype, device=q.device).masked_fill_(~mask, float("-inf"))
+            mask = _mask_bias(mask, q)
         return _KeyAttention.apply(q.contiguous(), keys.contiguous(), mask.to(q.dtype).contiguous(), scale)
     kk = keys[:, None]
     return F.scaled_dot_product_attention(q[:, None], kk, kk, attn_mask=mask[:, None], scale=scale)[:, 0]
@@ -416,7 +418,7 @@ class _ChunkedKeyAttention(torch.autograd.Function):
             keys = joined[off:off + n * nk].view(n, nk, -1)
             off += n * nk
             qp = q.index_select(0, rows)
-            bias = torch.zeros(n, 1, nk, dtype=q.dtype, device=q.device).masked_fill_(~mask[:, None, :], float("-inf"))
+            bias = _mask_bias(mask[:, None, :], q)
             p, op = q.new_empty(n, nq, nk), q.new_empty(n, nq, q.shape[2])
             _key_forward(qp, keys, bias, scale, p, op)
             out.index_copy_(0, rows, op)
