@@ -178,6 +178,7 @@ def test_feed_forward_equals_linear_relu_linear(onednn, rows):
 
 def test_feed_forward_stays_plain_where_onednn_does_not_run(monkeypatch):
     monkeypatch.setenv("FIMP_ONEDNN", "0")
+    monkeypatch.setattr(lin, "gemm_enabled", lambda: False)  # MKL's products: bitwise F.linear's (the kernel's: below)
     lin.onednn_enabled.cache_clear()
     try:
         x, w1, b1, w2, b2 = torch.randn(3000, 16), torch.randn(64, 16), torch.randn(64), torch.randn(16, 64), torch.randn(16)
@@ -255,3 +256,122 @@ def test_mkl_feed_forward_equals_linear_relu_linear_with_gradients(dtype, monkey
         assert plain.grad_fn is None and torch.equal(plain, F.linear(F.relu(F.linear(x, w1, b1)), w2, b2))
     finally:
         lin.onednn_enabled.cache_clear()
+
+
+# --- the C matrix kernel (kernels/gemm.c) --------------------------------------------------------
+
+
+@pytest.fixture
+def gemm(monkeypatch):
+    """The C matrix kernel on, one torch thread (where it runs), for one test; skips where it cannot build."""
+    from fimp.model import kernels
+
+    if kernels.kernel("gemm") is None:
+        pytest.skip(f"the C matrix kernel is unavailable on this machine: {kernels.kernel_failure('gemm')}")
+    monkeypatch.setattr(lin, "gemm_enabled", lambda: True)
+    monkeypatch.setenv("FIMP_ONEDNN", "0")
+    lin.onednn_enabled.cache_clear()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+    lin.onednn_enabled.cache_clear()
+
+
+@pytest.mark.parametrize("m,k,n", [(1, 1, 1), (6, 16, 16), (7, 64, 40), (300, 64, 256), (257, 96, 20), (511, 300, 17),
+                                   (97, 513, 33), (1000, 256, 64)])
+def test_kernel_product_equals_the_float64_product(gemm, m, k, n):
+    """a @ b (+ bias) (ReLU) for every layout the layers pass: b as the transposed weight (packed),
+    as a row-major matrix (read in place where n is a multiple of 16), a contiguous, transposed or a
+    column slice; edge tiles of rows (m % 6) and columns (n % 16); sums longer than one block (k > 256)."""
+    g = torch.Generator().manual_seed(m * 31 + k)
+    base = torch.randn(m, 2 * k, generator=g)
+    w = torch.randn(n, k, generator=g)
+    bias = torch.randn(n, generator=g)
+    for a in (base[:, :k].contiguous(), base[:, ::2], torch.randn(k, m, generator=g).t()):
+        for b in (w.t(), w.t().contiguous()):
+            ref = a.double() @ b.double()
+            scale = float(ref.abs().max()) + 1.0
+            for bb, relu in ((None, False), (bias, False), (bias, True)):
+                want = ref if bb is None else ref + bb.double()
+                want = want.relu() if relu else want
+                got = lin.kernel_product(a, b, bb, relu)
+                assert got.shape == (m, n) and got.is_contiguous() and got.dtype == torch.float32
+                assert float((got.double() - want).abs().max()) < 1e-6 * scale * max(1.0, k ** 0.5), (a.stride(), b.stride())
+                if relu:
+                    assert bool((got >= 0).all())
+    with pytest.raises(ValueError, match="do not chain"):
+        lin.kernel_product(torch.randn(4, 3), torch.randn(5, 2))
+
+
+@pytest.mark.parametrize("shape", [(300, 64), (7, 61, 96)])
+def test_linear_on_the_kernel_equals_f_linear_with_gradients(gemm, shape, monkeypatch):
+    """With the kernel on (one thread, float32, >= GEMM_MIN_ROWS rows) linear runs _KernelLinear:
+    the same output and input / weight / bias gradients as F.linear; without autograd the kernel's
+    product alone, the same values."""
+    calls = []
+    orig = lin.kernel_product
+    monkeypatch.setattr(lin, "kernel_product", lambda *a, **kw: calls.append(a[0].shape) or orig(*a, **kw))
+    torch.manual_seed(1)
+    x = torch.randn(*shape, requires_grad=True)
+    w = torch.randn(48, shape[-1], requires_grad=True)
+    b = torch.randn(48, requires_grad=True)
+    g = torch.randn(*shape[:-1], 48)
+    y = lin.linear(x, w, b)
+    assert type(y.grad_fn.next_functions[0][0]).__name__ == "_KernelLinearBackward"
+    ref = F.linear(x, w, b)
+    torch.testing.assert_close(y, ref, rtol=1e-5, atol=1e-4)
+    for got, want in zip(torch.autograd.grad(y, (x, w, b), g), torch.autograd.grad(ref, (x, w, b), g), strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-3)
+    rows = x.numel() // shape[-1]
+    assert calls == [(rows, shape[-1]), (rows, 48)]  # the forward product and the input gradient's
+    with torch.no_grad():
+        torch.testing.assert_close(lin.linear(x, w, b), ref, rtol=1e-5, atol=1e-4)
+    assert len(calls) == 3
+
+
+def test_kernel_stays_off_where_it_must(gemm, monkeypatch):
+    """Two torch threads, float64, fewer than GEMM_MIN_ROWS rows or GEMM_MIN_FEATURES features, autocast:
+    F.linear itself (bitwise); FIMP_GEMM and the CPU decide gemm_enabled."""
+    x, w = torch.randn(3000, 64, requires_grad=True), torch.randn(64, 64, requires_grad=True)
+    assert lin.use_gemm(x, w, None)
+    for xx, ww in ((x[:100], w), (x[:, :8], w[:, :8]), (x.double(), w.double()), (x, w[:8])):
+        assert not lin.use_gemm(xx, ww, None)
+        assert torch.equal(lin.linear(xx, ww), F.linear(xx, ww))
+    torch.set_num_threads(2)
+    assert not lin.use_gemm(x, w, None) and torch.equal(lin.linear(x, w), F.linear(x, w))
+    torch.set_num_threads(1)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert not lin.use_gemm(x, w, None) and lin.linear(x, w).dtype == torch.bfloat16
+    monkeypatch.undo()  # the real gemm_enabled
+    for flag, cap, vendor, want in (("0", "AVX2", "AuthenticAMD", False), ("1", "AVX512", "GenuineIntel", True),
+                                    ("", "AVX2", "AuthenticAMD", True), ("", "AVX512", "AuthenticAMD", False),
+                                    ("", "AVX2", "GenuineIntel", False)):
+        monkeypatch.setenv("FIMP_GEMM", flag)
+        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda c=cap: c)
+        monkeypatch.setattr(lin, "_cpu_vendor", lambda v=vendor: v)
+        lin.gemm_enabled.cache_clear()
+        assert lin.gemm_enabled() is want, (flag, cap, vendor)
+    lin.gemm_enabled.cache_clear()
+
+
+def test_feed_forward_on_the_kernel_equals_linear_relu_linear(gemm):
+    """_FeedForward with its forward and input-gradient products on the kernel (the first ReLU in
+    its tiles): the same output and gradients as the plain ops, dead hidden units passing none."""
+    g = torch.Generator().manual_seed(3)
+    w1, b1 = torch.randn(256, 64, generator=g) * 0.1, torch.randn(256, generator=g)
+    w1[:8], b1[:8] = 0.0, -1.0  # hidden units 0..7 dead for every row
+    w2, b2 = torch.randn(64, 256, generator=g) * 0.1, torch.randn(64, generator=g)
+    params = [p.requires_grad_() for p in (w1, b1, w2, b2)]
+    x = torch.randn(5, 131, 64, generator=g, requires_grad=True)
+    weight = torch.randn(5, 131, 64, generator=g)
+    assert lin._gemm_fits(5 * 131, 64, 256, x, w1)
+    out = lin.feed_forward(x, *params)
+    assert "_FeedForward" in type(out.grad_fn.next_functions[0][0]).__name__
+    ref = F.linear(F.relu(F.linear(x, w1, b1)), w2, b2)
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-4)
+    grads = torch.autograd.grad((out * weight).sum(), [x, *params])
+    refs = torch.autograd.grad((ref * weight).sum(), [x, *params])
+    for name, got, want in zip(["x", "w1", "b1", "w2", "b2"], grads, refs, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-3, msg=name)
+    assert torch.all(grads[1][:8] == 0) and torch.all(grads[2][:8] == 0)

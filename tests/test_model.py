@@ -649,8 +649,9 @@ def test_gru_kernel_float_equals_its_scalar_formula_bit_for_bit(c):
     gi = torch.zeros(2, 3 * c)
     gi[0, 0] = gi[1, c - 1] = float("nan")
     out, save = torch.empty(2, c), torch.empty(2, 4 * c)
-    _kernel_fn("gru", "fimp_gru_forward", f32)(gi.data_ptr(), 3 * c, torch.zeros(2, 3 * c).data_ptr(),
-                                                 torch.zeros(2, c).data_ptr(), c, 2, c, out.data_ptr(), c, save.data_ptr())
+    zh, zp = torch.zeros(2, 3 * c), torch.zeros(2, c)  # held: a temporary's memory may be reused before the call
+    _kernel_fn("gru", "fimp_gru_forward", f32)(gi.data_ptr(), 3 * c, zh.data_ptr(), zp.data_ptr(), c, 2, c,
+                                                 out.data_ptr(), c, save.data_ptr())
     assert out[0, 0].isnan() and out[1, c - 1].isnan() and int(out.isnan().sum()) == 2
     # the autograd path at this width: nn.GRU's outputs and gradients
     torch.manual_seed(c)
@@ -1167,7 +1168,7 @@ def test_kernels_split_rows_between_threads_with_the_same_results(monkeypatch):
     from fimp.model.future import zone_gru
     from fimp.model.layers import Dropout, _head_indicator, listed_attention
 
-    if any(kernels.kernel(n) is None for n in kernels.KERNELS):
+    if any(kernels.kernel(n) is None for n in ("listed", "short", "dropout", "gru")):
         pytest.skip("no C compiler here: the PyTorch versions run")
     monkeypatch.setattr(layers, "KERNEL_MIN_ROWS", 8)  # several chunks even for small tables
     gru = torch.nn.GRU(8, 8, batch_first=True).double()
@@ -1879,6 +1880,53 @@ def test_chunked_key_attention_equals_per_chunk_sdpa(block_floats, monkeypatch):
     assert torch.all(y[[1, 3, 6]] == 0) and torch.all(dq[[1, 3, 6]] == 0)
     slot_kept = torch.cat([m.reshape(-1) for m in masks])
     assert torch.all(dj[~slot_kept] == 0)
+
+
+@pytest.mark.parametrize("nq,d", [(48, 64), (5, 8), (8, 24)])
+def test_chunked_key_attention_kernel_equals_the_pytorch_version(nq, d, monkeypatch):
+    """The C kernel keys.c (float32: probabilities kept transposed, every product on gemm.c's tile)
+    gives _ChunkedKeyAttention's output and query / joined-key gradients of the PyTorch version, on
+    one thread and split over two; chunks wider than one block of the sum (531 keys > 256), query
+    and channel counts off the 6 x 16 tile, rows in no chunk (0, no gradient), masked slots (no gradient)."""
+    from fimp.model import kernels, layers
+    from fimp.model import linear as lin
+
+    if kernels.kernel("keys") is None:
+        pytest.skip(f"the lane attention kernel is unavailable here: {kernels.kernel_failure('keys')}")
+    monkeypatch.setattr(lin, "gemm_enabled", lambda: True)
+    g = torch.Generator().manual_seed(nq + d)
+    a = 31
+    q = torch.randn(a, nq, d, generator=g, requires_grad=True)
+    perm = torch.randperm(a, generator=g)
+    plan, slots = [], 0
+    for s, e, nk in ((0, 7, 531), (7, 20, 97), (20, 27, 5)):  # rows perm[27:] in no chunk
+        cnt = torch.randint(1, nk + 1, (e - s,), generator=g)
+        cnt[0] = nk
+        plan.append((perm[s:e], torch.arange(nk)[None, :] < cnt[:, None]))
+        slots += (e - s) * nk
+    joined = torch.randn(slots, d, generator=g, requires_grad=True)
+    go = torch.randn(a, nq, d, generator=g)
+    runs = {}
+    threads = torch.get_num_threads()
+    try:
+        for name, use, n_threads in (("torch", False, 1), ("kernel", True, 1), ("kernel2", True, 2)):
+            monkeypatch.setattr(layers, "_keys_kernel", lambda q_, j_, u=use: u)
+            torch.set_num_threads(n_threads)
+            y = layers._ChunkedKeyAttention.apply(q, joined, plan, 0.3)
+            runs[name] = (y.detach(), *torch.autograd.grad(y, (q, joined), go))
+    finally:
+        torch.set_num_threads(threads)
+    for name in ("kernel", "kernel2"):
+        for got, want in zip(runs[name], runs["torch"], strict=True):
+            torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5 * float(want.abs().max()))
+    y, dq, dj = runs["kernel"]
+    assert torch.equal(runs["kernel2"][0], y)  # the agents split between threads: the same sums
+    none = perm[27:]
+    assert torch.all(y[none] == 0) and torch.all(dq[none] == 0)
+    assert torch.all(dj[~torch.cat([m.reshape(-1) for _, m in plan])] == 0)
+    monkeypatch.undo()  # the real gate (the kernel on where gemm_enabled, float32 only)
+    monkeypatch.setattr(lin, "gemm_enabled", lambda: True)
+    assert layers._keys_kernel(q, joined) and not layers._keys_kernel(q.double(), joined.double())
 
 
 def test_chunked_lane_attention_runs_as_one_node_under_autograd():

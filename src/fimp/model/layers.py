@@ -401,6 +401,15 @@ def _key_backward(g: torch.Tensor, q: torch.Tensor, keys: torch.Tensor, p: torch
             db[s] = ds if db.shape[1] == ds.shape[1] else ds.sum(1, keepdim=True)
 
 
+def _keys_kernel(q: torch.Tensor, joined: torch.Tensor) -> bool:
+    """Whether :class:`_ChunkedKeyAttention` runs on the C kernel ``keys.c``: float32 on the CPU, where
+    the kernel builds and :func:`fimp.model.linear.gemm_enabled` (its products are ``gemm.c``'s tile)."""
+    from fimp.model import linear as _linear
+
+    return (q.dtype == torch.float32 and joined.dtype == torch.float32 and _use_kernel("keys", q)
+            and _linear.gemm_enabled())
+
+
 class _ChunkedKeyAttention(torch.autograd.Function):
     """:func:`key_attention` of several chunks of rows (:meth:`CrossAttentionBlock._absorbed_chunks`):
     chunk i's rows ``rows_i`` of ``q`` [A, Q, D] attend to their keys, consecutive rows of ``joined``
@@ -412,6 +421,9 @@ class _ChunkedKeyAttention(torch.autograd.Function):
     def forward(ctx, q, joined, plan, scale):  # type: ignore[override]
         out = q.new_zeros(q.shape)
         nq = q.shape[1]
+        ctx.kernel = _keys_kernel(q, joined)
+        if ctx.kernel:
+            return _ChunkedKeyAttention._kernel_forward(ctx, q.contiguous(), joined.contiguous(), plan, scale, out)
         probs, off = [], 0
         for rows, mask in plan:
             n, nk = mask.shape
@@ -428,8 +440,56 @@ class _ChunkedKeyAttention(torch.autograd.Function):
         return out
 
     @staticmethod
+    def _kernel_forward(ctx, q, joined, plan, scale, out):
+        """The forward by the C kernel ``keys.c``: the probabilities kept transposed per chunk, [n, K_c, Q]."""
+        fn = _kernel_fn("keys", "fimp_keys_forward", q.dtype)
+        (_, nq, d), probs, off = q.shape, [], 0
+        for rows, mask in plan:
+            n, nk = mask.shape
+            keys, m8 = joined[off:off + n * nk], mask.contiguous().view(torch.uint8)
+            rows = rows.to(torch.int64).contiguous()  # held: the kernel reads it by address
+            off += n * nk
+            pt = q.new_empty(n, nk, nq)
+            def call(r0, r1, rows=rows, keys=keys, m8=m8, pt=pt, nk=nk):  # this chunk's tensors bound
+                return fn(r1 - r0, nq, nk, d, q.data_ptr(), _off(rows, r0, 1), _off(keys, r0 * nk, d), _off(m8, r0, nk),
+                          scale, _off(pt, r0, nk * nq), out.data_ptr())
+
+            if any(_run_chunks(call, _kernel_chunks(n, 1))):
+                raise MemoryError("lane attention kernel: out of memory")
+            probs.append(pt)
+        ctx.save_for_backward(q, joined, out)
+        ctx.plan, ctx.probs, ctx.scale = plan, probs, scale
+        return out
+
+    @staticmethod
+    def _kernel_backward(ctx, g):
+        """The backward by the C kernel ``keys.c``."""
+        q, joined, out = ctx.saved_tensors
+        fn = _kernel_fn("keys", "fimp_keys_backward", q.dtype)
+        g = g.contiguous()
+        _, nq, d = q.shape
+        dq = q.new_zeros(q.shape) if ctx.needs_input_grad[0] else None
+        dj = torch.empty_like(joined) if ctx.needs_input_grad[1] else None
+        off = 0
+        for (rows, mask), pt in zip(ctx.plan, ctx.probs, strict=True):
+            n, nk = mask.shape
+            keys, rows = joined[off:off + n * nk], rows.to(torch.int64).contiguous()
+            dk = None if dj is None else dj[off:off + n * nk]
+            off += n * nk
+            def call(r0, r1, rows=rows, keys=keys, pt=pt, dk=dk, nk=nk):  # this chunk's tensors bound
+                return fn(r1 - r0, nq, nk, d, q.data_ptr(), _off(rows, r0, 1), _off(keys, r0 * nk, d), _off(pt, r0, nk * nq),
+                          out.data_ptr(), g.data_ptr(), ctx.scale, None if dq is None else dq.data_ptr(), _off(dk, r0 * nk, d))
+
+            if any(_run_chunks(call, _kernel_chunks(n, 1))):
+                raise MemoryError("lane attention kernel: out of memory")
+        ctx.probs = None
+        return dq, dj, None, None
+
+    @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, g):  # type: ignore[override]
+        if ctx.kernel:
+            return _ChunkedKeyAttention._kernel_backward(ctx, g)
         q, joined = ctx.saved_tensors
         scale = ctx.scale
         g = g.contiguous()

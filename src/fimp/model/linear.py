@@ -1,4 +1,4 @@
-"""Linear layers whose CPU matrix products may run on oneDNN instead of MKL (same function).
+"""Linear layers whose CPU matrix products may run on oneDNN or on fimp's own C kernel instead of MKL (same function).
 
 PyTorch computes a float32 ``F.linear`` on the CPU with MKL's sgemm. On the 2-core AMD EPYC Zen 5
 (AVX-512) dev machine MKL reaches about 60-90 GFLOP/s per core on the training step's products
@@ -17,6 +17,13 @@ changes from batch to batch would compile on every call: the rows are padded wit
 weight gradient is summed over fixed-size blocks. Layers narrower than :data:`MIN_MACS_PER_ROW`
 stay on MKL, where padding and per-call costs outweigh oneDNN's faster products.
 
+Where oneDNN is not used, products of at least :data:`GEMM_MIN_ROWS` rows may run on the C kernel
+``kernels/gemm.c`` (:func:`kernel_product`, where :func:`gemm_enabled`, one torch thread): a 6 x 16
+register-tile AVX2 product that reads the input where it lies. On the 1-thread AMD EPYC Zen 3 dev
+CPU (AVX2, no AVX-512) MKL runs the step's products ([19 200, 64] x [64, 256] and similar) at about
+40-50 GFLOP/s and this kernel at about 50-60, paired call by call: 1.1-1.4x on the forward and
+input-gradient products. Its weight-gradient products were no faster (0.9x), so those stay on MKL.
+
 :class:`Linear` is ``nn.Linear`` (same parameters, same state-dict keys) that calls :func:`linear`
 when its ``fast`` flag is set (the model's fast path, :meth:`fimp.model.FIMP.set_fast_path`).
 """
@@ -32,8 +39,8 @@ import torch.nn.functional as F
 from torch import nn
 
 __all__ = [
-    "BLOCKS", "MIN_MACS_PER_ROW", "Linear", "bucket_rows", "feed_forward", "linear", "onednn_enabled", "onednn_product",
-    "use_onednn",
+    "BLOCKS", "GEMM_MIN_FEATURES", "GEMM_MIN_ROWS", "MIN_MACS_PER_ROW", "Linear", "bucket_rows", "feed_forward",
+    "gemm_enabled", "kernel_product", "linear", "onednn_enabled", "onednn_product", "use_gemm", "use_onednn",
 ]
 
 #: the fewest multiply-adds per row (in x out features) for oneDNN: narrower layers stay on MKL. On
@@ -78,6 +85,74 @@ def onednn_enabled() -> bool:
     except (AttributeError, RuntimeError):
         return False
     return avx512 and _cpu_vendor() == "AuthenticAMD"
+
+
+@functools.cache
+def gemm_enabled() -> bool:
+    """Whether products may run on the C kernel ``gemm.c`` (:func:`kernel_product`; module docstring).
+
+    ``FIMP_GEMM=0`` never, ``FIMP_GEMM=1`` wherever it builds (AVX2 + FMA); unset (default): on AMD
+    CPUs without AVX-512, where it was measured faster than MKL (with AVX-512 oneDNN runs the
+    products; on Intel CPUs MKL is Intel's own). Either way only where ``FIMP_KERNELS`` allows the C
+    kernels and the kernel built (:func:`use_gemm` checks that per call). Read once per process.
+    """
+    flag = os.environ.get("FIMP_GEMM", "").strip()
+    if flag in ("0", "1"):
+        return flag == "1"
+    try:
+        avx512 = torch.backends.cpu.get_cpu_capability() == "AVX512"
+    except (AttributeError, RuntimeError):
+        return False
+    return not avx512 and _cpu_vendor() == "AuthenticAMD"
+
+
+#: the fewest rows, and input and output features, of a product on :func:`kernel_product`: smaller
+#: ones stay on MKL (the kernel is written for the step's tall products; a call costs its packing)
+GEMM_MIN_ROWS, GEMM_MIN_FEATURES = 256, 16
+
+
+def _gemm_fits(m: int, k: int, n: int, *tensors: torch.Tensor | None) -> bool:
+    """Whether the [m, k] x [k, n] product of these (float32, CPU) tensors runs on :func:`kernel_product`."""
+    if m < GEMM_MIN_ROWS or k < GEMM_MIN_FEATURES or n < GEMM_MIN_FEATURES or torch.get_num_threads() != 1:
+        return False
+    if any(t is not None and (t.dtype != torch.float32 or t.device.type != "cpu") for t in tensors):
+        return False
+    if not gemm_enabled():
+        return False
+    from fimp.model.kernels import kernel
+
+    return kernel("gemm") is not None
+
+
+def kernel_product(a: torch.Tensor, b: torch.Tensor, bias: torch.Tensor | None = None, relu: bool = False) -> torch.Tensor:
+    """``a @ b (+ bias)`` (then ReLU where ``relu``) for float32 CPU matrices ``a`` [m, k], ``b`` [k, n]
+    of any strides, by the C kernel ``gemm.c`` (which must have built: see :func:`use_gemm`); a new
+    contiguous [m, n] tensor. The sum over k runs in order (in blocks of 256), so up to k = 256 its
+    values are those of a sequential sum; MKL's may differ by float rounding."""
+    from fimp.model.kernels import kernel
+
+    (m, k), n = a.shape, b.shape[-1]
+    if b.shape[0] != k or k < 1:
+        raise ValueError(f"kernel_product: shapes {tuple(a.shape)} and {tuple(b.shape)} do not chain")
+    out = a.new_empty(m, n)
+    if bias is not None:
+        bias = bias.contiguous()
+    lib = kernel("gemm")
+    if lib is None:
+        raise RuntimeError("kernel_product: the C kernel gemm.c is unavailable here")
+    if lib.fimp_gemm_f32(m, n, k, a.data_ptr(), a.stride(0), a.stride(1), b.data_ptr(), b.stride(0), b.stride(1),
+                         out.data_ptr(), n, None if bias is None else bias.data_ptr(), int(relu)):
+        raise MemoryError(f"kernel_product: no memory for the panels of a [{k}, {n}] matrix")
+    return out
+
+
+def _product(a: torch.Tensor, b: torch.Tensor, bias: torch.Tensor | None = None, relu: bool = False) -> torch.Tensor:
+    """``a @ b (+ bias)`` (ReLU in place where ``relu``): on :func:`kernel_product` where the product fits
+    it (:func:`_gemm_fits`), else on MKL."""
+    if _gemm_fits(a.shape[0], a.shape[1], b.shape[1], a, b, bias):
+        return kernel_product(a, b, bias, relu)
+    out = torch.mm(a, b) if bias is None else torch.addmm(bias, a, b)
+    return out.relu_() if relu else out
 
 
 def onednn_product(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None, post: str = "none") -> torch.Tensor:
@@ -171,6 +246,39 @@ class _OneDNNLinear(torch.autograd.Function):
         return d_x, d_w, d_b
 
 
+class _KernelLinear(torch.autograd.Function):
+    """``F.linear`` on rows [m, k] with the forward and input-gradient products on :func:`kernel_product`;
+    the weight gradient on MKL (``g^T x``: the kernel was not faster there), the bias's a column sum."""
+
+    @staticmethod
+    def forward(ctx, x, w, b):  # type: ignore[override]
+        ctx.save_for_backward(x, w)
+        ctx.has_bias = b is not None
+        return kernel_product(x, w.t(), b)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):  # type: ignore[override]
+        x, w = ctx.saved_tensors
+        g = g.contiguous()
+        d_x = _product(g, w) if ctx.needs_input_grad[0] else None
+        d_w = torch.mm(g.t(), x) if ctx.needs_input_grad[1] else None
+        d_b = g.sum(0) if ctx.has_bias and ctx.needs_input_grad[2] else None
+        return d_x, d_w, d_b
+
+
+def use_gemm(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> bool:
+    """Whether :func:`linear` runs ``F.linear(x, w, b)`` by :class:`_KernelLinear` / :func:`kernel_product`
+    (float32 on the CPU, one torch thread, not under autocast, tracing or ONNX export, the shape on
+    :func:`_gemm_fits`)."""
+    if x.device.type != "cpu" or x.dim() < 2 or x.dtype != torch.float32 or torch.jit.is_tracing():
+        return False
+    if torch.is_autocast_enabled("cpu") or torch.onnx.is_in_onnx_export():
+        return False
+    k = x.shape[-1]
+    return _gemm_fits(x.numel() // max(1, k), k, w.shape[0], x, w, b)
+
+
 def use_onednn(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, min_macs: int = MIN_MACS_PER_ROW) -> bool:
     """Whether :func:`linear` puts ``F.linear(x, w, b)`` on oneDNN (its docstring says when;
     ``min_macs``: the fewest multiply-adds per row)."""
@@ -226,6 +334,13 @@ def linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None) -> t
         if _narrow(x, w):
             rows = x.reshape(-1, x.shape[-1])
             return _NarrowLinear.apply(rows, w, b).view(*x.shape[:-1], w.shape[0])
+        if use_gemm(x, w, b):
+            rows = x.reshape(-1, x.shape[-1])
+            if torch.is_grad_enabled() and (x.requires_grad or w.requires_grad or (b is not None and b.requires_grad)):
+                y = _KernelLinear.apply(rows, w, b)
+            else:
+                y = kernel_product(rows, w.t(), b)
+            return y.view(*x.shape[:-1], w.shape[0])
         return F.linear(x, w, b)
     rows = x.reshape(-1, x.shape[-1]).contiguous()
     w = w.contiguous()
@@ -270,22 +385,24 @@ class _FeedForward(torch.autograd.Function):
     on the hidden layer, its backward in place on the hidden gradient, every gradient product in the
     order that needs no transposed copy. The same products as the three autograd nodes of
     ``F.linear -> F.relu -> F.linear``, without their copy and allocations of [m, 4C] tensors
-    (measured at C = 64 on 19 200 rows, 1-thread Zen 3: forward + backward about 62 -> 60 ms)."""
+    (measured at C = 64 on 19 200 rows, 1-thread Zen 3: forward + backward about 62 -> 60 ms).
+    The forward and input-gradient products go to :func:`kernel_product` where they fit it
+    (:func:`_product`; the first one's ReLU then in its tiles)."""
 
     @staticmethod
     def forward(ctx, x, w1, b1, w2, b2):  # type: ignore[override]
-        hid = torch.addmm(b1, x, w1.t()).relu_()
+        hid = _product(x, w1.t(), b1, relu=True)
         ctx.save_for_backward(x, hid, w1, w2)
-        return torch.addmm(b2, hid, w2.t())
+        return _product(hid, w2.t(), b2)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, g):  # type: ignore[override]
         x, hid, w1, w2 = ctx.saved_tensors
         g = g.contiguous()
-        d_hid = torch.mm(g, w2)
+        d_hid = _product(g, w2)
         torch.ops.aten.threshold_backward.grad_input(d_hid, hid, 0, grad_input=d_hid)  # the ReLU's, in place
-        d_x = torch.mm(d_hid, w1) if ctx.needs_input_grad[0] else None
+        d_x = _product(d_hid, w1) if ctx.needs_input_grad[0] else None
         return d_x, torch.mm(d_hid.t(), x), d_hid.sum(0), torch.mm(g.t(), hid), g.sum(0)
 
 

@@ -6,6 +6,10 @@
 ``norm.c``: LayerNorm's forward and backward (:class:`fimp.model.layers.LayerNorm`; with the ReLU after it
 fused in, :meth:`fimp.model.layers.MLP.hidden`);
 ``dropout.c``: dropout's mask, output and backward in one pass each (:class:`fimp.model.layers.Dropout`);
+``gemm.c``: float32 matrix products of the linear layers on AVX2 + FMA (:func:`fimp.model.linear.kernel_product`;
+it does not build on a CPU without them, and the layers then stay on MKL); ``keys.c``: the lane attention's
+absorbed form over key chunks (:class:`fimp.model.layers._ChunkedKeyAttention`), forward and backward, on the
+same tile (``tile.h``);
 ``gru.c``: the GRU gates of every step of :func:`fimp.model.future.zone_gru` under autograd, forward
 and backward (its float sigmoid / tanh on the vectorizable exp of ``vexp.h``); ``softmax.h``: the
 softmax backward shared by ``listed.c`` and ``short.c``. Plain C99 (no PyTorch headers, so each compiles in about a second), loaded
@@ -109,13 +113,18 @@ _SIGNATURES = {
     "norm": {"fimp_norm_forward": "PPPRIIIPPP", "fimp_norm_backward": "PPPPPPIIPPP"},
     "dropout": {"fimp_dropout_forward": "PPPPIURUU", "fimp_dropout_backward": "PPIRP"},
     "gru": {"fimp_gru_forward": "PIPPIIIPIP", "fimp_gru_backward": "PIPPPIIIPPII"},
+    "gemm": {"fimp_gemm": "IIIPIIPIIPIPI"},
+    "keys": {"fimp_keys_forward": "IIIIPPPPRPP", "fimp_keys_backward": "IIIIPPPPPPRPP"},
 }
+#: kernels built for float only (the others export an _f32 and an _f64 version of each function)
+_FLOAT_ONLY = frozenset({"gemm", "keys"})
 #: what each kernel computes, for the log line of a fallback
-_WHAT = {"listed": "the listed attention", "short": "the zone attention", "steps": "the step attention", "norm": "LayerNorm", "dropout": "dropout", "gru": "the GRU gates"}
+_WHAT = {"listed": "the listed attention", "short": "the zone attention", "steps": "the step attention", "norm": "LayerNorm", "dropout": "dropout", "gru": "the GRU gates",
+         "gemm": "the linear layers' products", "keys": "the lane attention"}
 
 
 def _declare(lib: ctypes.CDLL, name: str) -> ctypes.CDLL:
-    for suf, real in (("f32", ctypes.c_float), ("f64", ctypes.c_double)):
+    for suf, real in (("f32", ctypes.c_float), ("f64", ctypes.c_double))[:1 if name in _FLOAT_ONLY else 2]:
         for fn_name, pattern in _SIGNATURES[name].items():
             fn = getattr(lib, f"{fn_name}_{suf}")
             fn.argtypes = [{"P": _P, "I": _I, "U": ctypes.c_uint64, "R": real}[ch] for ch in pattern]
