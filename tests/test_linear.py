@@ -300,8 +300,23 @@ def test_kernel_product_equals_the_float64_product(gemm, m, k, n):
                 assert float((got.double() - want).abs().max()) < 1e-6 * scale * max(1.0, k ** 0.5), (a.stride(), b.stride())
                 if relu:
                     assert bool((got >= 0).all())
+            # a ReLU's backward by a [m, n] output (0 entries cut too) and the column sums, in the same pass
+            keep = torch.randn(m, n, generator=g).clamp_min_(0.0)
+            keep[:, : n // 2 + 1] = keep[:, : n // 2 + 1].round()
+            start = torch.randn(n, generator=g)
+            colsum = start.clone()
+            got = lin.kernel_product(a, b, keep=keep, colsum=colsum)
+            want = torch.where(keep > 0, ref, torch.zeros((), dtype=torch.float64))
+            assert float((got.double() - want).abs().max()) < 1e-6 * scale * max(1.0, k ** 0.5)
+            assert bool((got[keep <= 0] == 0).all())
+            torch.testing.assert_close(colsum.double(), start.double() + want.sum(0), rtol=1e-5,
+                                       atol=1e-5 * scale * max(1.0, (k * m) ** 0.5))
     with pytest.raises(ValueError, match="do not chain"):
         lin.kernel_product(torch.randn(4, 3), torch.randn(5, 2))
+    with pytest.raises(ValueError, match="keep must be"):
+        lin.kernel_product(torch.randn(4, 3), torch.randn(3, 2), keep=torch.ones(2, 4).t())
+    with pytest.raises(ValueError, match="colsum must be"):
+        lin.kernel_product(torch.randn(4, 3), torch.randn(3, 2), colsum=torch.zeros(3))
 
 
 @pytest.mark.parametrize("shape", [(300, 64), (7, 61, 96)])

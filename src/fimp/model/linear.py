@@ -124,16 +124,25 @@ def _gemm_fits(m: int, k: int, n: int, *tensors: torch.Tensor | None) -> bool:
     return kernel("gemm") is not None
 
 
-def kernel_product(a: torch.Tensor, b: torch.Tensor, bias: torch.Tensor | None = None, relu: bool = False) -> torch.Tensor:
+def kernel_product(a: torch.Tensor, b: torch.Tensor, bias: torch.Tensor | None = None, relu: bool = False,
+                   keep: torch.Tensor | None = None, colsum: torch.Tensor | None = None) -> torch.Tensor:
     """``a @ b (+ bias)`` (then ReLU where ``relu``) for float32 CPU matrices ``a`` [m, k], ``b`` [k, n]
     of any strides, by the C kernel ``gemm.c`` (which must have built: see :func:`use_gemm`); a new
-    contiguous [m, n] tensor. The sum over k runs in order (in blocks of 256), so up to k = 256 its
-    values are those of a sequential sum; MKL's may differ by float rounding."""
+    contiguous [m, n] tensor. The sum over k runs in order, in blocks of 256 (MKL's order may differ:
+    the values agree up to float rounding).
+
+    ``keep`` [m, n] (rows contiguous): the result zeroed where ``keep`` is not > 0 (a ReLU's backward
+    by the ReLU's output), in the same pass; ``colsum`` [n] (float32, contiguous): the result's column
+    sums added into it (a bias gradient), also in the pass."""
     from fimp.model.kernels import kernel
 
     (m, k), n = a.shape, b.shape[-1]
     if b.shape[0] != k or k < 1:
         raise ValueError(f"kernel_product: shapes {tuple(a.shape)} and {tuple(b.shape)} do not chain")
+    if keep is not None and (keep.shape != (m, n) or keep.dtype != torch.float32 or keep.stride(1) != 1):
+        raise ValueError(f"kernel_product: keep must be a float32 [{m}, {n}] matrix with contiguous rows")
+    if colsum is not None and (colsum.shape != (n,) or colsum.dtype != torch.float32 or not colsum.is_contiguous()):
+        raise ValueError(f"kernel_product: colsum must be a contiguous float32 [{n}] vector")
     out = a.new_empty(m, n)
     if bias is not None:
         bias = bias.contiguous()
@@ -141,7 +150,9 @@ def kernel_product(a: torch.Tensor, b: torch.Tensor, bias: torch.Tensor | None =
     if lib is None:
         raise RuntimeError("kernel_product: the C kernel gemm.c is unavailable here")
     if lib.fimp_gemm_f32(m, n, k, a.data_ptr(), a.stride(0), a.stride(1), b.data_ptr(), b.stride(0), b.stride(1),
-                         out.data_ptr(), n, None if bias is None else bias.data_ptr(), int(relu)):
+                         out.data_ptr(), n, None if bias is None else bias.data_ptr(), int(relu),
+                         None if keep is None else keep.data_ptr(), 0 if keep is None else keep.stride(0),
+                         None if colsum is None else colsum.data_ptr()):
         raise MemoryError(f"kernel_product: no memory for the panels of a [{k}, {n}] matrix")
     return out
 
@@ -387,7 +398,8 @@ class _FeedForward(torch.autograd.Function):
     ``F.linear -> F.relu -> F.linear``, without their copy and allocations of [m, 4C] tensors
     (measured at C = 64 on 19 200 rows, 1-thread Zen 3: forward + backward about 62 -> 60 ms).
     The forward and input-gradient products go to :func:`kernel_product` where they fit it
-    (:func:`_product`; the first one's ReLU then in its tiles)."""
+    (:func:`_product`; the first one's ReLU then in its tiles, and the hidden gradient's product also
+    applies the ReLU's backward and sums the first bias's gradient in its tiles)."""
 
     @staticmethod
     def forward(ctx, x, w1, b1, w2, b2):  # type: ignore[override]
@@ -400,10 +412,16 @@ class _FeedForward(torch.autograd.Function):
     def backward(ctx, g):  # type: ignore[override]
         x, hid, w1, w2 = ctx.saved_tensors
         g = g.contiguous()
-        d_hid = _product(g, w2)
-        torch.ops.aten.threshold_backward.grad_input(d_hid, hid, 0, grad_input=d_hid)  # the ReLU's, in place
+        if _gemm_fits(g.shape[0], g.shape[1], w2.shape[1], g, w2):
+            # the ReLU's backward (by its output) and the first bias's gradient inside the product's pass
+            d_b1 = g.new_zeros(w2.shape[1])
+            d_hid = kernel_product(g, w2, keep=hid, colsum=d_b1)
+        else:
+            d_hid = torch.mm(g, w2)
+            torch.ops.aten.threshold_backward.grad_input(d_hid, hid, 0, grad_input=d_hid)  # the ReLU's, in place
+            d_b1 = d_hid.sum(0)
         d_x = _product(d_hid, w1) if ctx.needs_input_grad[0] else None
-        return d_x, torch.mm(d_hid.t(), x), d_hid.sum(0), torch.mm(g.t(), hid), g.sum(0)
+        return d_x, torch.mm(d_hid.t(), x), d_b1, torch.mm(g.t(), hid), g.sum(0)
 
 
 def feed_forward(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch.Tensor, b2: torch.Tensor) -> torch.Tensor:

@@ -113,7 +113,7 @@ _SIGNATURES = {
     "norm": {"fimp_norm_forward": "PPPRIIIPPP", "fimp_norm_backward": "PPPPPPIIPPP"},
     "dropout": {"fimp_dropout_forward": "PPPPIURUU", "fimp_dropout_backward": "PPIRP"},
     "gru": {"fimp_gru_forward": "PIPPIIIPIP", "fimp_gru_backward": "PIPPPIIIPPII"},
-    "gemm": {"fimp_gemm": "IIIPIIPIIPIPI"},
+    "gemm": {"fimp_gemm": "IIIPIIPIIPIPIPIP"},
     "keys": {"fimp_keys_forward": "IIIIPPPPRPP", "fimp_keys_backward": "IIIIPPPPPPRPP"},
 }
 #: kernels built for float only (the others export an _f32 and an _f64 version of each function)

@@ -12,7 +12,8 @@
 #include "tile.h"
 
 int fimp_gemm_f32(int64_t m, int64_t n, int64_t k, const float *a, int64_t rsa, int64_t csa,
-                  const float *b, int64_t rsb, int64_t csb, float *c, int64_t ldc, const float *bias, int64_t relu)
+                  const float *b, int64_t rsb, int64_t csb, float *c, int64_t ldc, const float *bias, int64_t relu,
+                  const float *keep, int64_t ldk, float *colsum)
 {
-    return product(m, n, k, a, rsa, csa, b, rsb, csb, c, ldc, bias, (int)relu, 0, NULL);
+    return product(m, n, k, a, rsa, csa, b, rsb, csb, c, ldc, bias, (int)relu, 0, NULL, keep, ldk, colsum);
 }

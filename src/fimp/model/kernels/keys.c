@@ -67,9 +67,9 @@ int fimp_keys_forward_f32(int64_t n, int64_t nq, int64_t nk, int64_t d, const fl
     for (int64_t r = 0; r < n && !bad; ++r) {
         const float *qr = q + rows[r] * nq * d, *kr = keys + r * nk * d;
         float *p = pt + r * nk * nq;
-        bad |= product(nk, nq, d, kr, d, 1, qr, 1, d, p, nq, NULL, 0, 0, work);  /* S^T = K q^T */
+        bad |= product(nk, nq, d, kr, d, 1, qr, 1, d, p, nq, NULL, 0, 0, work, NULL, 0, NULL);  /* S^T = K q^T */
         softmax_columns(p, nk, nq, mask + r * nk, scale, mx, sum);
-        bad |= product(nq, d, nk, p, 1, nq, kr, d, 1, out + rows[r] * nq * d, d, NULL, 0, 0, work);  /* O = P K */
+        bad |= product(nq, d, nk, p, 1, nq, kr, d, 1, out + rows[r] * nq * d, d, NULL, 0, 0, work, NULL, 0, NULL);  /* O = P K */
     }
     free(work);
     return bad;
@@ -94,14 +94,14 @@ int fimp_keys_backward_f32(int64_t n, int64_t nq, int64_t nk, int64_t d, const f
             for (int64_t c = 0; c < d; ++c) acc += gr[j * d + c] * orow[j * d + c];
             delta[j] = acc;
         }
-        bad |= product(nk, nq, d, kr, d, 1, gr, 1, d, ds, nq, NULL, 0, 0, work);  /* dP^T = K g^T */
+        bad |= product(nk, nq, d, kr, d, 1, gr, 1, d, ds, nq, NULL, 0, 0, work, NULL, 0, NULL);  /* dP^T = K g^T */
         for (int64_t i = 0; i < nk; ++i)
             for (int64_t j = 0; j < nq; ++j) ds[i * nq + j] = scale * p[i * nq + j] * (ds[i * nq + j] - delta[j]);
-        if (dq) bad |= product(nq, d, nk, ds, 1, nq, kr, d, 1, dq + rows[r] * nq * d, d, NULL, 0, 0, work);  /* dS' K */
+        if (dq) bad |= product(nq, d, nk, ds, 1, nq, kr, d, 1, dq + rows[r] * nq * d, d, NULL, 0, 0, work, NULL, 0, NULL);  /* dS' K */
         if (dk) {
             float *dkr = dk + r * nk * d;
-            bad |= product(nk, d, nq, p, nq, 1, gr, d, 1, dkr, d, NULL, 0, 0, work);   /* P^T g */
-            bad |= product(nk, d, nq, ds, nq, 1, qr, d, 1, dkr, d, NULL, 0, 1, work);  /* + dS'^T q */
+            bad |= product(nk, d, nq, p, nq, 1, gr, d, 1, dkr, d, NULL, 0, 0, work, NULL, 0, NULL);   /* P^T g */
+            bad |= product(nk, d, nq, ds, nq, 1, qr, d, 1, dkr, d, NULL, 0, 1, work, NULL, 0, NULL);  /* + dS'^T q */
         }
     }
     free(work);
