@@ -410,6 +410,23 @@ def _keys_kernel(q: torch.Tensor, joined: torch.Tensor) -> bool:
             and _linear.gemm_enabled())
 
 
+def _chunk_slots(plan: list[tuple[torch.Tensor, torch.Tensor]]) -> list[slice]:
+    """Each chunk's rows of the joined keys [slots, D] (:class:`_ChunkedKeyAttention`): consecutive
+    runs of n_i * K_i slots."""
+    out, off = [], 0
+    for _, mask in plan:
+        out.append(slice(off, off + mask.numel()))
+        off += mask.numel()
+    return out
+
+
+def _run_agents(call, n: int) -> None:
+    """``call(r0, r1)`` of the lane attention kernel over a chunk's ``n`` agents, split between the
+    torch threads; a nonzero return is the kernel's allocation failure."""
+    if any(_run_chunks(call, _kernel_chunks(n, 1))):
+        raise MemoryError("lane attention kernel: out of memory")
+
+
 class _ChunkedKeyAttention(torch.autograd.Function):
     """:func:`key_attention` of several chunks of rows (:meth:`CrossAttentionBlock._absorbed_chunks`):
     chunk i's rows ``rows_i`` of ``q`` [A, Q, D] attend to their keys, consecutive rows of ``joined``
@@ -424,11 +441,10 @@ class _ChunkedKeyAttention(torch.autograd.Function):
         ctx.kernel = _keys_kernel(q, joined)
         if ctx.kernel:
             return _ChunkedKeyAttention._kernel_forward(ctx, q.contiguous(), joined.contiguous(), plan, scale, out)
-        probs, off = [], 0
-        for rows, mask in plan:
+        probs = []
+        for (rows, mask), sl in zip(plan, _chunk_slots(plan), strict=True):
             n, nk = mask.shape
-            keys = joined[off:off + n * nk].view(n, nk, -1)
-            off += n * nk
+            keys = joined[sl].view(n, nk, -1)
             qp = q.index_select(0, rows)
             bias = _mask_bias(mask[:, None, :], q)
             p, op = q.new_empty(n, nq, nk), q.new_empty(n, nq, q.shape[2])
@@ -443,19 +459,18 @@ class _ChunkedKeyAttention(torch.autograd.Function):
     def _kernel_forward(ctx, q, joined, plan, scale, out):
         """The forward by the C kernel ``keys.c``: the probabilities kept transposed per chunk, [n, K_c, Q]."""
         fn = _kernel_fn("keys", "fimp_keys_forward", q.dtype)
-        (_, nq, d), probs, off = q.shape, [], 0
-        for rows, mask in plan:
+        (_, nq, d), probs = q.shape, []
+        # the rows as the kernel reads them (int64, contiguous), held for the backward too
+        plan = [(rows.to(torch.int64).contiguous(), mask) for rows, mask in plan]
+        for (rows, mask), sl in zip(plan, _chunk_slots(plan), strict=True):
             n, nk = mask.shape
-            keys, m8 = joined[off:off + n * nk], mask.contiguous().view(torch.uint8)
-            rows = rows.to(torch.int64).contiguous()  # held: the kernel reads it by address
-            off += n * nk
-            pt = q.new_empty(n, nk, nq)
+            keys, m8, pt = joined[sl], mask.contiguous().view(torch.uint8), q.new_empty(n, nk, nq)
+
             def call(r0, r1, rows=rows, keys=keys, m8=m8, pt=pt, nk=nk):  # this chunk's tensors bound
                 return fn(r1 - r0, nq, nk, d, q.data_ptr(), _off(rows, r0, 1), _off(keys, r0 * nk, d), _off(m8, r0, nk),
                           scale, _off(pt, r0, nk * nq), out.data_ptr())
 
-            if any(_run_chunks(call, _kernel_chunks(n, 1))):
-                raise MemoryError("lane attention kernel: out of memory")
+            _run_agents(call, n)
             probs.append(pt)
         ctx.save_for_backward(q, joined, out)
         ctx.plan, ctx.probs, ctx.scale = plan, probs, scale
@@ -470,18 +485,15 @@ class _ChunkedKeyAttention(torch.autograd.Function):
         _, nq, d = q.shape
         dq = q.new_zeros(q.shape) if ctx.needs_input_grad[0] else None
         dj = torch.empty_like(joined) if ctx.needs_input_grad[1] else None
-        off = 0
-        for (rows, mask), pt in zip(ctx.plan, ctx.probs, strict=True):
+        for (rows, mask), pt, sl in zip(ctx.plan, ctx.probs, _chunk_slots(ctx.plan), strict=True):
             n, nk = mask.shape
-            keys, rows = joined[off:off + n * nk], rows.to(torch.int64).contiguous()
-            dk = None if dj is None else dj[off:off + n * nk]
-            off += n * nk
+            keys, dk = joined[sl], None if dj is None else dj[sl]
+
             def call(r0, r1, rows=rows, keys=keys, pt=pt, dk=dk, nk=nk):  # this chunk's tensors bound
                 return fn(r1 - r0, nq, nk, d, q.data_ptr(), _off(rows, r0, 1), _off(keys, r0 * nk, d), _off(pt, r0, nk * nq),
                           out.data_ptr(), g.data_ptr(), ctx.scale, None if dq is None else dq.data_ptr(), _off(dk, r0 * nk, d))
 
-            if any(_run_chunks(call, _kernel_chunks(n, 1))):
-                raise MemoryError("lane attention kernel: out of memory")
+            _run_agents(call, n)
         ctx.probs = None
         return dq, dj, None, None
 
@@ -496,12 +508,10 @@ class _ChunkedKeyAttention(torch.autograd.Function):
         nq = q.shape[1]
         dq = q.new_zeros(q.shape) if ctx.needs_input_grad[0] else None
         dj = torch.empty_like(joined) if ctx.needs_input_grad[1] else None
-        off = 0
-        for (rows, mask), (p, op) in zip(ctx.plan, ctx.probs, strict=True):
+        for (rows, mask), (p, op), sl in zip(ctx.plan, ctx.probs, _chunk_slots(ctx.plan), strict=True):
             n, nk = mask.shape
-            keys = joined[off:off + n * nk].view(n, nk, -1)
-            dk = None if dj is None else dj[off:off + n * nk].view(n, nk, -1)
-            off += n * nk
+            keys = joined[sl].view(n, nk, -1)
+            dk = None if dj is None else dj[sl].view(n, nk, -1)
             qp, gp = q.index_select(0, rows), g.index_select(0, rows)
             dqp = q.new_empty(n, nq, q.shape[2]) if dq is not None else None
             _key_backward(gp, qp, keys, p, op, scale, dqp, dk)

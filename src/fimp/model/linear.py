@@ -21,8 +21,8 @@ Where oneDNN is not used, products of at least :data:`GEMM_MIN_ROWS` rows may ru
 ``kernels/gemm.c`` (:func:`kernel_product`, where :func:`gemm_enabled`, one torch thread): a 6 x 16
 register-tile AVX2 product that reads the input where it lies. On the 1-thread AMD EPYC Zen 3 dev
 CPU (AVX2, no AVX-512) MKL runs the step's products ([19 200, 64] x [64, 256] and similar) at about
-40-50 GFLOP/s and this kernel at about 50-60, paired call by call: 1.1-1.4x on the forward and
-input-gradient products. Its weight-gradient products were no faster (0.9x), so those stay on MKL.
+40-60 GFLOP/s and this kernel at about 55-80, paired call by call: 1.18-1.76x on the forward and
+input-gradient products. Its weight-gradient products were no faster (0.9-1.0x), so those stay on MKL.
 
 :class:`Linear` is ``nn.Linear`` (same parameters, same state-dict keys) that calls :func:`linear`
 when its ``fast`` flag is set (the model's fast path, :meth:`fimp.model.FIMP.set_fast_path`).
@@ -65,6 +65,26 @@ def _cpu_vendor() -> str:
     return ""
 
 
+def _has_avx512() -> bool | None:
+    """Whether PyTorch reports AVX-512 for this CPU (None where it cannot say)."""
+    try:
+        return torch.backends.cpu.get_cpu_capability() == "AVX512"
+    except (AttributeError, RuntimeError):
+        return None
+
+
+def _eager_cpu(x: torch.Tensor) -> bool:
+    """``x`` is on the CPU, outside tracing, autocast and ONNX export: where the products may leave
+    ``F.linear`` (a trace or export records plain ops; autocast picks its own dtypes)."""
+    return (x.device.type == "cpu" and not torch.jit.is_tracing() and not torch.is_autocast_enabled("cpu")
+            and not torch.onnx.is_in_onnx_export())
+
+
+def _wants_grad(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> bool:
+    """Autograd records ``F.linear(x, w, b)`` (grad mode on and an input that requires a gradient)."""
+    return torch.is_grad_enabled() and (x.requires_grad or w.requires_grad or (b is not None and b.requires_grad))
+
+
 @functools.cache
 def onednn_enabled() -> bool:
     """Whether :func:`linear` runs its products on oneDNN.
@@ -80,11 +100,7 @@ def onednn_enabled() -> bool:
     available = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
     if flag == "1" or not available:
         return available
-    try:
-        avx512 = torch.backends.cpu.get_cpu_capability() == "AVX512"
-    except (AttributeError, RuntimeError):
-        return False
-    return avx512 and _cpu_vendor() == "AuthenticAMD"
+    return _has_avx512() is True and _cpu_vendor() == "AuthenticAMD"
 
 
 @functools.cache
@@ -99,11 +115,7 @@ def gemm_enabled() -> bool:
     flag = os.environ.get("FIMP_GEMM", "").strip()
     if flag in ("0", "1"):
         return flag == "1"
-    try:
-        avx512 = torch.backends.cpu.get_cpu_capability() == "AVX512"
-    except (AttributeError, RuntimeError):
-        return False
-    return not avx512 and _cpu_vendor() == "AuthenticAMD"
+    return _has_avx512() is False and _cpu_vendor() == "AuthenticAMD"
 
 
 #: the fewest rows, and input and output features, of a product on :func:`kernel_product`: smaller
@@ -282,9 +294,7 @@ def use_gemm(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> bool:
     """Whether :func:`linear` runs ``F.linear(x, w, b)`` by :class:`_KernelLinear` / :func:`kernel_product`
     (float32 on the CPU, one torch thread, not under autocast, tracing or ONNX export, the shape on
     :func:`_gemm_fits`)."""
-    if x.device.type != "cpu" or x.dim() < 2 or x.dtype != torch.float32 or torch.jit.is_tracing():
-        return False
-    if torch.is_autocast_enabled("cpu") or torch.onnx.is_in_onnx_export():
+    if x.dim() < 2 or x.dtype != torch.float32 or not _eager_cpu(x):
         return False
     k = x.shape[-1]
     return _gemm_fits(x.numel() // max(1, k), k, w.shape[0], x, w, b)
@@ -293,13 +303,11 @@ def use_gemm(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> bool:
 def use_onednn(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, min_macs: int = MIN_MACS_PER_ROW) -> bool:
     """Whether :func:`linear` puts ``F.linear(x, w, b)`` on oneDNN (its docstring says when;
     ``min_macs``: the fewest multiply-adds per row)."""
-    if x.device.type != "cpu" or x.dim() < 2 or torch.jit.is_tracing() or torch.is_autocast_enabled("cpu"):
+    if x.dim() < 2 or not _eager_cpu(x):
         return False
     if x.dtype != torch.float32 or w.dtype != torch.float32 or (b is not None and b.dtype != torch.float32):
         return False
-    if x.numel() < BLOCKS[-1] * x.shape[-1] or w.shape[0] * w.shape[1] < min_macs or not onednn_enabled():
-        return False
-    return not torch.onnx.is_in_onnx_export()
+    return x.numel() >= BLOCKS[-1] * x.shape[-1] and w.shape[0] * w.shape[1] >= min_macs and onednn_enabled()
 
 
 #: layers with at most this many input features take :class:`_NarrowLinear` under autograd on the CPU
@@ -331,9 +339,8 @@ class _NarrowLinear(torch.autograd.Function):
 
 def _narrow(x: torch.Tensor, w: torch.Tensor) -> bool:
     """Whether :func:`linear` takes :class:`_NarrowLinear` (CPU, autograd on the weight, no autocast / tracing)."""
-    return (w.shape[1] <= NARROW_IN_FEATURES and x.device.type == "cpu" and torch.is_grad_enabled() and w.requires_grad
-            and x.dtype == w.dtype and not torch.jit.is_tracing() and not torch.is_autocast_enabled("cpu")
-            and not torch.onnx.is_in_onnx_export())
+    return (w.shape[1] <= NARROW_IN_FEATURES and torch.is_grad_enabled() and w.requires_grad and x.dtype == w.dtype
+            and _eager_cpu(x))
 
 
 def linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None) -> torch.Tensor:
@@ -347,16 +354,13 @@ def linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None) -> t
             return _NarrowLinear.apply(rows, w, b).view(*x.shape[:-1], w.shape[0])
         if use_gemm(x, w, b):
             rows = x.reshape(-1, x.shape[-1])
-            if torch.is_grad_enabled() and (x.requires_grad or w.requires_grad or (b is not None and b.requires_grad)):
-                y = _KernelLinear.apply(rows, w, b)
-            else:
-                y = kernel_product(rows, w.t(), b)
+            y = _KernelLinear.apply(rows, w, b) if _wants_grad(x, w, b) else kernel_product(rows, w.t(), b)
             return y.view(*x.shape[:-1], w.shape[0])
         return F.linear(x, w, b)
     rows = x.reshape(-1, x.shape[-1]).contiguous()
     w = w.contiguous()
     m, n = rows.shape[0], w.shape[0]
-    if not (torch.is_grad_enabled() and (x.requires_grad or w.requires_grad or (b is not None and b.requires_grad))):
+    if not _wants_grad(x, w, b):
         return _rows_product(rows, w, b, view_ok=True).view(*x.shape[:-1], n)
     pad = bucket_rows(m)
     if pad != m and rows.shape[1] <= n:
@@ -430,10 +434,8 @@ def feed_forward(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch.
     one oneDNN Function over :func:`bucket_rows` rows; else on the CPU under autograd (float32 /
     float64, no autocast or tracing) as one MKL Function (:class:`_FeedForward`); else those three calls."""
     if not use_onednn(x, w1, b1, min_macs=0) or b1 is None or b2 is None:
-        if (b1 is not None and b2 is not None and x.device.type == "cpu" and torch.is_grad_enabled()
-                and x.dtype in (torch.float32, torch.float64) and x.dtype == w1.dtype == w2.dtype
-                and not torch.jit.is_tracing() and not torch.is_autocast_enabled("cpu")
-                and not torch.onnx.is_in_onnx_export()):
+        if (b1 is not None and b2 is not None and torch.is_grad_enabled()
+                and x.dtype in (torch.float32, torch.float64) and x.dtype == w1.dtype == w2.dtype and _eager_cpu(x)):
             rows = x.reshape(-1, x.shape[-1])
             return _FeedForward.apply(rows, w1, b1, w2, b2).view(*x.shape[:-1], w2.shape[0])
         return F.linear(F.relu(F.linear(x, w1, b1), inplace=True), w2, b2)  # in place: a fresh hidden layer

@@ -2,8 +2,8 @@
  * layers, on AVX2 + FMA (fimp.model.linear.kernel_product).
  *
  * Why: at the step's shapes (tens of thousands of rows, 64-256 features, one thread) MKL's sgemm
- * runs on AMD Zen 3 at about 40-50 GFLOP/s; this 6 x 16 register-tile kernel, which reads A where it
- * lies and packs only a B that is not row-contiguous (the small weight), at about 50-60.
+ * runs on AMD Zen 3 at about 40-60 GFLOP/s; this 6 x 16 register-tile kernel, which reads A where it
+ * lies and packs only a B that is not row-contiguous (the small weight), at about 55-80.
  *
  * The tile and the blocked loops are in tile.h (shared with keys.c), which says the arguments; float
  * only (the products that use it are float32). Returns 0, or 1 where the panel buffer cannot be allocated.
