@@ -117,6 +117,8 @@ def breakdown_worker(agents: int, lanes: int, runs: int) -> dict:
     except TypeError:  # code of before the fast-path switch
         model = FIMP(cfg)
     model.eval()
+    if hasattr(model, "set_fold_cache"):  # as Predictor runs it (code of before 2026-12-25: always on)
+        model.set_fold_cache(True)
     batch = collate([scene_to_features(make_synthetic_scene(num_agents=agents, num_lanes=lanes, seed=0))])
     spent: dict[str, float] = {}
     time_modules(model, spent)
@@ -327,7 +329,7 @@ def ops_worker(agents: int, lanes: int, runs: int) -> dict:
     tune_glibc_malloc()
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    model = FIMP(FIMPConfig.preset("paper"), fast_path=True).eval()
+    model = FIMP(FIMPConfig.preset("paper"), fast_path=True).eval().set_fold_cache(True)
     batch = collate([scene_to_features(make_synthetic_scene(num_agents=agents, num_lanes=lanes, seed=0))])
     with torch.no_grad():
         for _ in range(3):
@@ -455,7 +457,7 @@ def compile_worker(sizes: list[tuple[int, int]], dynamic: bool, runs: int) -> di
     # the fast path's fold cache guards one entry per cached name: the default limit (8) would make
     # dynamo fall back to eager for it
     torch._dynamo.config.recompile_limit = 256
-    model = FIMP(FIMPConfig.preset("paper"), fast_path=True).eval()
+    model = FIMP(FIMPConfig.preset("paper"), fast_path=True).eval().set_fold_cache(True)
     compiled = torch.compile(model, dynamic=dynamic)
 
     def cpu_ms(f, batch) -> float:

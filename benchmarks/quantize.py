@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as d, torch.no_grad():
         cfg = FIMPConfig.preset("paper")
         torch.manual_seed(0)
-        model = FIMP(cfg, fast_path=True).eval()
+        model = FIMP(cfg, fast_path=True).eval().set_fold_cache(True)
         scene = make_synthetic_scene(num_agents=30, num_lanes=400, num_history=cfg.num_history,
                                      num_future=cfg.num_future, seed=0)
         batch = collate([scene_to_features(scene)])

@@ -1583,7 +1583,7 @@ def test_inference_weight_folds_are_refolded_when_weights_change():
     in-place change (an optimizer step) or ``load_state_dict`` refolds, so the outputs always
     equal those of a fresh model with the same weights."""
     batch = _batch(_scene(0, agents=6))
-    model = _model().set_fast_path(True)
+    model = _model().set_fast_path(True).set_fold_cache(True)
     first = _run(model, batch).loc
     saved = {k: v.clone() for k, v in model.state_dict().items()}
     with torch.no_grad():
@@ -1598,6 +1598,43 @@ def test_inference_weight_folds_are_refolded_when_weights_change():
     model.load_state_dict(saved)
     _close(_run(model, batch).loc, first, atol=1e-6)
     assert model.history.agent[0].__dict__.get("_folds")  # the fold cache was in use
+
+
+def test_updates_the_fold_cache_cannot_see_never_give_stale_outputs():
+    """A fused AdamW step and writes through ``param.data`` (Lightning's EMA swap) leave the
+    version counter unchanged. The fold cache is therefore off by default, so evaluating during
+    training sees the current weights; switched on (inference), a train / eval switch drops it.
+    Before this, every validation of a ``fimp train`` run after the first reused the first
+    validation's folded weights."""
+    batch = _batch(_scene(0, agents=6), _scene(1, agents=4))
+    for cache in (False, True):
+        torch.manual_seed(0)
+        model = _model().set_fast_path(True).set_fold_cache(cache)
+        opt = torch.optim.AdamW(model.parameters(), lr=1e-2, fused=True)
+        model.eval()
+        before = _run(model, batch).loc  # a validation pass (fills the cache when it is on)
+        for step in range(2):
+            model.train()
+            out = model(batch)
+            opt.zero_grad()
+            (out.loc.square().mean() + out.prob.square().mean()).backward()
+            opt.step()
+            if step == 1:  # an EMA-style swap: copy_ through .data
+                for p in model.parameters():
+                    p.data.copy_(p.data * 0.99)
+        model.eval()
+        after = _run(model, batch).loc
+        fresh = _model().set_fast_path(True)
+        fresh.load_state_dict(model.state_dict())
+        _close(after, _run(fresh, batch).loc, atol=1e-5)
+        assert float((after - before).abs().max()) > 1e-3
+    # with the cache on and no mode switch, the version-blind update is what the docstring warns of
+    model.set_fold_cache(True)
+    _run(model, batch)
+    assert model.history.agent[0].__dict__.get("_folds")
+    model.train()
+    assert not model.history.agent[0].__dict__.get("_folds")
+    assert not _model().set_fast_path(True).history.agent[0].__dict__.get("_fold_cache", False)
 
 
 @pytest.mark.parametrize("distance_bias", [False, True])

@@ -212,6 +212,27 @@ def test_datamodule_refuses_mixed_horizons(tmp_path, caches):
         FimpDataModule(train=caches[0], val=other)
 
 
+def test_scene_limits_are_spread_over_the_split_unless_asked_for_the_first_n(caches):
+    train, _ = caches  # 3 shards of 4 scenes: s-<shard>-<i>
+    dm = FimpDataModule(train=train, val=train, batch_size=4, limit_val_scenes=6, limit_train_scenes=3)
+    val = [s for b in dm.val_dataloader() for s in b.scene_id]
+    # every other scene, in cache order: all three shards (networks, for SUMO) are in the subset
+    assert val == ["s-0-0", "s-0-2", "s-1-0", "s-1-2", "s-2-0", "s-2-2"]
+    assert dm.datasets["val"].shard_ranges() == [range(0, 2), range(2, 4), range(4, 6)]
+    assert sorted(s for b in dm.train_dataloader() for s in b.scene_id) == ["s-0-0", "s-1-0", "s-2-0"]
+    first = FimpDataModule(train=train, val=train, batch_size=4, limit_val_scenes=6, limit_spread=False)
+    assert [s for b in first.val_dataloader() for s in b.scene_id] == [f"s-{k // 4}-{k % 4}" for k in range(6)]
+    assert first.datasets["val"].shard_ranges() == [range(0, 4), range(4, 6)]
+    # a limit at or above the split's size is the whole split, in order
+    whole = FimpDataModule(train=train, val=train, batch_size=4, limit_val_scenes=50)
+    assert len(whole.datasets["val"]) == 12 and whole.datasets["val"].shard_ranges() == _ranges([4, 4, 4])
+    for bad in (0, -2, 2.5, "ten", True):
+        with pytest.raises(ValueError, match="data.limit_val_scenes must be a positive whole number"):
+            FimpDataModule(train=train, val=train, limit_val_scenes=bad)
+    with pytest.raises(ValueError, match="data.limit_spread must be true or false"):
+        FimpDataModule(train=train, val=train, limit_spread="yes")
+
+
 # ---------------------------------------------------------------- optimiser
 def test_param_groups_decay_and_no_decay():
     from fimp.model import FIMP, FIMPConfig
@@ -309,6 +330,24 @@ def test_fused_adamw_in_full_precision_and_clipping_under_mixed_precision(tmp_pa
     assert summary["global_step"] == 3 and math.isfinite(summary["best_val_minFDE_6"])
     groups = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.ckpt")["optimizer_states"][0]["param_groups"]
     assert all(bool(g["fused"]) == (precision == "32") for g in groups)
+
+
+@pytest.mark.parametrize("ema", ["null", "0.9"])
+def test_validation_during_training_scores_the_current_weights(tmp_path, caches, ema):
+    """The last validation of a run (after its last step) equals a fresh evaluation of last.ckpt:
+    the fold cache must not carry weights folded at an earlier validation across fused AdamW
+    steps or EMA swaps (until 2026-12-25 every validation after a run's first scored partly
+    stale weights, and best.ckpt was usually the first validated one)."""
+    from fimp.evaluate import evaluate
+    from fimp.predict import Predictor
+    from fimp.train.runner import fit
+
+    cfg = tiny_config(*caches, tmp_path / "run", "trainer.max_epochs=3", "optim.lr=1e-2", f"trainer.ema_decay={ema}")
+    summary = fit(cfg)
+    fresh = evaluate(Predictor.from_checkpoint(tmp_path / "run" / "checkpoints" / "last.ckpt"), caches[1])
+    got = fresh["models"]["fimp"]
+    for key in ("minFDE_6", "minFDE_1", "minADE_6"):
+        assert summary["val"][f"val/{key}"] == pytest.approx(got[key], rel=1e-4, abs=1e-4), key
 
 
 def test_same_seed_same_metrics(tmp_path, caches):

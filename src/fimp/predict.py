@@ -159,6 +159,8 @@ class Predictor:
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
         self.model = model.eval().to(device)
+        if hasattr(self.model, "set_fold_cache"):
+            self.model.set_fold_cache(True)  # inference: the weights stay as loaded
         self.meta = meta
         self.device = torch.device(device)
         self.backend = backend

@@ -102,7 +102,7 @@ def run_benchmark(
         ]
         return collate(feats).to(dev)
 
-    model = FIMP(cfg, fast_path=True).to(dev).eval()
+    model = FIMP(cfg, fast_path=True).to(dev).eval().set_fold_cache(True)  # as Predictor runs it
     params = sum(p.numel() for p in model.parameters())
     forward = model
     if backend != "torch":

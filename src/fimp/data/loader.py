@@ -72,15 +72,31 @@ class SceneDataset(Dataset):
     """``dataset[i] -> SceneFeatures`` of scene i of a cache folder.
 
     The cache is opened lazily in each process (worker processes get their own LRU).
+
+    Args:
+        root: cache folder.
+        max_shards_in_memory: decoded shards kept per process.
+        limit: use only N scenes (``None``: all of them).
+        spread: with ``limit``, take the N scenes evenly spaced over the whole cache instead of the
+            first N. A SUMO cache is stored network by network and window by window, so its first
+            scenes are one network's consecutive windows: a validation subset drawn from them
+            selects checkpoints for that one network (the demo's first 96 val scenes are all
+            network 0 of 2). Spread indices keep the cache order, so shards are still read in turn.
     """
 
-    def __init__(self, root: str | Path, max_shards_in_memory: int = 8, limit: int | None = None) -> None:
+    def __init__(self, root: str | Path, max_shards_in_memory: int = 8, limit: int | None = None,
+                 spread: bool = False) -> None:
         self.root = Path(root)
         self.max_shards_in_memory = max_shards_in_memory
         self._cache: SceneCache | None = None
         cache = self.cache  # fail early, in the main process, with the cache's own message
         self.num_history, self.num_future, self.source = cache.num_history, cache.num_future, cache.source
-        self._len = len(cache) if limit is None else min(len(cache), int(limit))
+        total = len(cache)
+        self._len = total if limit is None else min(total, int(limit))
+        # position -> cache index; None is the identity (all scenes, or the first N)
+        self._index: np.ndarray | None = None
+        if spread and self._len < total:
+            self._index = (np.arange(self._len, dtype=np.int64) * total) // max(1, self._len)
 
     @property
     def cache(self) -> SceneCache:
@@ -96,10 +112,19 @@ class SceneDataset(Dataset):
     def __len__(self) -> int:
         return self._len
 
+    def cache_index(self, i: int) -> int:
+        """The cache index of this dataset's scene ``i``."""
+        return i if self._index is None else int(self._index[i])
+
     def shard_ranges(self) -> list[range]:
+        """The dataset positions of each shard's scenes, in shard order (empty shards left out)."""
         out = []
         for r in self.cache.shard_ranges():
-            r = range(r.start, min(r.stop, self._len))
+            if self._index is None:
+                r = range(r.start, min(r.stop, self._len))
+            else:
+                lo, hi = np.searchsorted(self._index, [r.start, r.stop])
+                r = range(int(lo), int(hi))
             if len(r):
                 out.append(r)
         return out
@@ -107,7 +132,7 @@ class SceneDataset(Dataset):
     def __getitem__(self, i: int) -> SceneFeatures:
         if not 0 <= i < self._len:
             raise IndexError(f"scene index {i} out of range ({self._len} scenes in {self.root})")
-        return scene_to_features(self.cache[i])
+        return scene_to_features(self.cache[self.cache_index(i)])
 
 
 class ShardGroupedBatchSampler(Sampler[list[int]]):

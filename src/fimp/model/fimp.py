@@ -112,6 +112,26 @@ class FIMP(nn.Module):
                 mod.fast = self.fast_path
         return self
 
+    def set_fold_cache(self, enabled: bool) -> FIMP:
+        """Keep the fast path's folded projection weights between no-grad calls (True) or fold
+        them on every call (False, the default). Folding costs a few small matrix products per
+        layer and call; the cache saves them for a model whose weights no longer change, i.e. for
+        inference (:class:`fimp.predict.Predictor` turns it on). Do not train with it on: a fused
+        optimizer step changes the weights without changing what the cache checks (see
+        :func:`fimp.model.layers._folded`). Returns ``self``."""
+        for mod in self.modules():
+            mod.__dict__["_fold_cache"] = bool(enabled)
+            mod.__dict__.pop("_folds", None)
+        return self
+
+    def train(self, mode: bool = True) -> FIMP:
+        """``nn.Module.train`` (and ``eval``), also dropping the folded weights kept by the fold
+        cache: a training phase between two evaluations may update the weights in ways the cache
+        cannot detect (fused optimizer steps, EMA swaps)."""
+        for mod in self.modules():
+            mod.__dict__.pop("_folds", None)
+        return super().train(mode)
+
     def _check(self, batch: Batch) -> None:
         cfg = self.cfg
         if batch.num_history != cfg.num_history or batch.num_future != cfg.num_future:

@@ -858,12 +858,18 @@ def _keep_rows(has: torch.Tensor, y: torch.Tensor, x: torch.Tensor) -> torch.Ten
 
 
 def _folded(owner: nn.Module, name: str, params: tuple[torch.Tensor, ...], make):
-    """``make()``, the weights folded from ``params``, cached on ``owner`` while no gradient is
-    recorded (inference calls fold the same weights every time). The cache is keyed by each
-    parameter's identity, storage and in-place version counter, so an optimizer step, a
-    ``load_state_dict`` or a move to another device refolds; under autograd or tracing it is
-    never used."""
-    if torch.is_grad_enabled() or torch.jit.is_tracing():
+    """``make()``, the weights folded from ``params``, cached on ``owner`` between no-grad calls
+    when the model's fold cache is on (:meth:`fimp.model.FIMP.set_fold_cache`; inference wrappers
+    such as :class:`fimp.predict.Predictor` switch it on). Off, and under autograd or tracing,
+    the weights are folded on every call.
+
+    The cache is keyed by each parameter's identity, storage and in-place version counter, so a
+    ``load_state_dict``, a move to another device or an in-place change under ``torch.no_grad``
+    refolds. The key cannot see every update: PyTorch's fused AdamW step and writes through
+    ``param.data`` (Lightning's EMA weight swap) leave the version counter as it was, which is why
+    the cache is off unless asked for and dropped whenever the model switches between train and
+    eval mode."""
+    if torch.is_grad_enabled() or torch.jit.is_tracing() or not owner.__dict__.get("_fold_cache", False):
         return make()
     key = tuple((id(p), p.data_ptr(), p._version) for p in params)
     cache = owner.__dict__.setdefault("_folds", {})

@@ -70,8 +70,11 @@ DEFAULTS: dict[str, Any] = {
         "shards_per_group": "auto",
         "max_shards_in_memory": "auto",
         "shuffle_memory_gb": 2.0,
-        "limit_train_scenes": None,  # use only the first N training scenes (quick runs)
-        "limit_val_scenes": None,
+        "limit_train_scenes": None,  # use only N training scenes (quick runs)
+        "limit_val_scenes": None,  # validate on only N scenes (cheap validation during training)
+        # the N scenes evenly spaced over the split (false: its first N, the behaviour before
+        # 2026-12-25; a SUMO cache's first scenes are one network's consecutive windows)
+        "limit_spread": True,
     },
     "optim": {
         "lr": 5.0e-4,

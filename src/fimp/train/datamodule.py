@@ -31,7 +31,9 @@ class FimpDataModule(L.LightningDataModule):
             :func:`fimp.data.loader.resolve_shuffle`; the default shuffles every training scene
             together when the decoded training cache fits ``shuffle_memory_gb``).
         shuffle_memory_gb: the decoded-cache budget of ``"auto"``.
-        limit_train_scenes, limit_val_scenes: use only the first N scenes.
+        limit_train_scenes, limit_val_scenes: use only N scenes of that split.
+        limit_spread: take those N evenly spaced over the split (default) rather than its first N
+            (:class:`~fimp.data.loader.SceneDataset`); the first N of a SUMO cache are one network.
     """
 
     def __init__(
@@ -48,6 +50,7 @@ class FimpDataModule(L.LightningDataModule):
         limit_train_scenes: int | None = None,
         limit_val_scenes: int | None = None,
         shuffle_memory_gb: float = 2.0,
+        limit_spread: bool = True,
     ) -> None:
         super().__init__()
         self.paths = {"train": train, "val": val, "test": test}
@@ -56,6 +59,11 @@ class FimpDataModule(L.LightningDataModule):
         self.num_workers = int(num_workers)
         self.seed = int(seed)
         limits = {"train": limit_train_scenes, "val": limit_val_scenes, "test": None}
+        for split, n in limits.items():
+            if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
+                raise ValueError(f"data.limit_{split}_scenes must be a positive whole number or null, got {n!r}")
+        if not isinstance(limit_spread, bool):
+            raise ValueError(f"data.limit_spread must be true or false, got {limit_spread!r}")
         # evaluation splits are read in order: a small LRU suffices unless one was asked for
         lru = {split: 8 if max_shards_in_memory == "auto" else max_shards_in_memory for split in self.paths}
         self.shards_per_group = 4 if shards_per_group == "auto" else shards_per_group
@@ -65,7 +73,7 @@ class FimpDataModule(L.LightningDataModule):
         self.datasets: dict[str, SceneDataset] = {}
         for split, path in self.paths.items():
             if path is not None:
-                self.datasets[split] = SceneDataset(path, int(lru[split]), limits[split])
+                self.datasets[split] = SceneDataset(path, int(lru[split]), limits[split], spread=limit_spread)
         horizons = {(d.num_history, d.num_future) for d in self.datasets.values()}
         if len(horizons) > 1:
             desc = ", ".join(f"{s}: {d.num_history}/{d.num_future}" for s, d in self.datasets.items())

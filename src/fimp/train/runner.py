@@ -57,6 +57,7 @@ def make_datamodule(cfg: dict):
             shuffle_memory_gb=d.get("shuffle_memory_gb", 2.0),
             limit_train_scenes=d.get("limit_train_scenes"),
             limit_val_scenes=d.get("limit_val_scenes"),
+            limit_spread=d.get("limit_spread", True),
         )
     except (CacheError, ValueError) as e:
         raise TrainError(str(e)) from None
