@@ -5,8 +5,9 @@
 # trajectories within a few hundred steps where absolute positions need thousands. No dropout
 # and a doubled confidence-loss weight: a few hundred steps neither overfit nor learn the mode
 # probabilities otherwise (test minFDE_1 7.7 m instead of 13 m, minFDE_6 4.2 instead of 4.3).
-# Measured on the 2-core dev machine (shared with other jobs, 1 thread): 0.9-1.6 s per step,
-# 200-330 steps in 5.5-6 minutes, test minFDE_6 3.6-4.5 m vs 6.8 m for constant velocity.
+# Measured on the 2-core dev machine, one thread: 0.5 s per step on a Zen 3 (2026-12-25, main 878d5d0: the
+# 450 steps in 232 s, test minFDE_6 3.73 m and minFDE_1 6.82 m vs 6.84 m for constant velocity; README);
+# round 1 took 0.9-1.6 s per step beside other jobs (200-330 steps in 5.5-6 minutes).
 seed: 2024
 out: outputs/demo/run
 model:
