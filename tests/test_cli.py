@@ -73,7 +73,27 @@ def test_eval_json_layout(ckpt, data, tmp_path, capsys):
     assert "| focal minFDE (K=6) [m] |" in md.read_text() and "constant_velocity" in capsys.readouterr().out
     # --limit evaluates fewer scenes
     assert main(["eval", "--ckpt", str(ckpt), "--data", str(data["val"]), "--limit", "2", "--json", str(js)]) == 0
-    assert json.loads(js.read_text())["num_scenes"] == 2
+    assert json.loads(js.read_text())["num_scenes"] == 2 and json.loads(js.read_text())["subset"] == "first"
+    # --spread takes them evenly spaced: scenes 0 and 2 of 4, the same figures as a cache of just those two
+    from fimp.data.cache import CacheWriter, SceneCache
+    from fimp.evaluate import evaluate
+    from fimp.predict import Predictor
+
+    assert main(["eval", "--ckpt", str(ckpt), "--data", str(data["val"]), "--limit", "2", "--spread", "--json", str(js)]) == 0
+    spread = json.loads(js.read_text())
+    assert spread["num_scenes"] == 2 and spread["subset"] == "spread"
+    src = SceneCache(data["val"])
+    w = CacheWriter(tmp_path / "two", src.source, src.num_history, src.num_future)
+    w.write("000", [src[0], src[2]])
+    w.finalize()
+    two = evaluate(Predictor.from_checkpoint(ckpt), tmp_path / "two", progress=False)
+    assert [s.scene_id for s in (src[0], src[2])] == ["v-0-0", "v-0-2"]
+    for key in ("minFDE_6", "minFDE_1", "all_minFDE_6"):
+        assert spread["models"]["fimp"][key] == pytest.approx(two["models"]["fimp"][key], rel=1e-6), key
+    assert "subset" not in two
+    capsys.readouterr()
+    assert main(["eval", "--ckpt", str(ckpt), "--data", str(data["val"]), "--spread"]) == 2
+    assert "give --limit N as well" in capsys.readouterr().err
 
 
 def test_predict_parquet(ckpt, data, tmp_path):

@@ -86,10 +86,12 @@ def table_rows(ks: tuple[int, ...]) -> tuple[tuple[str, str], ...]:
 
 def evaluate(predictor: Any, data: str | Path, limit: int | None = None, batch_size: int = 32,
              num_workers: int = 0, progress: bool = True, checkpoint: str | None = None,
-             sampled_cv: bool | None = None) -> dict:
+             sampled_cv: bool | None = None, spread: bool = False) -> dict:
     """Run FIMP and the constant-velocity baseline(s) over a cache; returns the JSON object above.
 
     Args:
+        limit: evaluate only this many scenes: the first ones, or with ``spread`` evenly spaced
+            over the cache (a SUMO cache's first scenes are one network's consecutive windows).
         sampled_cv: also evaluate ``constant_velocity_sampled`` with M samples (None: when the model
             has more than 6 modes, the pedestrian best-of-20 setting).
     """
@@ -111,7 +113,7 @@ def evaluate(predictor: Any, data: str | Path, limit: int | None = None, batch_s
     accs = {nm: (MetricAccumulator(ks=ks), ProtocolMetricAccumulator(ks=ks)) for nm in names}
     n = 0
     for batch, out, _ in predictor.iter_cache(data, batch_size=batch_size, limit=limit, num_workers=num_workers,
-                                              progress=progress, desc="eval"):
+                                              progress=progress, desc="eval", spread=spread):
         if not bool(batch.fut_mask.any()):
             raise ValueError(f"{data} has no ground-truth future (a test split?): it cannot be evaluated")
         outputs = {"fimp": (out.loc, out.prob), "constant_velocity": constant_velocity(batch)}
@@ -131,6 +133,8 @@ def evaluate(predictor: Any, data: str | Path, limit: int | None = None, batch_s
     }
     if checkpoint:
         result["checkpoint"] = str(checkpoint)
+    if limit is not None:
+        result["subset"] = "spread" if spread else "first"
     return result
 
 

@@ -281,13 +281,15 @@ class Predictor:
         return self.predict_batch(collate([scene_to_features(scene)]))[1][0]
 
     def iter_cache(self, root: str | Path, batch_size: int = 32, limit: int | None = None, num_workers: int = 0,
-                   progress: bool = True, desc: str = "predict") -> Iterator[tuple[Batch, Any, list[Prediction]]]:
-        """(batch, raw output, predictions) over a cache folder, in cache order."""
+                   progress: bool = True, desc: str = "predict",
+                   spread: bool = False) -> Iterator[tuple[Batch, Any, list[Prediction]]]:
+        """(batch, raw output, predictions) over a cache folder, in cache order; ``limit`` scenes
+        only: the first ones, or with ``spread`` evenly spaced over the cache."""
         from tqdm import tqdm
 
         from fimp.data.loader import SceneDataset, make_loader
 
-        ds = SceneDataset(root, limit=limit)
+        ds = SceneDataset(root, limit=limit, spread=spread)
         if self.num_history is not None and (ds.num_history, ds.num_future) != (self.num_history, self.num_future):
             raise ValueError(
                 f"cache {root} has {ds.num_history} history / {ds.num_future} future steps, "

@@ -22,7 +22,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, type=Path, help="cache folder with ground truth (a val or test split)")
     p.add_argument("--json", type=Path, metavar="PATH", help='write {"models": {...}, "num_scenes": n} here')
     p.add_argument("--markdown", type=Path, metavar="PATH", help="write the markdown table here")
-    p.add_argument("--limit", type=positive_int, help="evaluate only the first N scenes")
+    p.add_argument("--limit", type=positive_int, help="evaluate only the first N scenes (with --spread: N evenly spaced ones)")
+    p.add_argument("--spread", action="store_true",
+                   help="with --limit: take the N scenes evenly spaced over the cache instead of the first N "
+                        "(a SUMO cache is stored network by network, so its first scenes are one network)")
     p.add_argument("--batch-size", type=positive_int, default=32, help="scenes per forward pass (default 32)")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
     add_map_prior_argument(p)
@@ -49,6 +52,8 @@ def run(args: argparse.Namespace) -> int:
     from fimp.data.cache import CacheError
     from fimp.evaluate import evaluate, markdown_table, write_results
 
+    if args.spread and args.limit is None:
+        raise UserError("--spread chooses which --limit scenes are evaluated; give --limit N as well")
     check_output_file(args.json, "--json")
     check_output_file(args.markdown, "--markdown")
     predictor = load_predictor(args.ckpt, args.device, map_prior=args.map_prior)
@@ -58,7 +63,8 @@ def run(args: argparse.Namespace) -> int:
         tune_glibc_malloc()  # batches of 32 scenes: keep their large activations mapped between batches
     try:
         result = evaluate(predictor, args.data, limit=args.limit, batch_size=args.batch_size,
-                          num_workers=args.workers, checkpoint=str(args.ckpt), sampled_cv=args.sampled_cv)
+                          num_workers=args.workers, checkpoint=str(args.ckpt), sampled_cv=args.sampled_cv,
+                          spread=args.spread)
     except (CacheError, ValueError) as e:
         raise UserError(str(e)) from None
     print(markdown_table(result))
