@@ -1578,6 +1578,13 @@ def test_motion_encoder_skipping_steps_masked_for_every_agent_is_exact(masked_st
     _close(fast, plain, atol=1e-5)
 
 
+def _fresh_output(model: FIMP, batch: Batch) -> torch.Tensor:
+    """``loc`` of a new fast-path model given ``model``'s weights (nothing cached yet)."""
+    fresh = _model().set_fast_path(True)
+    fresh.load_state_dict(model.state_dict())
+    return _run(fresh, batch).loc
+
+
 def test_inference_weight_folds_are_refolded_when_weights_change():
     """Without autograd the fast path keeps its folded projection weights between calls; an
     in-place change (an optimizer step) or ``load_state_dict`` refolds, so the outputs always
@@ -1591,9 +1598,7 @@ def test_inference_weight_folds_are_refolded_when_weights_change():
             if name.endswith(("kv.weight", "rel.net.3.bias", "src.net.3.weight", "lanes.mlp.net.3.weight")):
                 p.add_(0.05)
     changed = _run(model, batch).loc
-    fresh = _model().set_fast_path(True)
-    fresh.load_state_dict(model.state_dict())
-    _close(changed, _run(fresh, batch).loc, atol=1e-6)
+    _close(changed, _fresh_output(model, batch), atol=1e-6)
     assert float((changed - first).abs().max()) > 1e-3
     model.load_state_dict(saved)
     _close(_run(model, batch).loc, first, atol=1e-6)
@@ -1624,11 +1629,9 @@ def test_updates_the_fold_cache_cannot_see_never_give_stale_outputs():
                     p.data.copy_(p.data * 0.99)
         model.eval()
         after = _run(model, batch).loc
-        fresh = _model().set_fast_path(True)
-        fresh.load_state_dict(model.state_dict())
-        _close(after, _run(fresh, batch).loc, atol=1e-5)
+        _close(after, _fresh_output(model, batch), atol=1e-5)
         assert float((after - before).abs().max()) > 1e-3
-    # with the cache on and no mode switch, the version-blind update is what the docstring warns of
+    # switched on, the cache fills on a no-grad call and a switch to train mode empties it
     model.set_fold_cache(True)
     _run(model, batch)
     assert model.history.agent[0].__dict__.get("_folds")
