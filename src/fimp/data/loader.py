@@ -93,10 +93,10 @@ class SceneDataset(Dataset):
         self.num_history, self.num_future, self.source = cache.num_history, cache.num_future, cache.source
         total = len(cache)
         self._len = total if limit is None else min(total, int(limit))
-        # position -> cache index; None is the identity (all scenes, or the first N)
-        self._index: np.ndarray | None = None
+        # position -> cache index, increasing: the first N, or N evenly spaced
+        self._index = np.arange(self._len, dtype=np.int64)
         if spread and self._len < total:
-            self._index = (np.arange(self._len, dtype=np.int64) * total) // max(1, self._len)
+            self._index = self._index * total // max(1, self._len)
 
     @property
     def cache(self) -> SceneCache:
@@ -114,17 +114,14 @@ class SceneDataset(Dataset):
 
     def cache_index(self, i: int) -> int:
         """The cache index of this dataset's scene ``i``."""
-        return i if self._index is None else int(self._index[i])
+        return int(self._index[i])
 
     def shard_ranges(self) -> list[range]:
         """The dataset positions of each shard's scenes, in shard order (empty shards left out)."""
         out = []
         for r in self.cache.shard_ranges():
-            if self._index is None:
-                r = range(r.start, min(r.stop, self._len))
-            else:
-                lo, hi = np.searchsorted(self._index, [r.start, r.stop])
-                r = range(int(lo), int(hi))
+            lo, hi = np.searchsorted(self._index, [r.start, r.stop])
+            r = range(int(lo), int(hi))
             if len(r):
                 out.append(r)
         return out

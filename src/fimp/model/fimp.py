@@ -121,15 +121,19 @@ class FIMP(nn.Module):
         :func:`fimp.model.layers._folded`). Returns ``self``."""
         for mod in self.modules():
             mod.__dict__["_fold_cache"] = bool(enabled)
-            mod.__dict__.pop("_folds", None)
+        self._drop_folds()
         return self
+
+    def _drop_folds(self) -> None:
+        """Forget every folded weight the fold cache holds."""
+        for mod in self.modules():
+            mod.__dict__.pop("_folds", None)
 
     def train(self, mode: bool = True) -> FIMP:
         """``nn.Module.train`` (and ``eval``), also dropping the folded weights kept by the fold
         cache: a training phase between two evaluations may update the weights in ways the cache
         cannot detect (fused optimizer steps, EMA swaps)."""
-        for mod in self.modules():
-            mod.__dict__.pop("_folds", None)
+        self._drop_folds()
         return super().train(mode)
 
     def _check(self, batch: Batch) -> None:
